@@ -1,0 +1,25 @@
+"""hbrl: Hybrid Belief-Reinforcement Learning for multi-agent spatial exploration.
+
+Modules, in the order data flows: `config` (the paper's parameters), `grid` (cells, subregions,
+footprints), `demand` (ground truth), `belief` (LGCP belief; Rust core in `_core`), `env`
+(Gymnasium environment), `planners` (PathMI and Appendix A baselines), `buffer` (the warm-start
+file), `explore` (Phase 1), `training` (Phase 2, SAC), `report` (metrics and figures), `cli`.
+"""
+
+from __future__ import annotations
+
+from importlib.metadata import PackageNotFoundError, version
+
+import gymnasium
+
+try:
+    __version__ = version("hbrl")
+except PackageNotFoundError:  # pragma: no cover - running from a source tree
+    __version__ = "0.0.0"
+
+ENV_ID = "hbrl/MultiUAV-v0"
+
+if ENV_ID not in gymnasium.registry:
+    gymnasium.register(id=ENV_ID, entry_point="hbrl.env:MultiUAVEnv")
+
+__all__ = ["ENV_ID", "__version__"]

@@ -1,0 +1,187 @@
+"""The warm-start buffer file: Phase-1 transitions D_LGCP and the final belief B* (SPEC section 7).
+
+A ``.npz`` archive read with ``allow_pickle=False`` (never unpickled), holding:
+
+============== ============ ==========================================================
+key            shape        meaning
+============== ============ ==========================================================
+obs            (M, 3N+4)    states s_t (float32)
+actions        (M, 2N)      actions a_t (float32, in [-1, 1])
+rewards        (M,)         paper rewards r_t, unscaled (float64)
+next_obs       (M, 3N+4)    states s_{t+1} (float32)
+dones          (M,)         terminal flags d_t = 1(t = T-1) (bool)
+belief_u       (Gy, Gx)     B*: posterior mode u (float64)
+belief_var     (Gy, Gx)     B*: posterior variance (float64)
+belief_counts  (Gy, Gx)     B*: count sums Y (cumulative likelihood; zeros for instant)
+belief_exposure(Gy, Gx)     B*: exposure sums E (idem)
+episode_rewards(K_w,)       return of each Phase-1 episode (float64)
+config_json    ()           the full resolved config as a JSON string
+schema_version ()           int, currently 1
+hbrl_version   ()           str
+============== ============ ==========================================================
+
+`load` checks keys, shapes, dtypes, finiteness and compatibility with a config, and raises
+`BufferError` naming the file and what is wrong.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import zipfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from hbrl.config import Config, ConfigError
+from hbrl.io import atomic_write
+
+__all__ = ["KEYS", "SCHEMA_VERSION", "BufferError", "WarmStartBuffer", "load", "save"]
+
+SCHEMA_VERSION = 1
+KEYS = ("obs", "actions", "rewards", "next_obs", "dones", "belief_u", "belief_var",
+        "belief_counts", "belief_exposure", "episode_rewards", "config_json", "schema_version",
+        "hbrl_version")
+
+
+class BufferError(ValueError):
+    """A buffer file that cannot be used; the message names the file and the problem."""
+
+
+@dataclass
+class WarmStartBuffer:
+    """Phase-1 output: demonstrations D_LGCP and the final belief B* (arrays as in the table)."""
+
+    obs: NDArray[np.float32]
+    actions: NDArray[np.float32]
+    rewards: NDArray[np.float64]
+    next_obs: NDArray[np.float32]
+    dones: NDArray[np.bool_]
+    belief: dict[str, NDArray[np.float64]]  #: u, var, counts, exposure (LGCPBelief state keys)
+    episode_rewards: NDArray[np.float64]
+    config: Config
+    hbrl_version: str = ""
+
+    def __len__(self) -> int:
+        return int(self.rewards.shape[0])
+
+
+def save(path: str | Path, buf: WarmStartBuffer) -> Path:
+    """Write ``buf`` to ``path`` atomically (compressed ``.npz``)."""
+    from hbrl import __version__
+
+    arrays = {
+        "obs": buf.obs.astype(np.float32), "actions": buf.actions.astype(np.float32),
+        "rewards": buf.rewards.astype(np.float64), "next_obs": buf.next_obs.astype(np.float32),
+        "dones": buf.dones.astype(bool),
+        "belief_u": buf.belief["u"], "belief_var": buf.belief["var"],
+        "belief_counts": buf.belief["counts"], "belief_exposure": buf.belief["exposure"],
+        "episode_rewards": buf.episode_rewards.astype(np.float64),
+        "config_json": np.array(json.dumps(buf.config.to_dict(), sort_keys=True)),
+        "schema_version": np.array(SCHEMA_VERSION, dtype=np.int64),
+        "hbrl_version": np.array(__version__),
+    }
+    data = io.BytesIO()
+    np.savez_compressed(data, **arrays)  # type: ignore[arg-type]
+    return atomic_write(path, data.getvalue())
+
+
+def _fail(path: Path, msg: str) -> BufferError:
+    return BufferError(f"{path}: {msg}")
+
+
+def load(path: str | Path, config: Config | None = None) -> WarmStartBuffer:
+    """Read and validate a buffer file; with ``config``, also check that it fits that config
+    (fleet size, grid, state and action widths, subregions). Raises `BufferError`."""
+    p = Path(path)
+    if not p.is_file():
+        raise _fail(p, "buffer file not found")
+    try:
+        with np.load(p, allow_pickle=False) as npz:
+            missing = [k for k in KEYS if k not in npz.files]
+            if missing:
+                raise _fail(p, f"missing keys {missing} (not an hbrl buffer file?)")
+            raw: dict[str, Any] = {k: npz[k] for k in KEYS}
+    except BufferError:
+        raise
+    except ValueError as exc:
+        if "pickle" in str(exc).lower():
+            raise _fail(p, "holds object (pickled) arrays, which are never loaded") from None
+        raise _fail(p, f"not a readable .npz archive ({exc})") from None
+    except (OSError, zipfile.BadZipFile, EOFError, KeyError) as exc:
+        raise _fail(p, f"not a readable .npz archive ({type(exc).__name__}: {exc})") from None
+
+    def scalar(key: str, kinds: str) -> Any:
+        a = raw[key]
+        if a.shape != () or a.dtype.kind not in kinds:
+            raise _fail(p, f"{key}: expected a scalar of kind {kinds!r}, got {a.dtype} {a.shape}")
+        return a.item()
+
+    version = scalar("schema_version", "iu")
+    if version != SCHEMA_VERSION:
+        raise _fail(p, f"schema_version {version} is not supported (expected {SCHEMA_VERSION})")
+    try:
+        cfg_values = json.loads(scalar("config_json", "U"))
+        file_cfg = Config.preset(cfg_values.get("preset", "paper")).override(
+            cfg_values, f" in {p} (config_json)")
+    except (json.JSONDecodeError, AttributeError) as exc:
+        raise _fail(p, f"config_json: not a valid config ({exc})") from None
+    except ConfigError as exc:
+        raise _fail(p, f"config_json: {exc}") from None
+    env = file_cfg.env
+    M = raw["rewards"].shape[0] if raw["rewards"].ndim == 1 else -1
+    S, A = env.obs_dim, 2 * env.N
+    expect = {
+        "obs": ((M, S), "f"), "actions": ((M, A), "f"), "rewards": ((M,), "f"),
+        "next_obs": ((M, S), "f"), "dones": ((M,), "b"),
+        "belief_u": ((env.Gy, env.Gx), "f"), "belief_var": ((env.Gy, env.Gx), "f"),
+        "belief_counts": ((env.Gy, env.Gx), "f"), "belief_exposure": ((env.Gy, env.Gx), "f"),
+        "episode_rewards": ((raw["episode_rewards"].shape[0] if raw["episode_rewards"].ndim == 1
+                             else -1,), "f"),
+    }
+    for key, (shape, kind) in expect.items():
+        a = raw[key]
+        if a.dtype.kind != kind:
+            raise _fail(p, f"{key}: expected dtype kind {kind!r}, got {a.dtype}")
+        if a.shape != shape or -1 in shape:
+            raise _fail(p, f"{key}: expected shape {shape}, got {a.shape}")
+        if kind == "f" and not np.isfinite(a).all():
+            raise _fail(p, f"{key}: holds NaN or infinite values")
+    if M == 0:
+        raise _fail(p, "holds no transitions")
+    if (np.abs(raw["actions"]) > 1.0 + 1e-6).any():
+        raise _fail(p, "actions: values outside [-1, 1]")
+    var = raw["belief_var"]
+    if (var < 0).any() or (raw["belief_counts"] < 0).any() or (raw["belief_exposure"] < 0).any():
+        raise _fail(p, "belief: variances and counts must be >= 0")
+    if config is not None:
+        check_compatible(p, file_cfg, config)
+    return WarmStartBuffer(
+        obs=raw["obs"].astype(np.float32), actions=raw["actions"].astype(np.float32),
+        rewards=raw["rewards"].astype(np.float64), next_obs=raw["next_obs"].astype(np.float32),
+        dones=raw["dones"].astype(bool),
+        belief={"u": raw["belief_u"].astype(np.float64), "var": var.astype(np.float64),
+                "counts": raw["belief_counts"].astype(np.float64),
+                "exposure": raw["belief_exposure"].astype(np.float64)},
+        episode_rewards=raw["episode_rewards"].astype(np.float64), config=file_cfg,
+        hbrl_version=str(scalar("hbrl_version", "U")),
+    )
+
+
+def check_compatible(path: Path, file_cfg: Config, config: Config) -> None:
+    """Raise `BufferError` when the buffer's env does not match the run's env where it matters."""
+    a, b = file_cfg.env, config.env
+    checks = (
+        ("N (fleet size)", a.N, b.N),
+        ("grid (Gy, Gx)", (a.Gy, a.Gx), (b.Gy, b.Gx)),
+        ("state width 3N+4", a.obs_dim, b.obs_dim),
+        ("delta", a.delta, b.delta),
+        ("subregions", a.subregion_rects(), b.subregion_rects()),
+        ("T", a.T, b.T),
+    )
+    for name, got, want in checks:
+        if got != want:
+            raise _fail(path, f"{name} {got} does not match the config's {want}")

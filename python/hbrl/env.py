@@ -1,0 +1,229 @@
+"""The paper's system model as a Gymnasium environment (`MultiUAVEnv`, id ``hbrl/MultiUAV-v0``).
+
+One step (paper Algorithm 1, inner loop; SPEC sections 2 to 4):
+
+1. agents move: ``p_i <- clip(p_i + a_i d_max, A_i)``, eqs. (action_mapping), (position_update)
+   with the agent's own subregion A_i;
+2. footprints C_i(t) (eq. coverage_footprint) and overlap counts m_c;
+3. counts ``y_c ~ Binomial(n_s, pi_req rho_bar(c))`` on the covered cells (eq. observation_model);
+4. belief step (`hbrl.belief.LGCPBelief`): variance predict, Newton/PCG, variance update;
+5. reward ``r = w1 N_req + w2 R_explore - w3 (P_overlap + d_travel)``, eqs. (reward)-(overlap_penalty);
+6. hotspots drift (eq. hotspot_drift); state of eq. (state_space).
+
+Observation (float32, ``3N + 4`` values): normalised positions ``2 p / [Lx, Ly] - 1`` (2N), the
+belief summary ``phi = [mean exp(u), mean var, mean n]`` over G (3), the coverage progress of each
+agent over its own cells G_i (N, eq. coverage_progress) and ``t / T`` (1). Action: ``[-1, 1]^{2N}``.
+The episode terminates after T steps (``terminated=True`` at ``t = T - 1``; time is in the state).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+from numpy.typing import NDArray
+
+from hbrl.belief import STATE_KEYS, U_BOUND, LGCPBelief
+from hbrl.config import EnvConfig
+from hbrl.demand import Demand, make_demand
+from hbrl.grid import Grid, footprint_cells
+
+__all__ = ["INFO_TERMS", "MultiUAVEnv"]
+
+#: Reward terms every step reports in ``info`` (unscaled, as the paper's equations).
+INFO_TERMS = ("service", "explore", "overlap", "travel")
+
+
+class MultiUAVEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
+    """N agents exploring an unknown, drifting demand field with a shared LGCP belief.
+
+    Args:
+        config: the system model (`EnvConfig`); default the paper's Table.
+        render_mode: ``None`` or ``"rgb_array"``.
+
+    ``reset(seed=..., options={"belief": state})`` starts the episode from a belief state of
+    `LGCPBelief.get_state` (the warm start's channel 1): ``u``, ``var`` and the likelihood sums are
+    restored, visits and staleness restart (Algorithm 2). Without the option the belief is the prior.
+    ``info`` of every step holds ``service, explore, overlap, travel`` (the unscaled reward terms),
+    ``n_req`` and ``coverage`` (fraction of G seen this episode).
+    """
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 8}
+
+    def __init__(self, config: EnvConfig | None = None, render_mode: str | None = None) -> None:
+        super().__init__()
+        cfg = config if config is not None else EnvConfig()
+        if not isinstance(cfg, EnvConfig):
+            raise TypeError(f"config: expected an EnvConfig, got {type(cfg).__name__}")
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(f"render_mode: expected None or 'rgb_array', got {render_mode!r}")
+        self.cfg = cfg
+        self.render_mode = render_mode
+        self.grid = Grid.build(cfg.Lx, cfg.Ly, cfg.delta, cfg.subregion_rects())
+        if not self.grid.mask.any():
+            raise ValueError("env.subregions: no grid cell centre lies inside any subregion")
+        self.belief = LGCPBelief(
+            self.grid.mask, tau=cfg.tau, beta=cfg.beta, n_newton=cfg.n_newton, n_pcg=cfg.n_pcg,
+            gamma_v=cfg.gamma_v, sigma2_min=cfg.sigma2_min, sigma2_max=cfg.sigma2_max,
+            backend=cfg.backend, likelihood=cfg.likelihood, solver=cfg.solver,  # type: ignore[arg-type]
+        )
+        N = cfg.N
+        self.action_space = spaces.Box(-1.0, 1.0, shape=(2 * N,), dtype=np.float32)
+        low = np.concatenate([-np.ones(2 * N), [0.0, 0.0, 0.0], np.zeros(N), [0.0]])
+        high = np.concatenate([np.ones(2 * N), [np.exp(U_BOUND), cfg.sigma2_max, cfg.T],
+                               np.ones(N), [1.0]])
+        self.observation_space = spaces.Box(low.astype(np.float32), high.astype(np.float32),
+                                            dtype=np.float32)
+        self._ncell = self.grid.gx * self.grid.gy
+        self._region_flat = self.grid.region_masks.reshape(N, -1)
+        self._region_size = self._region_flat.sum(axis=1).astype(np.float64)
+        self._n_active = int(self.grid.mask.sum())
+        self._lo = self.grid.subregions[:, [0, 2]]  # (N, 2) xmin, ymin
+        self._hi = self.grid.subregions[:, [1, 3]]  # (N, 2) xmax, ymax
+        self._scale = np.array([cfg.Lx, cfg.Ly])
+        self._scenario_seed: int | None = None
+        self.demand: Demand | None = None
+        self.positions = np.zeros((N, 2))
+        self.t = 0
+        self._fig: Any = None
+
+    # -- episode -----------------------------------------------------------------------------
+    def _build_scenario(self, seed: int) -> None:
+        self._scenario_seed = seed
+        rng = np.random.default_rng([seed, 0x5CE])  # a stream of its own, not the episode's
+        self.demand = make_demand(self.cfg, self.grid, rng)
+
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[NDArray[np.float32], dict[str, Any]]:
+        super().reset(seed=seed)
+        cfg = self.cfg
+        if cfg.scenario_seed >= 0:
+            if self._scenario_seed != cfg.scenario_seed:
+                self._build_scenario(cfg.scenario_seed)
+        elif seed is not None or self.demand is None:
+            self._build_scenario(0 if seed is None else int(seed))
+        assert self.demand is not None
+        rng = self.np_random
+        self.demand.reset(rng)
+        self.belief.reset()
+        options = options or {}
+        if options.get("belief") is not None:
+            state = dict(options["belief"])
+            state = {k: state[k] for k in STATE_KEYS if k in state}
+            state["visits"] = np.zeros(self.grid.shape)  # Algorithm 2 restarts n and s
+            state["staleness"] = self.grid.mask.astype(np.float64)
+            self.belief.set_state(state)
+        if cfg.init == "random":
+            self.positions = rng.uniform(self._lo, self._hi)
+        else:
+            self.positions = 0.5 * (self._lo + self._hi)
+        self.t = 0
+        self._visited = np.zeros((cfg.N, self._ncell), dtype=bool)
+        self._visited_count = np.zeros(cfg.N)
+        self._seen = np.zeros(self._ncell, dtype=bool)
+        self._seen_count = 0
+        self._footprints: list[NDArray[np.int64]] = [np.zeros(0, np.int64)] * cfg.N
+        self._last_y = np.zeros(self.grid.shape)
+        return self._obs(), {"coverage": 0.0}
+
+    def step(
+        self, action: NDArray[np.float32]
+    ) -> tuple[NDArray[np.float32], float, bool, bool, dict[str, Any]]:
+        cfg, grid = self.cfg, self.grid
+        a = np.clip(np.asarray(action, dtype=np.float64).reshape(cfg.N, 2), -1.0, 1.0)
+        if not np.isfinite(a).all():
+            raise ValueError("action: must be finite")
+        # 1. eqs. (action_mapping), (position_update): clip to the agent's subregion A_i
+        old = self.positions
+        self.positions = np.clip(old + a * cfg.d_max, self._lo, self._hi)
+        # 2. footprints C_i(t), eq. (coverage_footprint), and overlap counts m_c
+        fps = footprint_cells(grid.mask, self.positions, cfg.delta, cfg.r_c, cfg.backend)
+        self._footprints = fps
+        allc = np.concatenate(fps) if fps else np.zeros(0, np.int64)
+        m = np.bincount(allc, minlength=self._ncell)
+        covered = np.flatnonzero(m)
+        exposure = np.zeros(self._ncell, dtype=bool)
+        exposure[covered] = True
+        # 3. eq. (observation_model): one binomial count per covered cell
+        assert self.demand is not None
+        rho = self.demand.rho_bar.ravel()
+        y = np.zeros(self._ncell)
+        y[covered] = self.np_random.binomial(cfg.n_s, cfg.pi_req * rho[covered])
+        self._last_y = y.reshape(grid.shape)
+        # 4. belief step (variance predict, Laplace/Newton, variance update)
+        var_pred, var_post = self.belief.step(self._last_y, exposure.reshape(grid.shape))
+        vp, vq = var_pred.ravel(), var_post.ravel()
+        # 5. reward terms
+        service = float(y[covered].sum())  # eqs. (total_requests), (service_reward)
+        explore = float((vp[covered] - vq[covered]).sum())  # eq. (explore_reward)
+        multi = np.flatnonzero(m >= 2)
+        if cfg.overlap_penalty == "variance":  # eq. (overlap_penalty)
+            overlap = float((1.0 - vp[multi] / cfg.sigma2_max).sum())
+        elif cfg.overlap_penalty == "fixed":
+            overlap = float(multi.size)
+        else:
+            overlap = 0.0
+        travel = cfg.delta_t * float(np.linalg.norm(self.positions - old, axis=1).sum())
+        reward = cfg.w1 * service + cfg.w2 * explore - cfg.w3 * (overlap + travel)  # eq. (reward)
+        # coverage progress, eq. (coverage_progress): cells of G_i seen by agent i
+        for i, fp in enumerate(fps):
+            own = fp[self._region_flat[i, fp]]
+            fresh = own[~self._visited[i, own]]
+            self._visited[i, fresh] = True
+            self._visited_count[i] += fresh.size
+        fresh_any = covered[~self._seen[covered]]
+        self._seen[fresh_any] = True
+        self._seen_count += fresh_any.size
+        # 6. eq. (hotspot_drift), then the next state
+        self.demand.step(self.np_random)
+        terminated = self.t >= cfg.T - 1
+        self.t += 1
+        obs = self._obs()
+        info = {
+            "service": service, "explore": explore, "overlap": overlap, "travel": travel,
+            "n_req": service, "coverage": self._seen_count / self._n_active,
+            "mean_var": self._phi[1],
+        }
+        return obs, float(reward), bool(terminated), False, info
+
+    def _obs(self) -> NDArray[np.float32]:
+        cfg = self.cfg
+        pos = 2.0 * self.positions / self._scale - 1.0
+        phi = self._phi = self.belief.summary()
+        cov = self._visited_count / self._region_size if self.t > 0 else np.zeros(cfg.N)
+        obs = np.concatenate([pos.ravel(), phi, cov, [self.t / cfg.T]]).astype(np.float32)
+        return np.clip(obs, self.observation_space.low, self.observation_space.high)
+
+    # -- views for planners, metrics and rendering -------------------------------------------
+    @property
+    def rho_bar(self) -> NDArray[np.float64]:
+        """Ground-truth cell densities ``(Gy, Gx)`` in [0, 1] (not visible to the agents)."""
+        assert self.demand is not None, "call reset() first"
+        return self.demand.rho_bar
+
+    @property
+    def footprints(self) -> list[NDArray[np.int64]]:
+        """The agents' footprint cells (flat indices) at the last step."""
+        return self._footprints
+
+    def belief_correlation(self) -> float:
+        """Pearson correlation of exp(u) and rho_bar over G (SPEC 7 ``belief_corr``)."""
+        mask = self.grid.mask
+        lam = np.exp(self.belief.u[mask])
+        rho = self.rho_bar[mask]
+        if lam.std() == 0 or rho.std() == 0:
+            return 0.0
+        return float(np.corrcoef(lam, rho)[0, 1])
+
+    def render(self) -> NDArray[np.uint8] | None:  # type: ignore[override]
+        if self.render_mode != "rgb_array":
+            return None
+        from hbrl.render import render_frame
+
+        return render_frame(self)
+
+    def close(self) -> None:
+        self._fig = None

@@ -1,0 +1,154 @@
+"""Phase 1 (paper Algorithm 1): LGCP-PathMI exploration, writing the warm-start buffer.
+
+`run_episode` is the one rollout loop of hbrl: Phase 1, the pure-LGCP baseline and evaluation all
+use it. `explore` runs K_w episodes with a planner (the belief reset to the prior each episode),
+collects every transition ``(s, a, r, s', d)`` and keeps the final belief B*.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from hbrl.buffer import WarmStartBuffer
+from hbrl.config import Config
+from hbrl.env import INFO_TERMS, MultiUAVEnv
+from hbrl.planners import Planner, make_planner
+
+__all__ = ["EpisodeResult", "ExploreResult", "explore", "run_episode"]
+
+Policy = Callable[[MultiUAVEnv, NDArray[np.float32]], NDArray[np.float32]]
+
+
+@dataclass
+class EpisodeResult:
+    """One episode: its metrics row (SPEC 7 columns) and, if recorded, its transitions."""
+
+    metrics: dict[str, Any]
+    obs: NDArray[np.float32] | None = None
+    actions: NDArray[np.float32] | None = None
+    rewards: NDArray[np.float64] | None = None
+    next_obs: NDArray[np.float32] | None = None
+    dones: NDArray[np.bool_] | None = None
+    positions: NDArray[np.float64] | None = None  #: (T+1, N, 2) trajectory, if recorded
+    frames: list[NDArray[np.uint8]] = field(default_factory=list)
+
+
+def run_episode(
+    env: MultiUAVEnv,
+    policy: Policy,
+    *,
+    episode: int,
+    phase: str,
+    seed: int | None = None,
+    options: dict[str, Any] | None = None,
+    record: bool = False,
+    on_reset: Callable[[MultiUAVEnv], None] | None = None,
+    frame_every: int = 0,
+) -> EpisodeResult:
+    """Reset ``env`` and run one episode with ``policy(env, obs) -> action``.
+
+    Returns the metrics row: ``reward`` (return), ``reward_mean`` (per step), the summed reward
+    terms, ``mean_var`` (mean over steps of the mean variance over G), ``belief_corr`` and
+    ``coverage`` at the episode's end, and ``wall_s``.
+    """
+    t0 = time.perf_counter()
+    obs, _ = env.reset(seed=seed, options=options)
+    if on_reset is not None:
+        on_reset(env)
+    T, N = env.cfg.T, env.cfg.N
+    rec_obs = np.zeros((T, obs.size), np.float32) if record else None
+    rec_act = np.zeros((T, 2 * N), np.float32) if record else None
+    rec_rew = np.zeros(T) if record else None
+    rec_next = np.zeros((T, obs.size), np.float32) if record else None
+    rec_done = np.zeros(T, bool) if record else None
+    traj = np.zeros((T + 1, N, 2)) if record else None
+    if traj is not None:
+        traj[0] = env.positions
+    frames: list[NDArray[np.uint8]] = []
+    sums = dict.fromkeys(INFO_TERMS, 0.0)
+    total, var_sum, steps = 0.0, 0.0, 0
+    info: dict[str, Any] = {}
+    done = False
+    while not done:
+        action = np.asarray(policy(env, obs), dtype=np.float32)
+        next_obs, reward, terminated, truncated, info = env.step(action)
+        if record:
+            rec_obs[steps] = obs  # type: ignore[index]
+            rec_act[steps] = np.clip(action, -1.0, 1.0)  # type: ignore[index]
+            rec_rew[steps] = reward  # type: ignore[index]
+            rec_next[steps] = next_obs  # type: ignore[index]
+            rec_done[steps] = terminated  # type: ignore[index]
+            traj[steps + 1] = env.positions  # type: ignore[index]
+        if frame_every and steps % frame_every == 0:
+            frames.append(env.render())  # type: ignore[arg-type]
+        for k in INFO_TERMS:
+            sums[k] += info[k]
+        total += reward
+        var_sum += info["mean_var"]  # mean var over G after this step
+        steps += 1
+        obs = next_obs
+        done = terminated or truncated
+    metrics = {
+        "episode": episode, "phase": phase, "reward": total, "reward_mean": total / steps,
+        **sums, "mean_var": var_sum / steps, "belief_corr": env.belief_correlation(),
+        "coverage": float(info.get("coverage", 0.0)), "wall_s": time.perf_counter() - t0,
+    }
+    return EpisodeResult(metrics, rec_obs, rec_act, rec_rew, rec_next, rec_done, traj, frames)
+
+
+def planner_policy(planner: Planner) -> Policy:
+    return lambda env, _obs: planner.act(env)
+
+
+@dataclass
+class ExploreResult:
+    """Phase-1 output: the buffer (transitions + B*) and one metrics row per episode."""
+
+    buffer: WarmStartBuffer
+    metrics: list[dict[str, Any]]
+    steps_per_s: float
+
+
+def explore(
+    config: Config,
+    episodes: int | None = None,
+    *,
+    planner: str | None = None,
+    seed: int = 0,
+    on_episode: Callable[[dict[str, Any]], None] | None = None,
+) -> ExploreResult:
+    """Run Phase 1: ``episodes`` (default ``config.explore.K_w``) episodes with the planner
+    (default ``config.explore.planner``), the env seeded once with ``seed`` (bit-reproducible)."""
+    K = config.explore.K_w if episodes is None else episodes
+    name = planner or config.explore.planner
+    env = MultiUAVEnv(config.env)
+    plan = make_planner(name, kappa=config.explore.kappa, seed=seed)
+    policy = planner_policy(plan)
+    parts: dict[str, list[NDArray[Any]]] = {k: [] for k in ("obs", "actions", "rewards",
+                                                             "next_obs", "dones")}
+    rows = []
+    t0 = time.perf_counter()
+    for k in range(K):
+        res = run_episode(env, policy, episode=k + 1, phase="explore",
+                          seed=seed if k == 0 else None, record=True, on_reset=plan.reset)
+        for key in parts:
+            parts[key].append(getattr(res, key))
+        rows.append(res.metrics)
+        if on_episode is not None:
+            on_episode(res.metrics)
+    wall = time.perf_counter() - t0
+    state = env.belief.get_state()
+    buf = WarmStartBuffer(
+        obs=np.concatenate(parts["obs"]), actions=np.concatenate(parts["actions"]),
+        rewards=np.concatenate(parts["rewards"]), next_obs=np.concatenate(parts["next_obs"]),
+        dones=np.concatenate(parts["dones"]),
+        belief={k: state[k] for k in ("u", "var", "counts", "exposure")},
+        episode_rewards=np.array([r["reward"] for r in rows]), config=config,
+    )
+    return ExploreResult(buf, rows, K * config.env.T / wall if wall > 0 else 0.0)

@@ -1,0 +1,112 @@
+"""The discretised service area: grid, subregions, operational grid G and sensing footprints.
+
+Conventions (SPEC section 1): ``Gx = floor(Lx / delta)``, ``Gy = floor(Ly / delta)``; grid arrays
+are ``(Gy, Gx)``; cell ``(iy, ix)`` has its centre at ``((ix + 0.5) delta, (iy + 0.5) delta)``
+metres; positions are ``(x, y)`` metres. A subregion is a rectangle ``(xmin, xmax, ymin, ymax)``;
+its cells ``G_i`` are those whose centre lies inside it, and ``G`` is their union.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+__all__ = ["Grid", "footprint_cells", "footprint_cells_reference", "strip_subregions"]
+
+Rect = tuple[float, float, float, float]
+
+OVERLAP_LEVELS = {"none": 0.0, "partial": 0.25, "high": 0.5}
+
+
+def strip_subregions(Lx: float, Ly: float, N: int, overlap: float) -> list[Rect]:
+    """``N`` vertical strips of equal width ``Lx / N``, each widened on both sides by
+    ``overlap * width`` and clipped to the area (SPEC section 3)."""
+    w = Lx / N
+    return [
+        (max(0.0, i * w - overlap * w), min(Lx, (i + 1) * w + overlap * w), 0.0, float(Ly))
+        for i in range(N)
+    ]
+
+
+@dataclass(frozen=True)
+class Grid:
+    """Geometry of one scenario: the cell grid and the agents' subregions.
+
+    Attributes:
+        Lx, Ly: area size (m). delta: cell size (m). gx, gy: cells per row / column.
+        subregions: ``(N, 4)`` rectangles ``xmin, xmax, ymin, ymax`` (m).
+        region_masks: ``(N, Gy, Gx)`` bool, the cells ``G_i`` of each subregion.
+        mask: ``(Gy, Gx)`` bool, the operational grid ``G``.
+    """
+
+    Lx: float
+    Ly: float
+    delta: float
+    gx: int
+    gy: int
+    subregions: NDArray[np.float64]
+    region_masks: NDArray[np.bool_]
+    mask: NDArray[np.bool_]
+
+    @classmethod
+    def build(cls, Lx: float, Ly: float, delta: float, subregions: Sequence[Rect]) -> Grid:
+        gx, gy = math.floor(Lx / delta), math.floor(Ly / delta)
+        rects = np.asarray(subregions, dtype=np.float64).reshape(-1, 4)
+        cx, cy = cell_centres(gx, gy, delta)
+        masks = np.stack([
+            (cx[None, :] >= r[0]) & (cx[None, :] <= r[1]) & (cy[:, None] >= r[2])
+            & (cy[:, None] <= r[3])
+            for r in rects
+        ])
+        return cls(float(Lx), float(Ly), float(delta), gx, gy, rects, masks, masks.any(axis=0))
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return (self.gy, self.gx)
+
+    @property
+    def centres(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """``(cx, cy)``: cell-centre x of each column ``(Gx,)`` and y of each row ``(Gy,)``."""
+        return cell_centres(self.gx, self.gy, self.delta)
+
+
+def cell_centres(gx: int, gy: int, delta: float) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    return (np.arange(gx) + 0.5) * delta, (np.arange(gy) + 0.5) * delta
+
+
+def footprint_cells_reference(
+    mask: NDArray[np.bool_], positions: NDArray[np.float64], delta: float, r_c: float
+) -> list[NDArray[np.int64]]:
+    """NumPy reference of eq. (coverage_footprint): for each agent, the flat indices (ascending)
+    of the cells of G whose centre is within ``r_c`` of the agent (squared-distance test)."""
+    gy, gx = mask.shape
+    cx, cy = cell_centres(gx, gy, delta)
+    out = []
+    for x, y in np.asarray(positions, dtype=np.float64).reshape(-1, 2):
+        dx, dy = cx[None, :] - x, cy[:, None] - y
+        inside = (dx * dx + dy * dy <= r_c * r_c) & mask
+        out.append(np.flatnonzero(inside.ravel()).astype(np.int64))
+    return out
+
+
+def footprint_cells(
+    mask: NDArray[np.bool_],
+    positions: NDArray[np.float64],
+    delta: float,
+    r_c: float,
+    backend: str = "rust",
+) -> list[NDArray[np.int64]]:
+    """Footprint cells C_i(t) of every agent, eq. (coverage_footprint).
+
+    ``mask``: ``(Gy, Gx)`` bool; ``positions``: ``(N, 2)`` metres. Returns N arrays of flat cell
+    indices into the ``(Gy, Gx)`` grid, ascending.
+    """
+    if backend == "numpy":
+        return footprint_cells_reference(mask, positions, delta, r_c)
+    from hbrl import _core
+
+    return list(_core.footprint_cells(mask, positions, float(delta), float(r_c)))

@@ -1,0 +1,112 @@
+"""Files: atomic writes and the per-episode metrics CSV (SPEC section 7).
+
+Every file hbrl writes goes through `atomic_write`: the bytes go to a temporary file in the target's
+folder, are flushed to disk, and the temporary file is renamed over the target, so a crash or a
+concurrent writer never leaves a truncated file (the last rename wins).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import io
+import os
+import tempfile
+from collections.abc import Callable, Iterable, Iterator
+from pathlib import Path
+from typing import IO, Any
+
+__all__ = ["METRIC_COLUMNS", "OutputError", "atomic_write", "read_metrics", "write_metrics"]
+
+#: Columns of every metrics CSV, in this order.
+METRIC_COLUMNS = (
+    "episode", "phase", "reward", "reward_mean", "service", "explore", "overlap", "travel",
+    "mean_var", "belief_corr", "coverage", "wall_s",
+)
+
+
+class OutputError(OSError):
+    """An output file or folder cannot be written; the message names it."""
+
+
+@contextlib.contextmanager
+def _atomic(path: Path, mode: str) -> Iterator[IO[Any]]:
+    path = Path(path)
+    folder = path.parent if str(path.parent) else Path(".")
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=folder)
+    except OSError as exc:
+        raise OutputError(f"{path}: cannot write here ({exc.strerror or exc})") from None
+    ok = False
+    try:
+        with os.fdopen(fd, mode) as fh:
+            yield fh
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+        ok = True
+    except OSError as exc:
+        raise OutputError(f"{path}: cannot write ({exc.strerror or exc})") from None
+    finally:
+        if not ok:
+            with contextlib.suppress(OSError):
+                os.unlink(tmp)
+
+
+def atomic_write(path: str | Path, data: bytes | str | Callable[[IO[bytes]], None]) -> Path:
+    """Write ``data`` (bytes, text, or a function that writes to a binary file) to ``path``
+    atomically. Returns the path."""
+    p = Path(path)
+    with _atomic(p, "wb") as fh:
+        if callable(data):
+            data(fh)
+        elif isinstance(data, str):
+            fh.write(data.encode("utf-8"))
+        else:
+            fh.write(data)
+    return p
+
+
+def write_metrics(path: str | Path, rows: Iterable[dict[str, Any]]) -> Path:
+    """Write the metrics CSV (all `METRIC_COLUMNS`, extra keys dropped) atomically."""
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=METRIC_COLUMNS, extrasaction="ignore", lineterminator="\n")
+    w.writeheader()
+    for row in rows:
+        w.writerow({k: _fmt(row.get(k, "")) for k in METRIC_COLUMNS})
+    return atomic_write(path, buf.getvalue())
+
+
+def _fmt(v: Any) -> Any:
+    if isinstance(v, float):
+        return repr(v)  # shortest exact representation: files are bit-reproducible
+    return v
+
+
+def read_metrics(path: str | Path) -> list[dict[str, Any]]:
+    """Read a metrics CSV back (numbers as int/float, ``phase`` as str)."""
+    p = Path(path)
+    try:
+        with p.open(encoding="utf-8", newline="") as fh:
+            reader = csv.DictReader(fh)
+            missing = [c for c in METRIC_COLUMNS if c not in (reader.fieldnames or [])]
+            if missing:
+                raise ValueError(f"{p}: not an hbrl metrics file (missing columns {missing})")
+            rows = []
+            for line, raw in enumerate(reader, start=2):
+                row: dict[str, Any] = {}
+                for k in METRIC_COLUMNS:
+                    v = raw[k]
+                    if k == "phase":
+                        row[k] = v
+                        continue
+                    try:
+                        row[k] = int(v) if k == "episode" else float(v)
+                    except (TypeError, ValueError):
+                        raise ValueError(f"{p}: line {line}: column {k!r} is not a number "
+                                         f"({v!r})") from None
+                rows.append(row)
+    except FileNotFoundError:
+        raise FileNotFoundError(f"{p}: metrics file not found") from None
+    return rows
