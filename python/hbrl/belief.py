@@ -148,7 +148,7 @@ class NumpyBelief:
     def exposure(self) -> NDArray[np.float64]:
         return self._full(self._E, 0.0)
 
-    def set_state(self, u, var, visits, staleness, counts, exposure) -> None:  # noqa: ANN001
+    def set_state(self, u, var, visits, staleness, counts, exposure) -> None:
         a = self._active
         self._u = np.asarray(u, float).ravel()[a].copy()
         self._var = np.asarray(var, float).ravel()[a].copy()

@@ -21,10 +21,11 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import tomllib
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any, ClassVar, TypeVar
+
+import tomllib
 
 __all__ = ["PRESETS", "Config", "ConfigError", "EnvConfig", "ExploreConfig", "TrainConfig"]
 
@@ -328,7 +329,12 @@ class Config:
         if not isinstance(name, str):
             raise ConfigError("preset: must be a string")
         where = f" in {path}" if path is not None else ""
-        return cls.preset(name).override(values, where)
+        cfg = cls.preset(name).override(values, where)
+        demand_file = cfg.env.demand_file
+        if path is not None and demand_file and not Path(demand_file).is_absolute():
+            # a relative demand file is relative to the config file that names it
+            cfg = cfg.override({"env": {"demand_file": str((Path(path).parent / demand_file).resolve())}})
+        return cfg
 
     def to_dict(self) -> dict[str, Any]:
         return {"preset": self.preset_name, "env": self.env.to_dict(),

@@ -47,10 +47,11 @@ class MultiUAVEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
     `LGCPBelief.get_state` (the warm start's channel 1): ``u``, ``var`` and the likelihood sums are
     restored, visits and staleness restart (Algorithm 2). Without the option the belief is the prior.
     ``info`` of every step holds ``service, explore, overlap, travel`` (the unscaled reward terms),
-    ``n_req`` and ``coverage`` (fraction of G seen this episode).
+    ``n_req``, ``coverage`` (fraction of G seen this episode), ``mean_var`` (mean variance over G)
+    and, at the last step, ``belief_corr`` (Pearson of exp(u) and rho_bar over G).
     """
 
-    metadata = {"render_modes": ["rgb_array"], "render_fps": 8}
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 8}  # noqa: RUF012 (gymnasium API)
 
     def __init__(self, config: EnvConfig | None = None, render_mode: str | None = None) -> None:
         super().__init__()
@@ -187,6 +188,8 @@ class MultiUAVEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
             "n_req": service, "coverage": self._seen_count / self._n_active,
             "mean_var": self._phi[1],
         }
+        if terminated:  # measured before any auto-reset of a vector env
+            info["belief_corr"] = self.belief_correlation()
         return obs, float(reward), bool(terminated), False, info
 
     def _obs(self) -> NDArray[np.float32]:

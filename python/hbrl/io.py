@@ -25,6 +25,10 @@ METRIC_COLUMNS = (
 )
 
 
+_UMASK = os.umask(0)
+os.umask(_UMASK)
+
+
 class OutputError(OSError):
     """An output file or folder cannot be written; the message names it."""
 
@@ -36,6 +40,7 @@ def _atomic(path: Path, mode: str) -> Iterator[IO[Any]]:
     try:
         folder.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=folder)
+        os.chmod(tmp, 0o666 & ~_UMASK)  # mkstemp makes 0600; give the usual permissions
     except OSError as exc:
         raise OutputError(f"{path}: cannot write here ({exc.strerror or exc})") from None
     ok = False

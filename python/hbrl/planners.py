@@ -51,7 +51,7 @@ def _as_f64(name: str, a: Any, shape: tuple[int, ...] | None = None) -> NDArray[
     return arr
 
 
-def _check_pathmi_args(var, visits, staleness, mask, positions, bounds):  # noqa: ANN001, ANN202
+def _check_pathmi_args(var, visits, staleness, mask, positions, bounds):
     m = np.asarray(mask)
     if m.ndim != 2:
         raise ValueError(f"mask: expected a (Gy, Gx) array, got shape {m.shape}")

@@ -18,7 +18,7 @@ __all__ = ["draw_state", "render_frame"]
 AGENT_COLOURS = ("#e41a1c", "#377eb8", "#4daf4a", "#984ea3", "#ff7f00", "#a65628")
 
 
-def draw_state(axes, env: MultiUAVEnv, trails: list[NDArray[np.float64]] | None = None) -> None:  # noqa: ANN001
+def draw_state(axes, env: MultiUAVEnv, trails: list[NDArray[np.float64]] | None = None) -> None:
     """Draw ``rho_bar``, ``exp(u)`` and ``var`` of `env` on three matplotlib axes, with the
     agents, their footprint circles, their subregions and optional trails ``(steps, 2)``."""
     from matplotlib.patches import Circle, Rectangle

@@ -1,0 +1,329 @@
+"""The ``hbrl`` command line: ``explore``, ``train``, ``evaluate``, ``sweep``, ``config show``.
+
+Each command resolves a `Config` (``--preset``, then ``--config FILE.toml`` field by field), calls
+one library function (`hbrl.explore.explore`, `hbrl.training.train`, `hbrl.report.evaluate`) and
+shows progress with rich. Exit codes: 0 success, 2 bad input (usage, config, file: one line on
+stderr naming the field or file), 1 internal error (``--debug`` shows the traceback), 130 after
+Ctrl-C. Outputs are written atomically, so a failed command leaves no partial file.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+from rich.console import Console
+from rich.progress import (
+    BarColumn,
+    MofNCompleteColumn,
+    Progress,
+    TextColumn,
+    TimeElapsedColumn,
+    TimeRemainingColumn,
+)
+from rich.table import Table
+
+from hbrl.config import PRESETS, Config, ConfigError
+
+app = typer.Typer(
+    name="hbrl",
+    help="Hybrid Belief-Reinforcement Learning: LGCP belief + PathMI exploration warm-starting SAC.",
+    no_args_is_help=True,
+    pretty_exceptions_enable=False,
+    add_completion=False,
+)
+config_app = typer.Typer(help="Inspect configurations.", no_args_is_help=True)
+app.add_typer(config_app, name="config")
+
+err = Console(stderr=True)
+out = Console()
+_state: dict[str, Any] = {"debug": False}
+
+
+class Interrupted(Exception):
+    """A command stopped by Ctrl-C after saving what was finished."""
+
+
+@contextlib.contextmanager
+def _errors() -> Iterator[None]:
+    """Map failures to one stderr line and an exit code (2 bad input, 1 internal, 130 Ctrl-C)."""
+    from hbrl.buffer import BufferError
+    from hbrl.io import OutputError
+
+    try:
+        yield
+    except typer.Exit:
+        raise
+    except (ConfigError, BufferError, OutputError, FileNotFoundError, IsADirectoryError,
+            NotADirectoryError, PermissionError) as exc:
+        if _state["debug"]:
+            raise
+        err.print(f"[bold red]error:[/] {exc}", highlight=False, soft_wrap=True)
+        raise typer.Exit(2) from None
+    except _input_errors() as exc:
+        if _state["debug"]:
+            raise
+        err.print(f"[bold red]error:[/] {exc}", highlight=False, soft_wrap=True)
+        raise typer.Exit(2) from None
+    except (KeyboardInterrupt, Interrupted, *_interrupt_errors()) as exc:
+        msg = str(exc) or "interrupted"
+        err.print(f"[yellow]{msg}[/]", highlight=False, soft_wrap=True)
+        raise typer.Exit(130) from None
+    except Exception as exc:
+        if _state["debug"]:
+            raise
+        err.print(f"[bold red]internal error:[/] {type(exc).__name__}: {exc} "
+                  "(run with --debug for the traceback)", highlight=False, soft_wrap=True)
+        raise typer.Exit(1) from None
+
+
+def _input_errors() -> tuple[type[BaseException], ...]:
+    """Bad-input exception types of the optional modules (import lazily, as they load torch)."""
+    found: list[type[BaseException]] = []
+    with contextlib.suppress(ImportError):
+        from hbrl.report import ReportError
+
+        found.append(ReportError)
+    return tuple(found)
+
+
+def _interrupt_errors() -> tuple[type[BaseException], ...]:
+    found: list[type[BaseException]] = []
+    if "hbrl.training" in sys.modules:
+        found.append(sys.modules["hbrl.training"].TrainInterrupted)
+    return tuple(found)
+
+
+def _version(value: bool) -> None:
+    if value:
+        from hbrl import __version__
+
+        out.print(f"hbrl {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _main(
+    debug: Annotated[bool, typer.Option("--debug", help="Show tracebacks of errors.")] = False,
+    threads: Annotated[int | None, typer.Option(
+        "--threads", min=1, help="Threads of the Rust core's pool (default: HBRL_NUM_THREADS, "
+        "else all cores).")] = None,
+    version: Annotated[bool, typer.Option("--version", callback=_version, is_eager=True,
+                                          help="Print the version and exit.")] = False,
+) -> None:
+    _state["debug"] = debug
+    if threads is not None:
+        os.environ["HBRL_NUM_THREADS"] = str(threads)
+        with contextlib.suppress(ImportError):
+            from hbrl import _core
+
+            _core.set_num_threads(threads)
+
+
+PresetOpt = Annotated[str | None, typer.Option(
+    "--preset", help=f"Base preset: {', '.join(PRESETS)} (default: the config file's, else paper).")]
+ConfigOpt = Annotated[Path | None, typer.Option(
+    "--config", help="TOML file overriding preset fields, sections [env] [explore] [train].")]
+SeedOpt = Annotated[int, typer.Option("--seed", min=0, help="Random seed (scenario and run).")]
+
+
+def _resolve(preset: str | None, config: Path | None, seed: int | None = None) -> Config:
+    cfg = Config.load(config, preset)
+    if seed is not None and cfg.env.scenario_seed < 0:
+        cfg = cfg.override({"env": {"scenario_seed": seed}})
+    return cfg
+
+
+def _progress(description: str) -> Progress:
+    return Progress(
+        TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
+        TextColumn("reward {task.fields[reward]}"), TextColumn("{task.fields[rate]}"),
+        TimeElapsedColumn(), TimeRemainingColumn(), console=err, transient=False,
+    )
+
+
+def _sidecar(path: Path, suffix: str) -> Path:
+    return path.with_name(path.stem + suffix)
+
+
+@app.command()
+def explore(
+    episodes: Annotated[int | None, typer.Option(
+        "--episodes", min=1, help="Episodes K_w (default: the config's explore.K_w).")] = None,
+    preset: PresetOpt = None,
+    config: ConfigOpt = None,
+    planner: Annotated[str | None, typer.Option(
+        "--planner", help="pathmi (default), ucb, lawnmower or random.")] = None,
+    seed: SeedOpt = 0,
+    out_path: Annotated[Path, typer.Option("--out", help="Buffer file to write (.npz).")] = Path(
+        "buffer.npz"),
+) -> None:
+    """Phase 1: run K_w planner episodes; write the warm-start buffer, its metrics and config."""
+    with _errors():
+        cfg = _resolve(preset, config, seed)
+        if planner is not None:
+            cfg = cfg.override({"explore": {"planner": planner}})
+        if episodes is not None:
+            cfg = cfg.override({"explore": {"K_w": episodes}})
+        if out_path.exists() and out_path.is_dir():
+            raise IsADirectoryError(f"{out_path}: --out must be a file path, not a folder")
+        from hbrl.buffer import save
+        from hbrl.explore import explore as run_explore
+        from hbrl.io import write_metrics
+
+        K = cfg.explore.K_w
+        rows: list[dict[str, Any]] = []
+        t0 = time.perf_counter()
+        with _progress("explore") as bar:
+            task = bar.add_task(f"explore ({cfg.explore.planner})", total=K, reward="-", rate="")
+
+            def tick(row: dict[str, Any]) -> None:
+                rows.append(row)
+                rate = row["episode"] * cfg.env.T / (time.perf_counter() - t0)
+                bar.update(task, advance=1, reward=f"{row['reward']:.1f}",
+                           rate=f"{rate:.0f} steps/s")
+
+            result = run_explore(cfg, K, seed=seed, on_episode=tick)
+        save(out_path, result.buffer)
+        write_metrics(_sidecar(out_path, ".metrics.csv"), result.metrics)
+        from hbrl.io import atomic_write
+
+        atomic_write(_sidecar(out_path, ".config.toml"), cfg.to_toml())
+        _explore_summary(result.metrics, result.steps_per_s, out_path)
+
+
+def _explore_summary(rows: list[dict[str, Any]], steps_per_s: float, path: Path) -> None:
+    import numpy as np
+
+    t = Table(title="Phase 1 summary", show_header=True)
+    for col in ("episodes", "mean reward", "reward / step", "mean var", "belief corr",
+                "coverage", "steps/s"):
+        t.add_column(col, justify="right")
+    r = np.array([x["reward"] for x in rows])
+    t.add_row(str(len(rows)), f"{r.mean():.1f}", f"{np.mean([x['reward_mean'] for x in rows]):.2f}",
+              f"{np.mean([x['mean_var'] for x in rows]):.4f}",
+              f"{np.mean([x['belief_corr'] for x in rows]):.3f}",
+              f"{np.mean([x['coverage'] for x in rows]):.3f}", f"{steps_per_s:.0f}")
+    out.print(t)
+    out.print(f"wrote {path}, {_sidecar(path, '.metrics.csv')}, {_sidecar(path, '.config.toml')}")
+
+
+@app.command()
+def train(
+    warm_start: Annotated[Path | None, typer.Option(
+        "--warm-start", help="Phase-1 buffer (.npz) from `hbrl explore`.")] = None,
+    episodes: Annotated[int | None, typer.Option(
+        "--episodes", min=1, help="Total episodes K including the K_w warm-start ones.")] = None,
+    method: Annotated[str | None, typer.Option(
+        "--method", help="hbrl, buffer_only, belief_only, sac, bc or lgcp (default: from the "
+        "flags: sac without --warm-start, hbrl with it).")] = None,
+    no_belief_transfer: Annotated[bool, typer.Option(
+        "--no-belief-transfer", help="Channel 2 only (buffer seeding).")] = False,
+    no_buffer_seeding: Annotated[bool, typer.Option(
+        "--no-buffer-seeding", help="Channel 1 only (belief transfer).")] = False,
+    bc: Annotated[bool, typer.Option(
+        "--bc", help="Behaviour cloning on the buffer, then SAC on an empty buffer.")] = False,
+    p_loss: Annotated[float | None, typer.Option(
+        "--p-loss", help="Probability that one of SAC's own transitions is dropped.")] = None,
+    resume: Annotated[bool, typer.Option(
+        "--resume", help="Continue the run in --out from its last checkpoint.")] = False,
+    preset: PresetOpt = None,
+    config: ConfigOpt = None,
+    seed: SeedOpt = 0,
+    out_dir: Annotated[Path, typer.Option("--out", help="Run directory.")] = Path("runs/train"),
+) -> None:
+    """Phase 2: SAC warm-started through the belief and buffer channels, or a baseline."""
+    with _errors():
+        from hbrl import training
+
+        if resume:
+            cfg_file = out_dir / "config.toml"
+            if not cfg_file.is_file():
+                raise FileNotFoundError(f"{cfg_file}: no run to resume (config.toml missing)")
+            cfg = Config.load(cfg_file)
+        else:
+            cfg = _resolve(preset, config, None)
+            if out_dir.exists() and any(out_dir.iterdir()):
+                raise ConfigError(f"{out_dir}: run directory exists and is not empty "
+                                  "(use --resume to continue it, or another --out)")
+        if p_loss is not None:
+            cfg = cfg.override({"train": {"p_loss": p_loss}})
+        name = training.resolve_method(
+            warm_start=warm_start is not None, belief_transfer=not no_belief_transfer,
+            buffer_seeding=not no_buffer_seeding, bc=bc, method=method,
+        )
+        K = episodes or cfg.train.K
+        t0 = time.perf_counter()
+        with _progress("train") as bar:
+            task = bar.add_task(f"train ({name})", total=K, reward="-", rate="")
+
+            def tick(row: dict[str, Any]) -> None:
+                done = int(row["episode"])
+                rate = cfg.env.T / max(float(row.get("wall_s") or 0.0), 1e-9)
+                bar.update(task, completed=done, reward=f"{row['reward']:.1f}",
+                           rate=f"{rate:.0f} steps/s")
+
+            result = training.train(cfg, out_dir, method=name, warm_start=warm_start, seed=seed,
+                                    episodes=episodes, p_loss=None, resume=resume,
+                                    on_episode=tick)
+        wall = time.perf_counter() - t0
+        out.print(f"{name}: {K} episodes in {wall:.1f} s; final reward "
+                  f"{getattr(result, 'final_reward', float('nan')):.1f}; run directory {out_dir}")
+
+
+@app.command()
+def evaluate(
+    runs: Annotated[list[Path], typer.Argument(help="Run directories from `hbrl train`.")],
+    report: Annotated[bool, typer.Option("--report", help="Write the Markdown/HTML report.")] = False,
+    out_dir: Annotated[Path, typer.Option("--out", help="Report folder.")] = Path("report"),
+    episodes: Annotated[int, typer.Option("--episodes", min=1,
+                                          help="Evaluation episodes per run.")] = 5,
+    seed: Annotated[int, typer.Option("--seed", min=0, help="First evaluation seed.")] = 10_000,
+) -> None:
+    """Evaluate trained runs and the pure LGCP planner on the same seeds; optionally report."""
+    with _errors():
+        from hbrl.report import evaluate as run_evaluate
+
+        run_evaluate(list(runs), out=out_dir, episodes=episodes, seed=seed, report=report,
+                     console=out)
+
+
+@config_app.command("show")
+def config_show(preset: PresetOpt = None, config: ConfigOpt = None) -> None:
+    """Print the resolved configuration as TOML."""
+    with _errors():
+        cfg = Config.load(config, preset)
+        sys.stdout.write(cfg.to_toml())
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Entry point of the ``hbrl`` script: usage errors become one line on stderr, exit 2."""
+    # typer vendors click; its exception classes are reached through typer's public ones
+    click_exception = typer.BadParameter.__mro__[2]  # ClickException
+    usage_error = typer.BadParameter.__mro__[1]  # UsageError
+    try:
+        code = app(args=argv, prog_name="hbrl", standalone_mode=False)
+    except usage_error as exc:  # type: ignore[misc]
+        where = exc.ctx.command_path if exc.ctx is not None else "hbrl"
+        if not exc.format_message():  # no arguments: the help was shown
+            sys.exit(2)
+        err.print(f"[bold red]error:[/] {exc.format_message()} (see '{where} --help')",
+                  highlight=False, soft_wrap=True)
+        sys.exit(2)
+    except click_exception as exc:  # type: ignore[misc]
+        err.print(f"[bold red]error:[/] {exc.format_message()}", highlight=False, soft_wrap=True)
+        sys.exit(exc.exit_code)
+    except typer.Abort:
+        err.print("[yellow]interrupted[/]")
+        sys.exit(130)
+    sys.exit(code if isinstance(code, int) else 0)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    main()
