@@ -196,6 +196,9 @@ def explore(
 
         atomic_write(_sidecar(out_path, ".config.toml"), cfg.to_toml())
         _explore_summary(result.metrics, result.steps_per_s, out_path)
+        if result.interrupted:
+            raise Interrupted(f"interrupted after {len(result.metrics)} of {K} episodes; the files "
+                              f"hold the finished ones. Run the same command again for all {K}.")
 
 
 def _explore_summary(rows: list[dict[str, Any]], steps_per_s: float, path: Path) -> None:
@@ -292,6 +295,90 @@ def evaluate(
 
         run_evaluate(list(runs), out=out_dir, episodes=episodes, seed=seed, report=report,
                      console=out)
+
+
+@app.command()
+def sweep(
+    experiment: Annotated[Path, typer.Argument(help="Experiment file (TOML), see experiments/.")],
+    out_dir: Annotated[Path | None, typer.Option(
+        "--out", help="Output folder (default: sweeps/<experiment name>).")] = None,
+    workers: Annotated[int, typer.Option("--workers", min=1,
+                                         help="Runs at once (local pool or Ray CPUs).")] = 1,
+    ray: Annotated[bool, typer.Option("--ray", help="Run on a local Ray instance.")] = False,
+    ray_address: Annotated[str | None, typer.Option(
+        "--ray-address", help="Join an existing Ray cluster at this address.")] = None,
+    retry_failed: Annotated[bool, typer.Option("--retry-failed",
+                                               help="Run failed runs again.")] = False,
+    report: Annotated[bool, typer.Option(
+        "--report/--no-report", help="Run `hbrl evaluate --report` over the runs at the end.")] = True,
+    seeds: Annotated[int | None, typer.Option(
+        "--seeds", min=1, help="Use seeds 0..N-1 instead of the file's.")] = None,
+    episodes: Annotated[int | None, typer.Option(
+        "--episodes", min=1, help="Total episodes K of every run instead of the file's.")] = None,
+    overrides: Annotated[list[str] | None, typer.Option(
+        "--set", help="Override a base field for every run, e.g. --set env.T=100 (TOML value).")
+    ] = None,
+) -> None:
+    """Run an experiment grid (methods x overrides x seeds), skip finished runs, aggregate."""
+    with _errors():
+        from hbrl import sweep as sw
+
+        exp = sw.load_experiment(experiment, seeds=seeds, episodes=episodes,
+                                 overrides=overrides or [])
+        folder = out_dir or Path("sweeps") / exp.name
+        specs = exp.runs()
+        t0 = time.perf_counter()
+        with _progress("sweep") as bar:
+            task = bar.add_task(f"sweep {exp.name}", total=len(specs), reward="-", rate="")
+            finished = sum(sw.run_status(folder / "runs" / s.name) == "complete" for s in specs)
+            bar.update(task, completed=finished)
+
+            def tick(result: dict[str, Any]) -> None:
+                bar.update(task, advance=1, reward=result["status"], rate="")
+                if result["status"] == "failed":
+                    err.print(f"[red]run {result['name']} failed:[/] {result['error']}",
+                              highlight=False, soft_wrap=True)
+
+            try:
+                counts = sw.run_sweep(exp, folder, workers=workers, use_ray=ray,
+                                      ray_address=ray_address, retry_failed=retry_failed,
+                                      on_done=tick)
+            except KeyboardInterrupt:
+                raise Interrupted(f"sweep interrupted; finished runs are kept in {folder}/runs. "
+                                  f"Run the same command again to continue.") from None
+        table = sw.aggregate(exp, folder)
+        _sweep_table(exp.name, table)
+        out.print(f"{counts['total']} runs: {counts['complete']} ran, {counts['skipped']} already "
+                  f"finished, {counts['failed']} failed ({time.perf_counter() - t0:.0f} s); "
+                  f"summary in {folder / 'summary.csv'}")
+        if counts["failed"]:
+            out.print("failed runs keep error.txt in their folder; retry with --retry-failed")
+        if report and table:
+            from hbrl.report import evaluate as run_evaluate
+
+            dirs = [folder / "runs" / s.name for s in specs
+                    if sw.run_status(folder / "runs" / s.name) == "complete"]
+            run_evaluate(dirs, out=folder / "report", episodes=exp.eval_episodes, report=True,
+                         console=out)
+        if counts["failed"]:
+            raise typer.Exit(1)
+
+
+def _sweep_table(name: str, rows: list[dict[str, Any]]) -> None:
+    from hbrl.sweep import AGG_METRICS, fmt_stat
+
+    if not rows:
+        out.print("no finished runs to aggregate")
+        return
+    t = Table(title=f"{name}: mean ± 95% CI over seeds")
+    keys = [k for k in rows[0] if k not in AGG_METRICS and not k.endswith("_ci95")]
+    metrics = [m for m in AGG_METRICS if any(r.get(m) is not None for r in rows)]
+    for k in keys + metrics:
+        t.add_column(k, justify="right")
+    for r in rows:
+        t.add_row(*(str(r.get(k)) for k in keys),
+                  *(fmt_stat(r.get(m), r.get(f"{m}_ci95")) for m in metrics))
+    out.print(t)
 
 
 @config_app.command("show")

@@ -113,6 +113,7 @@ class ExploreResult:
     buffer: WarmStartBuffer
     metrics: list[dict[str, Any]]
     steps_per_s: float
+    interrupted: bool = False  #: Ctrl-C stopped the run; the buffer holds the finished episodes
 
 
 def explore(
@@ -134,16 +135,26 @@ def explore(
                                                              "next_obs", "dones")}
     rows = []
     t0 = time.perf_counter()
-    for k in range(K):
-        res = run_episode(env, policy, episode=k + 1, phase="explore",
-                          seed=seed if k == 0 else None, record=True, on_reset=plan.reset)
-        for key in parts:
-            parts[key].append(getattr(res, key))
-        rows.append(res.metrics)
-        if on_episode is not None:
-            on_episode(res.metrics)
+    interrupted = False
+    try:
+        for k in range(K):
+            res = run_episode(env, policy, episode=k + 1, phase="explore",
+                              seed=seed if k == 0 else None, record=True, on_reset=plan.reset)
+            for key in parts:
+                parts[key].append(getattr(res, key))
+            rows.append(res.metrics)
+            last_state = env.belief.get_state()
+            if on_episode is not None:
+                on_episode(res.metrics)
+    except KeyboardInterrupt:
+        if not rows:
+            raise
+        interrupted = True  # keep the finished episodes; the belief B* is the last one's
+        env.belief.set_state(last_state)
     wall = time.perf_counter() - t0
     state = env.belief.get_state()
+    if len(rows) != config.explore.K_w:
+        config = config.override({"explore": {"K_w": len(rows)}})
     buf = WarmStartBuffer(
         obs=np.concatenate(parts["obs"]), actions=np.concatenate(parts["actions"]),
         rewards=np.concatenate(parts["rewards"]), next_obs=np.concatenate(parts["next_obs"]),
@@ -151,4 +162,5 @@ def explore(
         belief={k: state[k] for k in ("u", "var", "counts", "exposure")},
         episode_rewards=np.array([r["reward"] for r in rows]), config=config,
     )
-    return ExploreResult(buf, rows, K * config.env.T / wall if wall > 0 else 0.0)
+    steps = len(rows) * config.env.T
+    return ExploreResult(buf, rows, steps / wall if wall > 0 else 0.0, interrupted)

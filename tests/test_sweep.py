@@ -1,0 +1,107 @@
+"""`hbrl sweep`: expansion, stable names, the local pool and Ray, resume, aggregation."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from hbrl.config import ConfigError
+from hbrl.io import read_metrics
+from hbrl.sweep import aggregate, load_experiment, run_status, run_sweep
+
+ROOT = Path(__file__).resolve().parents[1]
+TINY = ROOT / "experiments" / "tiny.toml"
+
+
+def test_expansion_is_stable_and_paired(tmp_path: Path) -> None:
+    f = tmp_path / "e.toml"
+    f.write_text('name = "e"\npreset = "small"\nmethods = ["lgcp", "sac"]\nseeds = [3, 4]\n'
+                 '[grid]\n"env.L" = [1, 3]\n')
+    exp = load_experiment(f)
+    runs = exp.runs()
+    assert len(runs) == 2 * 2 * 2
+    assert len({r.name for r in runs}) == len(runs)
+    assert [r.name for r in runs] == [r.name for r in load_experiment(f).runs()]  # stable
+    for r in runs:
+        cfg = r.config
+        assert cfg.env.L == r.overrides["env.L"] and cfg.train.method == r.method
+        assert cfg.env.scenario_seed == r.seed  # methods share the scenario of each seed
+    other = load_experiment(f, overrides=["env.T=20"]).runs()
+    assert {r.name for r in other}.isdisjoint({r.name for r in runs})
+
+
+@pytest.mark.parametrize(("text", "needle"), [
+    ('methods = ["magic"]', "unknown method"),
+    ('seeds = "many"', "seeds"),
+    ('[grid]\n"L" = [1]', "section.field"),
+    ('[grid]\n"env.L" = [0]', "env.L"),
+    ("colour = 1", "unknown experiment field"),
+])
+def test_bad_experiment_files_name_the_problem(tmp_path: Path, text: str, needle: str) -> None:
+    f = tmp_path / "bad.toml"
+    f.write_text('preset = "small"\n' + text + "\n")
+    with pytest.raises(ConfigError, match=needle):
+        load_experiment(f)
+
+
+def test_local_pool_runs_resumes_and_aggregates(tmp_path: Path) -> None:
+    exp = load_experiment(TINY)
+    out = tmp_path / "sweep"
+    counts = run_sweep(exp, out, workers=2)
+    assert counts["complete"] == 4 and counts["failed"] == 0
+    runs = exp.runs()
+    for r in runs:
+        d = out / "runs" / r.name
+        assert run_status(d) == "complete"
+        rows = read_metrics(d / "metrics.csv")
+        assert [x["episode"] for x in rows] == [1, 2, 3]
+        assert json.loads((d / "spec.json").read_text())["seed"] == r.seed
+    before = {r.name: (out / "runs" / r.name / "metrics.csv").stat().st_mtime_ns for r in runs}
+    again = run_sweep(exp, out, workers=2)
+    assert again["skipped"] == 4 and again["complete"] == 0
+    assert before == {r.name: (out / "runs" / r.name / "metrics.csv").stat().st_mtime_ns
+                      for r in runs}
+    table = aggregate(exp, out)
+    assert {row["method"] for row in table} == {"lgcp", "sac"}
+    assert all(row["seeds"] == 2 and row["final_reward_ci95"] is not None for row in table)
+    assert (out / "summary.csv").is_file()
+
+
+def test_failed_runs_are_reported_and_retried(tmp_path: Path) -> None:
+    f = tmp_path / "fail.toml"
+    f.write_text('name = "fail"\npreset = "small"\nmethods = ["lgcp"]\nseeds = 1\nepisodes = 2\n'
+                 '[base]\nenv = { demand = "raster", demand_file = "/nonexistent.npy" }\n')
+    exp = load_experiment(f)
+    out = tmp_path / "s"
+    assert run_sweep(exp, out)["failed"] == 1
+    d = out / "runs" / exp.runs()[0].name
+    assert "demand file not found" in (d / "error.txt").read_text()
+    assert run_sweep(exp, out)["failed"] == 1  # not retried without the flag
+    assert run_sweep(exp, out, retry_failed=True)["failed"] == 1  # retried, fails again
+
+
+def test_ray_local_mode(tmp_path: Path) -> None:
+    pytest.importorskip("ray", reason="ray is installed by the dev extra")
+    f = tmp_path / "ray.toml"
+    f.write_text('name = "ray"\npreset = "small"\nmethods = ["lgcp"]\nseeds = 2\nepisodes = 2\n')
+    exp = load_experiment(f)
+    out = tmp_path / "ray"
+    counts = run_sweep(exp, out, workers=2, use_ray=True)
+    assert counts["complete"] == 2
+    for r in exp.runs():
+        rows = read_metrics(out / "runs" / r.name / "metrics.csv")
+        assert len(rows) == 2  # files came back to the driver's folder
+
+
+def test_cli_sweep_end_to_end(tmp_path: Path) -> None:
+    f = tmp_path / "cli.toml"
+    f.write_text('name = "cli"\npreset = "small"\nmethods = ["lgcp"]\nseeds = 2\nepisodes = 2\n')
+    r = subprocess.run([sys.executable, "-m", "hbrl.cli", "sweep", str(f), "--out",
+                        str(tmp_path / "o"), "--no-report"], capture_output=True, text=True,
+                       timeout=600)
+    assert r.returncode == 0, r.stderr
+    assert "2 runs" in r.stdout and (tmp_path / "o" / "summary.csv").is_file()
