@@ -284,16 +284,19 @@ def train(
 def evaluate(
     runs: Annotated[list[Path], typer.Argument(help="Run directories from `hbrl train`.")],
     report: Annotated[bool, typer.Option("--report", help="Write the Markdown/HTML report.")] = False,
-    out_dir: Annotated[Path, typer.Option("--out", help="Report folder.")] = Path("report"),
-    episodes: Annotated[int, typer.Option("--episodes", min=1,
-                                          help="Evaluation episodes per run.")] = 5,
+    out_dir: Annotated[Path | None, typer.Option(
+        "--out", help="Folder for summary.json and the report (default with --report: report).")
+    ] = None,
+    episodes: Annotated[int, typer.Option(
+        "--episodes", min=0, help="Evaluation episodes per run (0: training metrics only).")] = 5,
     seed: Annotated[int, typer.Option("--seed", min=0, help="First evaluation seed.")] = 10_000,
 ) -> None:
     """Evaluate trained runs and the pure LGCP planner on the same seeds; optionally report."""
     with _errors():
         from hbrl.report import evaluate as run_evaluate
 
-        run_evaluate(list(runs), out=out_dir, episodes=episodes, seed=seed, report=report,
+        folder = out_dir if out_dir is not None else (Path("report") if report else None)
+        run_evaluate(list(runs), out=folder, episodes=episodes, seed=seed, report=report,
                      console=out)
 
 

@@ -1,0 +1,357 @@
+"""`hbrl evaluate --report` (`hbrl.report`): the metric definitions on hand-made numbers, run
+directory errors, the report files and figures on small-preset runs, an HTML rendering check in
+headless Chromium and a real (small) SAC run."""
+
+from __future__ import annotations
+
+import json
+import math
+import shutil
+import subprocess
+import sys
+import types
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from hbrl.config import Config
+from hbrl.io import write_metrics
+from hbrl.report import (
+    DPI,
+    ReportError,
+    convergence_episode,
+    curve_stats,
+    episodes_to_reach,
+    evaluate,
+    final_reward,
+    load_run,
+    mean_ci,
+    reach_threshold,
+    run_metrics,
+)
+
+try:  # the Rust core, once built; the NumPy reference until then
+    import hbrl._core  # noqa: F401
+
+    BACKEND = "rust"
+except ImportError:  # pragma: no cover - depends on the build
+    BACKEND = "numpy"
+
+T975_3 = 3.182446305284263  # Student t, 97.5 % quantile, 3 degrees of freedom
+T975_1 = 12.706204736174698  # ... 1 degree of freedom
+
+
+def small(method: str, K: int = 8, K_w: int = 3) -> Config:
+    return Config.preset("small").override(
+        {"env": {"backend": BACKEND}, "explore": {"K_w": K_w}, "train": {"method": method, "K": K}})
+
+
+def make_run(folder: Path, method: str, seed: int, rewards: list[float] | None = None,
+             phases: list[str] | None = None, K_w: int = 3, status: str = "complete",
+             **columns: list[float]) -> Path:
+    """A run directory as `hbrl.training.train` writes it (without model and logs)."""
+    if rewards is None:
+        rng = np.random.default_rng(seed)
+        base = {"hbrl": 30_000.0, "sac": 26_000.0}.get(method, 31_000.0)
+        rewards = [base * (1 - math.exp(-k / 3)) + rng.normal(0, 500) for k in range(1, 9)]
+    n = len(rewards)
+    if phases is None:
+        phases = ["explore" if method == "lgcp" or (method != "sac" and k < K_w) else "train"
+                  for k in range(n)]
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / "config.toml").write_text(small(method, K=n, K_w=K_w).to_toml(), encoding="utf-8")
+    rows = []
+    for k in range(n):
+        row = {"episode": k + 1, "phase": phases[k], "reward": rewards[k],
+               "reward_mean": rewards[k] / 50, "service": 1.0, "explore": 1.0, "overlap": 0.0,
+               "travel": 1.0, "mean_var": 0.7 - 0.02 * k, "belief_corr": 0.3 + 0.05 * k,
+               "coverage": 0.5, "wall_s": 0.25}
+        row.update({c: float(v[k]) for c, v in columns.items()})
+        rows.append(row)
+    write_metrics(folder / "metrics.csv", rows)
+    (folder / "run.json").write_text(json.dumps(
+        {"method": method, "seed": seed, "K": n, "K_w": K_w, "status": status}), encoding="utf-8")
+    return folder
+
+
+# -- metrics on hand-made numbers ----------------------------------------------------------------
+
+EPISODES = [1, 2, 3, 4, 5, 6, 7]
+PHASES = ["explore", "explore", "train", "train", "train", "train", "train"]
+REWARDS = [70.0, 75.0, 10.0, 40.0, 80.0, 100.0, 90.0]  # train rows: mean 64
+
+
+def test_final_reward_window() -> None:
+    assert final_reward([1.0, 2.0, 3.0, 4.0], window=2) == 3.5
+    assert final_reward([1.0, 2.0, 3.0]) == 2.0  # fewer than 20: all of them
+    assert final_reward(list(range(1, 41))) == pytest.approx(np.mean(range(21, 41)))
+    with pytest.raises(ValueError):
+        final_reward([])
+
+
+def test_convergence_episode_counts_phase_two_only() -> None:
+    # final F = mean(10, 40, 80, 100, 90) = 64; 95 % of it is 60.8; the Phase-1 episodes (70, 75)
+    # would reach it but are the planner's, not the policy's: the first SAC episode >= 60.8 is 5
+    assert convergence_episode(EPISODES, REWARDS, PHASES) == 5
+    assert convergence_episode(EPISODES, REWARDS, PHASES, window=2) == 6  # F = 95, 90.25
+    # a planner-only run (no "train" rows) uses every episode
+    assert convergence_episode([1, 2, 3], [50.0, 100.0, 96.0], ["explore"] * 3) == 2
+
+
+def test_convergence_episode_negative_rewards() -> None:
+    # F = -124: "95 % of F" is F - 0.05 |F| = -130.2 (below F, never above it)
+    assert reach_threshold(-124.0) == pytest.approx(-130.2)
+    assert reach_threshold(200.0) == pytest.approx(190.0)
+    rewards = [-200.0, -120.0, -90.0, -100.0, -110.0]
+    assert convergence_episode([1, 2, 3, 4, 5], rewards) == 2
+    assert convergence_episode([1, 2], [-300.0, -131.0]) == 2  # F = -215.5, threshold -226.3
+
+
+def test_episodes_to_reach() -> None:
+    assert episodes_to_reach(EPISODES, REWARDS, 85.0, PHASES) == 6
+    assert episodes_to_reach(EPISODES, REWARDS, 72.0, PHASES) == 5  # not the Phase-1 episode 2
+    assert episodes_to_reach(EPISODES, REWARDS, 101.0, PHASES) is None
+
+
+def test_mean_ci_hand_values() -> None:
+    s = mean_ci([1.0, 2.0, 3.0, 4.0])
+    assert s.mean == 2.5 and s.n == 4
+    assert s.ci == pytest.approx(T975_3 * math.sqrt(5 / 3) / 2)
+    assert s.low == pytest.approx(2.5 - s.ci) and s.high == pytest.approx(2.5 + s.ci)
+    s2 = mean_ci([10.0, 14.0, None, float("nan")])  # missing values are left out
+    assert s2.n == 2 and s2.mean == 12.0
+    assert s2.ci == pytest.approx(T975_1 * math.sqrt(8.0) / math.sqrt(2))
+
+
+def test_mean_ci_one_seed_is_undefined() -> None:
+    s = mean_ci([3.0])
+    assert (s.mean, s.ci, s.n, s.low) == (3.0, None, 1, None)
+    assert "undefined" in s.note
+    assert s.to_dict()["ci95"] is None
+    assert mean_ci([]).mean is None
+
+
+def test_curve_stats_unequal_lengths() -> None:
+    mean, low, high = curve_stats([[1.0, 2.0, 3.0], [3.0, 4.0]])
+    assert mean.tolist() == [2.0, 3.0, 3.0]
+    assert low[0] == pytest.approx(2.0 - T975_1 * math.sqrt(2.0) / math.sqrt(2))
+    assert math.isnan(low[2]) and math.isnan(high[2])  # one curve left: no band
+
+
+def test_run_metrics_on_a_hand_made_csv(tmp_path: Path) -> None:
+    nan = float("nan")
+    run = load_run(make_run(tmp_path / "r", "hbrl", 0, REWARDS, PHASES, K_w=2,
+                            mean_var=[nan, nan, 0.5, 0.4, 0.3, 0.2, 0.1],
+                            belief_corr=[0.9, 0.9, 0.1, 0.2, 0.3, 0.4, 0.5],
+                            wall_s=[1.0, 1.0, 2.0, 2.0, 2.0, 2.0, 4.0]))
+    assert (run.method, run.seed, run.K, run.K_w, run.status) == ("hbrl", 0, 7, 2, "complete")
+    m = run_metrics(run.rows, sac_target=85.0)
+    assert m["final_reward"] == pytest.approx(64.0)
+    assert m["convergence_episode"] == 5
+    assert m["episodes_to_sac_final"] == 6
+    assert m["mean_var"] == pytest.approx(0.3)  # NaN (not recorded) rows left out
+    assert m["belief_corr_final"] == pytest.approx(0.3)  # over the train rows
+    assert m["wall_s_per_episode"] == pytest.approx(2.0)
+
+
+# -- run directory errors -----------------------------------------------------------------------
+
+def test_missing_directory(tmp_path: Path) -> None:
+    with pytest.raises(ReportError, match="nope: run directory not found"):
+        evaluate([tmp_path / "nope"], episodes=0)
+
+
+def test_foreign_and_incomplete_directories(tmp_path: Path) -> None:
+    foreign = tmp_path / "holiday_photos"
+    foreign.mkdir()
+    (foreign / "img.jpg").write_bytes(b"\xff\xd8")
+    with pytest.raises(ReportError, match="holiday_photos: not an hbrl run directory"):
+        evaluate([foreign], episodes=0)
+    half = make_run(tmp_path / "half", "lgcp", 0)
+    (half / "metrics.csv").unlink()
+    with pytest.raises(ReportError, match=r"half: incomplete run directory \(metrics.csv"):
+        load_run(half)
+    empty = make_run(tmp_path / "empty", "lgcp", 0)
+    (empty / "metrics.csv").write_text("episode,phase\n", encoding="utf-8")
+    with pytest.raises(ReportError, match=r"empty.*metrics\.csv"):
+        load_run(empty)
+    blank = make_run(tmp_path / "blank", "lgcp", 0)
+    text = (blank / "metrics.csv").read_text(encoding="utf-8").splitlines()[0] + "\n"
+    (blank / "metrics.csv").write_text(text, encoding="utf-8")
+    with pytest.raises(ReportError, match="no episodes"):
+        load_run(blank)
+    a_file = tmp_path / "file.txt"
+    a_file.write_text("x", encoding="utf-8")
+    with pytest.raises(ReportError, match=r"file\.txt: not a directory"):
+        load_run(a_file)
+
+
+def test_bad_options_and_duplicate_seeds(tmp_path: Path) -> None:
+    a = make_run(tmp_path / "a", "lgcp", 0)
+    b = make_run(tmp_path / "b", "lgcp", 0)
+    with pytest.raises(ReportError, match="same method and seed"):
+        evaluate([a, b], episodes=0)
+    with pytest.raises(ReportError, match="out"):
+        evaluate([a], episodes=0, report=True)
+    with pytest.raises(ReportError, match="episodes"):
+        evaluate([a], episodes=-1)
+
+
+def test_no_evaluation_writes_summary_only(tmp_path: Path) -> None:
+    a = make_run(tmp_path / "a", "lgcp", 0)
+    out = tmp_path / "out"
+    s = evaluate([a, a], out=out, episodes=0)  # the same directory twice counts once
+    assert sorted(p.name for p in out.iterdir()) == ["summary.json"]
+    assert json.loads((out / "summary.json").read_text(encoding="utf-8")) == s
+    assert len(s["runs"]) == 1 and s["groups"][0]["metrics"]["final_reward"]["ci95"] is None
+
+
+def test_interrupted_run_without_model_is_listed_not_evaluated(tmp_path: Path) -> None:
+    mod = types.ModuleType("hbrl.training")
+
+    def load_policy(run_dir: Path) -> Any:
+        raise FileNotFoundError(f"{run_dir}/model.pt: no final model")
+
+    mod.load_policy = load_policy  # type: ignore[attr-defined]
+    cut = make_run(tmp_path / "cut", "sac", 0, [1.0, 2.0], status="interrupted")
+    done = make_run(tmp_path / "done", "sac", 1, [1.0, 3.0])
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setitem(sys.modules, "hbrl.training", mod)
+        with pytest.raises(ReportError, match="done: cannot load the trained policy"):
+            evaluate([done], episodes=1)
+        s = evaluate([cut], episodes=1)
+    assert "eval_reward" not in s["runs"][0]["metrics"]
+    assert any("cut" in n and "not evaluated" in n for n in s["notes"])
+    assert any("interrupted" in n for n in s["notes"])
+
+
+# -- the report on small-preset runs -------------------------------------------------------------
+
+def _fake_training() -> types.ModuleType:
+    """Stands in for `hbrl.training.load_policy`: a deterministic circling policy."""
+    mod = types.ModuleType("hbrl.training")
+
+    def load_policy(run_dir: Path) -> tuple[Config, Any]:
+        def policy(env: Any, _obs: Any) -> np.ndarray:
+            ang = 0.25 * env.t + 2.0 * np.arange(env.cfg.N)
+            return np.stack([np.cos(ang), np.sin(ang)], 1).ravel().astype(np.float32)
+
+        return Config.preset("small"), policy
+
+    mod.load_policy = load_policy  # type: ignore[attr-defined]
+    return mod
+
+
+@pytest.fixture(scope="module")
+def report(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[str, Any]]:
+    root = tmp_path_factory.mktemp("runs")
+    runs = [make_run(root / f"{m}_{s}", m, s) for m in ("lgcp", "hbrl", "sac") for s in (0, 1)]
+    out = tmp_path_factory.mktemp("report")
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setitem(sys.modules, "hbrl.training", _fake_training())
+        summary = evaluate(runs, out=out, episodes=2, seed=500, report=True)
+    return out, summary
+
+
+def _png_size(path: Path) -> tuple[int, int]:
+    with Image.open(path) as im:
+        assert im.format == "PNG"
+        im.load()
+        return im.size
+
+
+def test_report_files_and_figure_sizes(report: tuple[Path, dict[str, Any]]) -> None:
+    out, summary = report
+    for name in ("report.md", "report.html", "summary.json"):
+        assert (out / name).is_file(), name
+    px = lambda inches: round(inches * DPI)  # noqa: E731
+    expected = {
+        "learning_curves.png": (px(7.0), px(4.0)),
+        "posterior_variance.png": (px(7.0), px(4.0)),
+        "ablation.png": (px(8.0), px(3.6)),  # hbrl and sac present
+        "belief_maps.png": (px(3 * 2.8), px(0.5 + 2.4 * 3)),  # 3 methods, 3 panels each
+        "trajectories.png": (px(3 * 3.2), px(0.2 + 3.0)),  # 3 methods in one row
+    }
+    files = {Path(f["file"]).name for f in summary["figures"]}
+    assert files == {*expected, "episode.gif"}
+    for name, size in expected.items():
+        assert _png_size(out / "figures" / name) == size, name
+    with Image.open(out / "figures" / "episode.gif") as gif:
+        assert gif.format == "GIF" and gif.n_frames >= 5
+        assert gif.size[0] >= 400
+    assert (out / "figures" / "episode.gif").stat().st_size < 1_000_000  # kept small
+    md = (out / "report.md").read_text(encoding="utf-8")
+    for f in summary["figures"]:
+        assert f"]({f['file']})" in md
+    page = (out / "report.html").read_text(encoding="utf-8")
+    assert page.count("src='data:image/png;base64,") == len(expected)
+    assert "src='data:image/gif;base64," in page
+    assert "src='figures/" not in page and "<table>" in page  # self-contained, with tables
+    assert not list(out.rglob("*.tmp"))
+
+
+def test_summary_values(report: tuple[Path, dict[str, Any]]) -> None:
+    out, summary = report
+    assert json.loads((out / "summary.json").read_text(encoding="utf-8")) == summary
+    assert summary["eval_seeds"] == [500, 501]
+    groups = {g["method"]: g for g in summary["groups"]}
+    assert [g["method"] for g in summary["groups"]] == ["hbrl", "sac", "lgcp"]
+    runs = {(r["method"], r["seed"]): r for r in summary["runs"]}
+    finals = [runs[("hbrl", s)]["metrics"]["final_reward"] for s in (0, 1)]
+    stat = groups["hbrl"]["metrics"]["final_reward"]
+    assert stat["mean"] == pytest.approx(np.mean(finals))
+    assert stat["ci95"] == pytest.approx(T975_1 * np.std(finals, ddof=1) / math.sqrt(2))
+    for s in (0, 1):  # the target is the SAC run of the same seed (same scenario)
+        m = runs[("hbrl", s)]["metrics"]
+        assert m["sac_target"] == runs[("sac", s)]["metrics"]["final_reward"]
+        assert m["sac_target_kind"] == "paired"
+        assert runs[("hbrl", s)]["scenario_seed"] == s
+    # the lgcp runs are PathMI: their evaluation is the paired baseline itself
+    assert groups["lgcp"]["metrics"]["eval_reward_vs_pathmi"]["mean"] == 0.0
+    assert summary["pathmi_baseline"] is None
+    hb = runs[("hbrl", 0)]["metrics"]
+    assert hb["pathmi_eval_reward"] == runs[("lgcp", 0)]["metrics"]["eval_reward"]
+    assert hb["eval_reward_vs_pathmi"] == pytest.approx(hb["eval_reward"] - hb["pathmi_eval_reward"])
+    assert 0.0 <= hb["eval_coverage"] <= 1.0 and -1.0 <= hb["eval_belief_corr"] <= 1.0
+
+
+def test_html_renders_in_headless_chromium(report: tuple[Path, dict[str, Any]],
+                                           tmp_path: Path) -> None:
+    browser = next((b for b in ("chromium", "chromium-browser", "google-chrome")
+                    if shutil.which(b)), None)
+    if browser is None:
+        pytest.skip("headless Chromium not installed (Debian: apt-get install chromium)")
+    out, _ = report
+    shot = tmp_path / "shot.png"
+    subprocess.run([browser, "--headless", "--no-sandbox", "--disable-gpu", "--hide-scrollbars",
+                    f"--user-data-dir={tmp_path / 'profile'}", f"--screenshot={shot}",
+                    "--window-size=1280,2000", (out / "report.html").resolve().as_uri()],
+                   check=True, capture_output=True, timeout=60)
+    with Image.open(shot) as im:
+        assert im.size == (1280, 2000)
+        a = np.asarray(im.convert("RGB")).astype(np.int16)
+    assert (a.min(axis=2) < 200).mean() > 0.02  # text, tables and figures: not a blank page
+    packed = (a[..., 0].astype(np.int32) << 16) | (a[..., 1] << 8) | a[..., 2]
+    assert np.unique(packed).size > 100  # the figures' colours
+    chroma = a.max(axis=2) - a.min(axis=2)
+    assert (chroma > 60).mean() > 0.001  # coloured curves are visible
+
+
+def test_real_small_sac_run(tmp_path: Path) -> None:
+    training = pytest.importorskip("hbrl.training")
+    cfg = Config.preset("small").override(
+        {"env": {"backend": BACKEND}, "explore": {"K_w": 2}, "train": {"K": 3}})
+    run = tmp_path / "hbrl_1"
+    training.train(cfg, run, method="hbrl", seed=1)
+    kw = {"episodes": 1, "seed": 7}
+    a = evaluate([run], out=tmp_path / "out", **kw)
+    b = evaluate([run], **kw)
+    r = a["runs"][0]
+    assert (r["method"], r["seed"], r["status"], r["episodes"]) == ("hbrl", 1, "complete", 3)
+    assert r["metrics"]["convergence_episode"] == 3  # the only SAC episode
+    assert a["pathmi_baseline"]["eval_reward"]["n"] == 1
+    assert a["runs"][0]["metrics"]["eval_reward"] == b["runs"][0]["metrics"]["eval_reward"]
+    assert (tmp_path / "out" / "summary.json").is_file()
