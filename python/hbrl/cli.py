@@ -60,7 +60,7 @@ def _errors() -> Iterator[None]:
         yield
     except typer.Exit:
         raise
-    except (ConfigError, BufferError, OutputError, FileNotFoundError, IsADirectoryError,
+    except (ConfigError, BufferError, OutputError, FileNotFoundError, FileExistsError, IsADirectoryError,
             NotADirectoryError, PermissionError) as exc:
         if _state["debug"]:
             raise

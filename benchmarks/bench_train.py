@@ -1,0 +1,110 @@
+"""Phase-2 benchmark and the reward-scale experiment (not a test; see docs/training.md).
+
+Default: one HBRL run on the paper preset (N = 2, T = 200; K = 200, K_w = 30 unless overridden)
+and its wall time split into Phase 1, env + belief steps of Phase 2, SAC updates and the rest::
+
+    PYTHONPATH=python nice -n 10 python benchmarks/bench_train.py [--episodes 40 --warm 10]
+
+``--sweep``: the reward-scale experiment of docs/training.md, methods x scales x seeds on the small
+preset (numpy or rust backend), printing the last-10-episode mean reward and the entropy
+coefficient per run and a summary table::
+
+    PYTHONPATH=python nice -n 10 python benchmarks/bench_train.py --sweep --episodes 40
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+from hbrl.config import Config
+from hbrl.training import train
+
+
+def backend() -> str:
+    try:
+        import hbrl._core  # noqa: F401
+
+        return "rust"
+    except ImportError:
+        return "numpy"
+
+
+def bench(args: argparse.Namespace) -> None:
+    cfg = Config.preset("paper").override({
+        "env": {"backend": args.backend or backend(), "N": 2},
+        "explore": {"K_w": args.warm}, "train": {"K": args.episodes},
+    })
+    with tempfile.TemporaryDirectory() as tmp:
+        t0 = time.perf_counter()
+        res = train(cfg, Path(tmp) / "run", method="hbrl", seed=args.seed,
+                    on_episode=lambda r: print(f"  episode {r['episode']:4d} {r['phase']:7s} "
+                                               f"reward {r['reward']:10.1f} "
+                                               f"wall {r['wall_s']:6.2f} s", flush=True))
+        wall = time.perf_counter() - t0
+    s = res.stats
+    steps = (args.episodes - args.warm) * cfg.env.T
+    other = s["total_s"] - s["phase1_s"] - s["env_s"] - s["update_s"]
+    print(f"\npaper preset, backend {cfg.env.backend}, N = 2, T = {cfg.env.T}, "
+          f"K = {args.episodes}, K_w = {args.warm}, torch threads {cfg.train.torch_threads}")
+    print(f"  total wall           {wall:9.1f} s")
+    print(f"  Phase 1 (PathMI)     {s['phase1_s']:9.1f} s  ({args.warm * cfg.env.T} steps)")
+    print(f"  Phase 2 env + belief {s['env_s']:9.1f} s  ({steps} steps, "
+          f"{1e3 * s['env_s'] / steps:.2f} ms/step)")
+    print(f"  Phase 2 SAC updates  {s['update_s']:9.1f} s  ({s['n_updates']} updates, "
+          f"{s['n_updates'] / s['update_s']:.1f} updates/s)")
+    print(f"  other (SB3 acting, buffer, metrics, checkpoints) {other:6.1f} s")
+
+
+def sweep(args: argparse.Namespace) -> None:
+    scales = [float(x) for x in args.scales.split(",")]
+    methods = args.methods.split(",")
+    seeds = range(args.seeds)
+    results: dict[tuple[str, float], list[tuple[float, float, float]]] = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        for method in methods:
+            for scale in scales:
+                for seed in seeds:
+                    cfg = Config.preset("small").override({
+                        "env": {"backend": args.backend or backend()},
+                        "train": {"K": args.episodes, "reward_scale": scale},
+                    })
+                    out = Path(tmp) / f"{method}-{scale}-{seed}"
+                    t0 = time.perf_counter()
+                    res = train(cfg, out, method=method, seed=seed)
+                    rows = [r for r in res.metrics if r["phase"] == "train"]
+                    last = statistics.fmean(r["reward"] for r in rows[-10:])
+                    ent = [r["ent_coef"] for r in rows]
+                    results.setdefault((method, scale), []).append((last, ent[-1], max(ent)))
+                    print(f"{method:12s} scale {scale:<6g} seed {seed}: last-10 reward "
+                          f"{last:9.1f}  ent_coef final {ent[-1]:8.4f} max {max(ent):8.4f}  "
+                          f"({time.perf_counter() - t0:.0f} s)", flush=True)
+    print("\n| method | reward scale | last-10 reward (mean ± sd over seeds) | final ent_coef "
+          "| max ent_coef |")
+    print("|---|---|---|---|---|")
+    for (method, scale), v in results.items():
+        r = [x[0] for x in v]
+        sd = statistics.stdev(r) if len(r) > 1 else 0.0
+        print(f"| {method} | {scale:g} | {statistics.fmean(r):.0f} ± {sd:.0f} | "
+              f"{statistics.fmean(x[1] for x in v):.3g} | {max(x[2] for x in v):.3g} |")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--sweep", action="store_true", help="run the reward-scale experiment")
+    ap.add_argument("--episodes", type=int, default=200, help="K, total episodes (with K_w)")
+    ap.add_argument("--warm", type=int, default=30, help="K_w, warm-start episodes (benchmark)")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--backend", choices=("rust", "numpy"), default=None)
+    ap.add_argument("--scales", default="1,0.1,0.01", help="sweep: reward scales")
+    ap.add_argument("--methods", default="hbrl,sac", help="sweep: methods")
+    ap.add_argument("--seeds", type=int, default=3, help="sweep: seeds 0..n-1")
+    args = ap.parse_args()
+    sweep(args) if args.sweep else bench(args)
+
+
+if __name__ == "__main__":
+    main()

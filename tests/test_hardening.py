@@ -1,0 +1,240 @@
+"""Bad input, interruptions, concurrent writers and long runs: every failure is clear and harmless."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+import zipfile
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from hbrl import buffer
+from hbrl.belief import U_BOUND, LGCPBelief
+from hbrl.io import OutputError, atomic_write
+
+
+def hbrl(*args: str, cwd: Path | None = None, timeout: float = 300) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-m", "hbrl.cli", *args], capture_output=True, text=True,
+                          cwd=cwd, timeout=timeout)
+
+
+@pytest.fixture(scope="module")
+def good_buffer(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("buf") / "buffer.npz"
+    r = hbrl("explore", "--preset", "small", "--episodes", "2", "--out", str(out))
+    assert r.returncode == 0, r.stderr
+    return out
+
+
+def _variant(src: Path, dst: Path, **changes: object) -> Path:
+    with np.load(src, allow_pickle=False) as npz:
+        arrays = {k: npz[k] for k in npz.files}
+    for k, v in changes.items():
+        if v is None:
+            arrays.pop(k)
+        else:
+            arrays[k] = v  # type: ignore[assignment]
+    np.savez(dst, **arrays)  # type: ignore[arg-type]
+    return dst
+
+
+def _bad_inputs(tmp: Path, buf: Path) -> list[tuple[str, list[str], str]]:
+    """(case, command line, what the one-line error must name)."""
+    with np.load(buf, allow_pickle=False) as npz:
+        obs, rewards, u = npz["obs"], npz["rewards"], npz["belief_u"]
+    files = {}
+
+    def write(name: str, text: str | bytes) -> str:
+        p = tmp / name
+        p.write_bytes(text.encode() if isinstance(text, str) else text)
+        files[name] = p
+        return str(p)
+
+    random_bytes = write("random.npz", os.urandom(3000))
+    truncated = write("truncated.npz", buf.read_bytes()[: buf.stat().st_size // 2])
+    empty = tmp / "empty.npz"
+    with zipfile.ZipFile(empty, "w"):
+        pass
+    pickled = _variant(buf, tmp / "pickled.npz", obs=np.array([object()] * 4, dtype=object))
+    missing = _variant(buf, tmp / "missing.npz", belief_u=None)
+    shape = _variant(buf, tmp / "shape.npz", obs=obs[:, :-1])
+    dtype = _variant(buf, tmp / "dtype.npz", obs=obs.astype(np.int64))
+    nan = _variant(buf, tmp / "nan.npz", rewards=np.full_like(rewards, np.nan))
+    inf = _variant(buf, tmp / "inf.npz", belief_u=np.full_like(u, np.inf))
+    raster = tmp / "raster.npy"
+    np.save(raster, np.ones((3, 4)))
+    negative = tmp / "negative.npy"
+    np.save(negative, -np.ones((20, 20)))
+    points = write("points.csv", "x,y\n1,2\nnot,numbers\n")
+    cfg = lambda name, body: write(name, body)  # noqa: E731
+    train_out = str(tmp / "run")
+    cases = [
+        ("zero episodes", ["explore", "--episodes", "0"], "--episodes"),
+        ("negative episodes", ["train", "--episodes", "-3"], "--episodes"),
+        ("unknown preset", ["explore", "--preset", "large"], "preset"),
+        ("unknown key", ["explore", "--config", cfg("k.toml", "[env]\nradius = 3\n")], "env.radius"),
+        ("misspelt key", ["explore", "--config", cfg("m.toml", "[env]\ngama_v = 0\n")], "gamma_v"),
+        ("unknown section", ["explore", "--config", cfg("s.toml", "[envs]\nN = 2\n")], "envs"),
+        ("not toml", ["explore", "--config", cfg("n.toml", "N == 2 [[\n")], "n.toml"),
+        ("missing config", ["explore", "--config", str(tmp / "nope.toml")], "nope.toml"),
+        ("config is a folder", ["explore", "--config", str(tmp)], str(tmp)),
+        ("r_c < delta", ["explore", "--config", cfg("r.toml", "[env]\nr_c = 5.0\n")], "env.r_c"),
+        ("probability", ["explore", "--config", cfg("p.toml", "[env]\npi_req = 1.5\n")], "pi_req"),
+        ("negative rate", ["explore", "--config", cfg("g.toml", "[env]\ngamma_v = -1\n")], "gamma_v"),
+        ("zero agents", ["explore", "--config", cfg("z.toml", "[env]\nN = 0\n")], "env.N"),
+        ("wrong type", ["explore", "--config", cfg("t.toml", "[env]\nT = \"long\"\n")], "env.T"),
+        ("p_loss = 1", ["train", "--p-loss", "1.0", "--preset", "small"], "p_loss"),
+        ("p_loss < 0", ["train", "--p-loss", "-0.1", "--preset", "small"], "p_loss"),
+        ("unknown method", ["train", "--method", "ppo", "--preset", "small"], "method"),
+        ("missing buffer", ["train", "--warm-start", str(tmp / "none.npz")], "none.npz"),
+        ("random bytes", ["train", "--warm-start", random_bytes], "random.npz"),
+        ("truncated", ["train", "--warm-start", truncated], "truncated.npz"),
+        ("empty archive", ["train", "--warm-start", str(empty)], "empty.npz"),
+        ("pickled arrays", ["train", "--warm-start", str(pickled)], "pickled"),
+        ("missing key", ["train", "--warm-start", str(missing)], "belief_u"),
+        ("wrong shape", ["train", "--warm-start", str(shape)], "obs"),
+        ("wrong dtype", ["train", "--warm-start", str(dtype)], "obs"),
+        ("NaN values", ["train", "--warm-start", str(nan)], "rewards"),
+        ("inf values", ["train", "--warm-start", str(inf)], "belief_u"),
+        ("other fleet", ["train", "--warm-start", str(buf), "--preset", "small",
+                         "--config", cfg("n3.toml", "[env]\nN = 3\n")], "N"),
+        ("other grid", ["train", "--warm-start", str(buf), "--preset", "small",
+                        "--config", cfg("gr.toml", "[env]\nLx = 600.0\n")], "grid"),
+        ("raster shape", ["explore", "--config", cfg("rs.toml", f'preset = "small"\n[env]\n'
+                          f'demand = "raster"\ndemand_file = "{raster}"\n')], "raster.npy"),
+        ("raster negative", ["explore", "--config", cfg("rn.toml", f'preset = "small"\n[env]\n'
+                             f'demand = "raster"\ndemand_file = "{negative}"\n')], "negative"),
+        ("points file", ["explore", "--config", cfg("pt.toml", f'preset = "small"\n[env]\n'
+                         f'demand = "points"\ndemand_file = "{points}"\n')], "points.csv"),
+        ("missing run", ["evaluate", str(tmp / "norun")], "norun"),
+        ("foreign run", ["evaluate", str(tmp)], str(tmp)),
+        ("missing experiment", ["sweep", str(tmp / "exp.toml")], "exp.toml"),
+        ("bad experiment", ["sweep", cfg("e.toml", 'preset = "small"\nmethods = ["x"]\n')], "method"),
+    ]
+    return [(name, [*args, *(["--out", train_out] if args[0] in ("train",) else [])], needle)
+            for name, args, needle in cases]
+
+
+def test_every_bad_input_exits_2_with_one_line_naming_it(tmp_path: Path, good_buffer: Path) -> None:
+    failures = []
+    for name, args, needle in _bad_inputs(tmp_path, good_buffer):
+        if args[0] == "explore":
+            args = [*args, "--out", str(tmp_path / "out.npz")]
+        r = hbrl(*args, cwd=tmp_path)
+        lines = r.stderr.strip().splitlines()
+        ok = r.returncode == 2 and len(lines) == 1 and needle in lines[0] and "Traceback" not in r.stderr
+        if not ok:
+            failures.append(f"{name}: rc={r.returncode} stderr={r.stderr.strip()[:300]!r}")
+    assert not failures, "\n".join(failures)
+    assert not (tmp_path / "out.npz").exists() and not (tmp_path / "run" / "model.pt").exists()
+
+
+def test_debug_shows_the_traceback(tmp_path: Path) -> None:
+    r = hbrl("--debug", "explore", "--preset", "large")
+    assert r.returncode != 0 and "Traceback" in r.stderr
+
+
+def test_sigint_in_explore_keeps_finished_episodes(tmp_path: Path) -> None:
+    out = tmp_path / "b.npz"
+    proc = subprocess.Popen([sys.executable, "-m", "hbrl.cli", "explore", "--preset", "small",
+                             "--episodes", "2000", "--out", str(out)], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    time.sleep(6.0)
+    proc.send_signal(signal.SIGINT)
+    stdout, stderr = proc.communicate(timeout=120)
+    assert proc.returncode == 130, stderr
+    assert "interrupted after" in stderr and "Traceback" not in stderr
+    buf = buffer.load(out)
+    k = len(buf.episode_rewards)
+    assert 1 <= k < 2000 and len(buf) == k * 50
+    assert buf.config.explore.K_w == k
+
+
+def test_read_only_folder_gives_a_clear_error(tmp_path: Path) -> None:
+    if os.geteuid() == 0:
+        # root ignores permission bits; a path under a regular file is unwritable for anyone
+        target = tmp_path / "file"
+        target.write_text("x")
+        with pytest.raises(OutputError, match="file"):
+            atomic_write(target / "out.npz", b"data")
+        r = hbrl("explore", "--preset", "small", "--episodes", "1", "--out", str(target / "b.npz"))
+    else:
+        ro = tmp_path / "ro"
+        ro.mkdir()
+        ro.chmod(0o500)
+        with pytest.raises(OutputError, match="ro"):
+            atomic_write(ro / "out.npz", b"data")
+        r = hbrl("explore", "--preset", "small", "--episodes", "1", "--out", str(ro / "b.npz"))
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1
+
+
+def test_full_disk_leaves_no_partial_file(tmp_path: Path) -> None:
+    if not Path("/dev/full").exists():
+        pytest.skip("no /dev/full on this system")
+    target = tmp_path / "x.bin"
+
+    def fill(fh) -> None:  # noqa: ANN001
+        with open("/dev/full", "wb") as full:
+            full.write(b"x" * 10)
+            full.flush()
+
+    with pytest.raises(OutputError):
+        atomic_write(target, fill)
+    assert not target.exists() and not list(tmp_path.iterdir())
+
+
+def test_concurrent_writers_never_leave_a_corrupt_file(tmp_path: Path) -> None:
+    out = tmp_path / "same.npz"
+    cmd = [sys.executable, "-m", "hbrl.cli", "explore", "--preset", "small", "--episodes", "3",
+           "--out", str(out)]
+    procs = [subprocess.Popen([*cmd, "--seed", str(s)], stdout=subprocess.DEVNULL,
+                              stderr=subprocess.PIPE) for s in (1, 2)]
+    for p in procs:
+        p.wait(timeout=300)
+        assert p.returncode == 0
+    buf = buffer.load(out)  # one complete file, from one of the two writers
+    assert buf.config.env.scenario_seed in (1, 2) and len(buf) == 150
+    assert not [f for f in tmp_path.iterdir() if f.name.endswith(".tmp")]
+
+
+# -- numerics: the core through its Python API ------------------------------------------------
+
+shapes = st.tuples(st.integers(1, 9), st.integers(1, 9))
+
+
+@settings(max_examples=250, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(shape=shapes, seed=st.integers(0, 2**32 - 1),
+       density=st.sampled_from([0.05, 0.3, 0.7, 1.0]),
+       scale=st.sampled_from([0.0, 1.0, 1e3, 1e6, 1e9]),
+       tau=st.sampled_from([1e-8, 1e-3, 1.0, 1e4, 1e8]),
+       beta=st.sampled_from([0.0, 1e-8, 0.2, 1e4]),
+       gamma_v=st.sampled_from([0.0, 0.002, 1.0]),
+       smin=st.sampled_from([1e-6, 0.01, 0.5]),
+       likelihood=st.sampled_from(["cumulative", "instant"]),
+       solver=st.sampled_from(["pcg", "pcg", "pcg_tol", "cholesky"]))
+def test_fuzz_core_no_panic_finite_bounded(shape, seed, density, scale, tau, beta, gamma_v, smin,  # noqa: ANN001
+                                          likelihood, solver) -> None:
+    """Odd masks (single cells, disconnected parts), counts 0..1e9, parameters at their bounds;
+    400 steps each over 250 examples: 10^5 random steps in all."""
+    rng = np.random.default_rng(seed)
+    mask = rng.random(shape) < density
+    mask.flat[rng.integers(mask.size)] = True
+    b = LGCPBelief(mask, tau=tau, beta=beta, n_newton=2, n_pcg=4, gamma_v=gamma_v, sigma2_min=smin,
+                   sigma2_max=1.0, likelihood=likelihood, solver=solver)
+    for _ in range(400):
+        e = rng.random(shape) < rng.random()
+        y = np.floor(rng.random(shape) * scale) * e
+        pred, post = b.step(y, e)
+        if not (np.isfinite(post).all() and np.isfinite(b.u).all()):
+            raise AssertionError("non-finite belief")
+        if post[mask].min() < smin or post[mask].max() > 1.0 or pred[mask].max() > 1.0:
+            raise AssertionError("variance out of bounds")
+        if np.abs(b.u).max() > U_BOUND:
+            raise AssertionError("u out of bounds")
