@@ -148,7 +148,7 @@ def test_sigint_in_explore_keeps_finished_episodes(tmp_path: Path) -> None:
                             stderr=subprocess.PIPE, text=True)
     time.sleep(6.0)
     proc.send_signal(signal.SIGINT)
-    stdout, stderr = proc.communicate(timeout=120)
+    _, stderr = proc.communicate(timeout=120)
     assert proc.returncode == 130, stderr
     assert "interrupted after" in stderr and "Traceback" not in stderr
     buf = buffer.load(out)
@@ -180,7 +180,7 @@ def test_full_disk_leaves_no_partial_file(tmp_path: Path) -> None:
         pytest.skip("no /dev/full on this system")
     target = tmp_path / "x.bin"
 
-    def fill(fh) -> None:  # noqa: ANN001
+    def fill(fh) -> None:
         with open("/dev/full", "wb") as full:
             full.write(b"x" * 10)
             full.flush()
@@ -219,7 +219,7 @@ shapes = st.tuples(st.integers(1, 9), st.integers(1, 9))
        smin=st.sampled_from([1e-6, 0.01, 0.5]),
        likelihood=st.sampled_from(["cumulative", "instant"]),
        solver=st.sampled_from(["pcg", "pcg", "pcg_tol", "cholesky"]))
-def test_fuzz_core_no_panic_finite_bounded(shape, seed, density, scale, tau, beta, gamma_v, smin,  # noqa: ANN001
+def test_fuzz_core_no_panic_finite_bounded(shape, seed, density, scale, tau, beta, gamma_v, smin,
                                           likelihood, solver) -> None:
     """Odd masks (single cells, disconnected parts), counts 0..1e9, parameters at their bounds;
     400 steps each over 250 examples: 10^5 random steps in all."""
