@@ -123,15 +123,19 @@ def _bad_inputs(tmp: Path, buf: Path) -> list[tuple[str, list[str], str]]:
 
 
 def test_every_bad_input_exits_2_with_one_line_naming_it(tmp_path: Path, good_buffer: Path) -> None:
-    failures = []
-    for name, args, needle in _bad_inputs(tmp_path, good_buffer):
+    from concurrent.futures import ThreadPoolExecutor
+
+    def check(case: tuple[str, list[str], str]) -> str | None:
+        name, args, needle = case
         if args[0] == "explore":
             args = [*args, "--out", str(tmp_path / "out.npz")]
         r = hbrl(*args, cwd=tmp_path)
         lines = r.stderr.strip().splitlines()
         ok = r.returncode == 2 and len(lines) == 1 and needle in lines[0] and "Traceback" not in r.stderr
-        if not ok:
-            failures.append(f"{name}: rc={r.returncode} stderr={r.stderr.strip()[:300]!r}")
+        return None if ok else f"{name}: rc={r.returncode} stderr={r.stderr.strip()[:300]!r}"
+
+    with ThreadPoolExecutor(max_workers=2) as pool:  # the commands are independent
+        failures = [f for f in pool.map(check, _bad_inputs(tmp_path, good_buffer)) if f]
     assert not failures, "\n".join(failures)
     assert not (tmp_path / "out.npz").exists() and not (tmp_path / "run" / "model.pt").exists()
 
@@ -238,3 +242,34 @@ def test_fuzz_core_no_panic_finite_bounded(shape, seed, density, scale, tau, bet
             raise AssertionError("variance out of bounds")
         if np.abs(b.u).max() > U_BOUND:
             raise AssertionError("u out of bounds")
+
+
+def test_kill_9_during_train_then_resume(tmp_path: Path) -> None:
+    """SIGKILL in the middle of training: --resume continues from the last complete checkpoint,
+    every file is readable, and the metrics have each episode exactly once."""
+    from hbrl.io import read_metrics
+
+    run = tmp_path / "run"
+    cfg = tmp_path / "c.toml"
+    cfg.write_text('preset = "small"\n[train]\nK = 14\ncheckpoint_every = 2\n')
+    proc = subprocess.Popen([sys.executable, "-m", "hbrl.cli", "train", "--config", str(cfg),
+                             "--out", str(run)], stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    deadline = time.time() + 240
+    while time.time() < deadline and len(list((run / "checkpoints").glob("*.replay.npz"))) < 2:
+        time.sleep(0.2)
+    proc.kill()  # SIGKILL: no handler runs
+    proc.wait(timeout=60)
+    assert proc.returncode == -signal.SIGKILL
+    assert not (run / "model.pt").exists()
+    for f in run.rglob("*"):  # nothing truncated: every file of the run parses
+        if f.suffix == ".npz":
+            with np.load(f, allow_pickle=False) as z:
+                [z[k] for k in z.files]
+        elif f.name == "metrics.csv":
+            read_metrics(f)
+    r = hbrl("train", "--resume", "--out", str(run))
+    assert r.returncode == 0, r.stderr
+    rows = read_metrics(run / "metrics.csv")
+    assert [row["episode"] for row in rows] == list(range(1, 15))
+    assert (run / "model.pt").is_file()

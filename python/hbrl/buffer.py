@@ -100,6 +100,13 @@ def load(path: str | Path, config: Config | None = None) -> WarmStartBuffer:
     if not p.is_file():
         raise _fail(p, "buffer file not found")
     try:
+        with p.open("rb") as fh:
+            magic = fh.read(4)
+    except OSError as exc:
+        raise _fail(p, f"cannot read ({exc.strerror or exc})") from None
+    if magic != b"PK\x03\x04" and magic != b"PK\x05\x06":  # zip local header / empty zip
+        raise _fail(p, "not a readable .npz archive (not a zip file)")
+    try:
         with np.load(p, allow_pickle=False) as npz:
             missing = [k for k in KEYS if k not in npz.files]
             if missing:

@@ -145,6 +145,7 @@ def _progress(description: str) -> Progress:
         TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
         TextColumn("reward {task.fields[reward]}"), TextColumn("{task.fields[rate]}"),
         TimeElapsedColumn(), TimeRemainingColumn(), console=err, transient=False,
+        disable=not err.is_terminal,  # logs and pipes get the summary only
     )
 
 

@@ -86,6 +86,8 @@ class MultiUAVEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         self._scale = np.array([cfg.Lx, cfg.Ly])
         self._scenario_seed: int | None = None
         self.demand: Demand | None = None
+        if cfg.demand != "gaussian":  # a user's map: static, read (and checked) right away
+            self.demand = make_demand(cfg, self.grid, np.random.default_rng(0))
         self.positions = np.zeros((N, 2))
         self.t = 0
         self._fig: Any = None
@@ -101,7 +103,9 @@ class MultiUAVEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
     ) -> tuple[NDArray[np.float32], dict[str, Any]]:
         super().reset(seed=seed)
         cfg = self.cfg
-        if cfg.scenario_seed >= 0:
+        if cfg.demand != "gaussian":
+            pass
+        elif cfg.scenario_seed >= 0:
             if self._scenario_seed != cfg.scenario_seed:
                 self._build_scenario(cfg.scenario_seed)
         elif seed is not None or self.demand is None:

@@ -1,0 +1,220 @@
+"""Typed stubs of ``hbrl._core``, the Rust core (crate ``hbrl-python`` over ``hbrl-core``).
+
+Conventions: every grid array has shape ``(Gy, Gx)``, C order (row-major); float arrays are
+``float64``, masks ``bool``. Flat cell index ``k = iy * Gx + ix``. Cell ``(iy, ix)`` has its centre
+at ``((ix + 0.5) * delta, (iy + 0.5) * delta)`` metres; positions are ``(x, y)`` metres. The
+operational grid G is the set of cells where the mask is true; cells outside G never take part.
+
+Every invalid argument raises ``ValueError`` whose message starts with the argument's name
+(a wrong dtype or a non-array raises ``TypeError`` from the conversion). Non-C-contiguous arrays
+are rejected (use ``numpy.ascontiguousarray``). ``step``, ``pathmi_*`` and ``footprint_cells``
+release the GIL. Results are bit-identical for every thread count.
+"""
+
+from typing import Final
+
+import numpy as np
+from numpy.typing import NDArray
+
+__version__: Final[str]
+#: Bound on the log-intensity ``u`` (clamped to ``[-U_BOUND, U_BOUND]``; ``exp`` uses the clamp).
+U_BOUND: Final[float]
+
+class Belief:
+    """LGCP belief (Laplace approximation, GMRF prior ``Q = tau*I + beta*L_G``) over a grid.
+
+    Prior / after ``reset()``: ``u = 0``, ``var = sigma2_max``, ``visits = 0``, ``staleness = 1``
+    on G, counts ``Y = 0`` and exposure ``E = 0``. Outside G: ``u = 0``, ``var = sigma2_max``,
+    ``visits = staleness = counts = exposure = 0``, forever.
+    """
+
+    def __init__(
+        self,
+        mask: NDArray[np.bool_],
+        tau: float,
+        beta: float,
+        n_newton: int,
+        n_pcg: int,
+        gamma_v: float,
+        sigma2_min: float,
+        sigma2_max: float,
+        likelihood: str = "cumulative",
+        solver: str = "pcg",
+        pcg_tol: float = 1e-10,
+        pcg_max_iter: int = 1000,
+    ) -> None:
+        """Build the belief at its prior.
+
+        Args:
+            mask: ``(Gy, Gx)`` bool, the operational grid G (at least one true cell).
+            tau: prior precision per cell, ``> 0``.
+            beta: Laplacian (smoothness) weight, ``>= 0``.
+            n_newton: Newton iterations per step, ``>= 1``.
+            n_pcg: Jacobi-PCG iterations per Newton iteration (solver ``"pcg"``), ``>= 1``.
+            gamma_v: variance inflation per step, ``>= 0`` (0 = no temporal decay).
+            sigma2_min: lower variance bound, ``0 < sigma2_min <= sigma2_max``.
+            sigma2_max: upper variance bound and prior variance.
+            likelihood: ``"cumulative"`` (counts and exposure summed over the episode) or
+                ``"instant"`` (the current step's counts only).
+            solver: ``"pcg"`` (exactly ``n_pcg`` iterations from ``d = 0``), ``"pcg_tol"``
+                (until ``||r|| <= pcg_tol * ||g||`` or ``pcg_max_iter`` iterations) or
+                ``"cholesky"`` (exact sparse Cholesky; symbolic factorisation once per mask).
+            pcg_tol: relative residual tolerance of ``"pcg_tol"``, ``>= 0``.
+            pcg_max_iter: iteration cap of ``"pcg_tol"``, ``>= 1``.
+        """
+
+    def step(
+        self, y: NDArray[np.float64], exposure: NDArray[np.bool_]
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """One environment step: variance predict, Newton, variance update, visits, staleness.
+
+        Args:
+            y: ``(Gy, Gx)`` float64 counts, finite and ``>= 0`` everywhere.
+            exposure: ``(Gy, Gx)`` bool, the covered cells (ignored outside G).
+
+        Returns:
+            ``(var_pred, var_post)``: new ``(Gy, Gx)`` float64 arrays, the predicted and the
+            posterior variance (both ``sigma2_max`` outside G).
+        """
+
+    def reset(self) -> None:
+        """Back to the prior (also clears the counts and exposure sums)."""
+
+    def set_state(
+        self,
+        u: NDArray[np.float64],
+        var: NDArray[np.float64],
+        visits: NDArray[np.float64],
+        staleness: NDArray[np.float64],
+        counts: NDArray[np.float64],
+        exposure: NDArray[np.float64],
+    ) -> None:
+        """Restore a whole state; all arrays ``(Gy, Gx)`` float64, values outside G ignored.
+
+        Checked on G: ``u`` finite with ``|u| <= U_BOUND``; ``var`` in
+        ``[sigma2_min, sigma2_max]``; the others finite and ``>= 0``. Nothing changes on error.
+        """
+
+    def summary(self) -> tuple[float, float, float]:
+        """``(mean exp(u), mean var, mean visits)`` over G."""
+
+    def log_posterior(self, y: NDArray[np.float64], exposure: NDArray[np.bool_]) -> float:
+        """Log posterior (up to a constant) at the current ``u``.
+
+        ``sum(a*u - b*exp(u)) - u^T Q u / 2`` over G. Cumulative mode: ``a = Y``, ``b = E`` (the
+        stored sums; ``y`` and ``exposure`` are only validated). Instant mode: ``a = e*y``,
+        ``b = e`` from the arguments.
+        """
+
+    @property
+    def u(self) -> NDArray[np.float64]:
+        """Posterior mean log-intensity, new ``(Gy, Gx)`` float64 array (0 outside G)."""
+
+    @property
+    def var(self) -> NDArray[np.float64]:
+        """Posterior variance, new ``(Gy, Gx)`` float64 array (``sigma2_max`` outside G)."""
+
+    @property
+    def visits(self) -> NDArray[np.float64]:
+        """Visit counts ``n``, new ``(Gy, Gx)`` float64 array (0 outside G)."""
+
+    @property
+    def staleness(self) -> NDArray[np.float64]:
+        """Staleness ``s``, new ``(Gy, Gx)`` float64 array (1 on G after reset, 0 outside G)."""
+
+    @property
+    def counts(self) -> NDArray[np.float64]:
+        """Summed counts ``Y``, new ``(Gy, Gx)`` float64 array (always 0 in the instant mode)."""
+
+    @property
+    def exposure(self) -> NDArray[np.float64]:
+        """Summed exposure ``E``, new ``(Gy, Gx)`` float64 array (always 0 in the instant mode)."""
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        """``(Gy, Gx)``."""
+
+    @property
+    def n_active(self) -> int:
+        """Number of cells of G."""
+
+def pathmi_scores(
+    var: NDArray[np.float64],
+    visits: NDArray[np.float64],
+    staleness: NDArray[np.float64],
+    mask: NDArray[np.bool_],
+    positions: NDArray[np.float64],
+    bounds: NDArray[np.float64],
+    delta: float,
+    r_c: float,
+    d_max: float,
+    L: int,
+    omega_s: float,
+    s_max: float,
+) -> NDArray[np.float64]:
+    """PathMI scores, ``(N, 8)`` float64.
+
+    Directions in this order: ``(1,0) (-1,0) (0,1) (0,-1) (1,1) (1,-1) (-1,1) (-1,-1)`` (not
+    normalised). Waypoint ``l = 1..L`` of agent ``i`` is ``p_i + l*d_max*d`` clipped to
+    ``bounds[i]``; a path observes the union of its waypoints' footprints (cells of G within
+    ``r_c``, each once) and scores ``sum (1/(1+n_c) + omega_s*min(s_c/s_max, 1)) * var_c``,
+    summed in ascending flat index order.
+
+    Args:
+        var, visits, staleness: ``(Gy, Gx)`` float64; finite and ``>= 0`` on the cells of G a
+            path reads (an invalid value there raises, naming the first invalid cell of G).
+        mask: ``(Gy, Gx)`` bool, G.
+        positions: ``(N, 2)`` float64, ``(x, y)`` metres.
+        bounds: ``(N, 4)`` float64, ``xmin, xmax, ymin, ymax`` metres per agent.
+        delta: cell size in metres, ``> 0``.
+        r_c: footprint radius in metres, ``> 0``.
+        d_max: waypoint spacing in metres, ``>= 0``.
+        L: waypoints per path, ``>= 1``.
+        omega_s: staleness weight, ``>= 0``.
+        s_max: staleness normaliser (episode length T), ``> 0``.
+    """
+
+def pathmi_actions(
+    var: NDArray[np.float64],
+    visits: NDArray[np.float64],
+    staleness: NDArray[np.float64],
+    mask: NDArray[np.bool_],
+    positions: NDArray[np.float64],
+    bounds: NDArray[np.float64],
+    delta: float,
+    r_c: float,
+    d_max: float,
+    L: int,
+    omega_s: float,
+    s_max: float,
+) -> NDArray[np.float64]:
+    """PathMI actions, ``(N, 2)`` float64 in ``[-1, 1]``.
+
+    Per agent: best direction = argmax of its scores (ties to the first); ``dp`` = first waypoint
+    of that path minus the position; action ``dp / max(||dp||, 1e-6)`` clipped per component.
+    Arguments as in :func:`pathmi_scores`.
+    """
+
+def footprint_cells(
+    mask: NDArray[np.bool_], positions: NDArray[np.float64], delta: float, r_c: float
+) -> list[NDArray[np.int64]]:
+    """Per agent, the flat indices (ascending, int64) of the cells of G within ``r_c`` metres.
+
+    A cell is inside iff ``(cx-x)*(cx-x) + (cy-y)*(cy-y) <= r_c*r_c`` for its centre ``(cx, cy)``.
+
+    Args:
+        mask: ``(Gy, Gx)`` bool, G.
+        positions: ``(N, 2)`` float64, ``(x, y)`` metres (finite).
+        delta: cell size in metres, ``> 0``.
+        r_c: radius in metres, ``> 0``.
+    """
+
+def set_num_threads(n: int) -> None:
+    """Replace the core's thread pool by one with ``n >= 1`` threads (1 = serial).
+
+    The initial size comes from ``HBRL_NUM_THREADS`` (default: the available parallelism; an
+    invalid value falls back to the default). Results do not depend on the thread count.
+    """
+
+def num_threads() -> int:
+    """Number of threads of the core's pool."""
