@@ -1,0 +1,457 @@
+//! `hbrl._core`: the thin PyO3 binding of `hbrl-core`. No numerics here: arrays are checked
+//! (shape, C order) and handed to the core with the GIL released; errors become `ValueError`s in
+//! one place (`errors.rs`).
+
+mod errors;
+
+use hbrl_core::{
+    Belief as CoreBelief, BeliefParams, Grid, GridRef, Likelihood, PathMiFields, PathMiParams,
+    Solver,
+};
+use numpy::ndarray::Array2;
+use numpy::{Element, IntoPyArray, PyArray1, PyArray2, PyReadonlyArray2, PyUntypedArrayMethods};
+use pyo3::prelude::*;
+
+use errors::{arg_err, core_err, count};
+
+/// The values of a `(gy, gx)` C-contiguous array.
+fn grid_slice<'a, T: Element>(
+    name: &str,
+    a: &'a PyReadonlyArray2<'_, T>,
+    gy: usize,
+    gx: usize,
+) -> PyResult<&'a [T]> {
+    let shape = a.shape();
+    if shape != [gy, gx] {
+        return Err(arg_err(
+            name,
+            format!(
+                "expected shape ({gy}, {gx}), got ({}, {})",
+                shape[0], shape[1]
+            ),
+        ));
+    }
+    contiguous(name, a)
+}
+
+fn contiguous<'a, T: Element>(name: &str, a: &'a PyReadonlyArray2<'_, T>) -> PyResult<&'a [T]> {
+    a.as_slice().map_err(|_| {
+        arg_err(
+            name,
+            "must be a C-contiguous array (use numpy.ascontiguousarray)",
+        )
+    })
+}
+
+/// Rows of an `(N, C)` float64 array as fixed-size arrays.
+fn rows<const C: usize>(
+    name: &str,
+    a: &PyReadonlyArray2<'_, f64>,
+    n: Option<usize>,
+) -> PyResult<Vec<[f64; C]>> {
+    let shape = a.shape();
+    let ok = shape[1] == C && n.is_none_or(|n| shape[0] == n);
+    if !ok {
+        let want = n.map_or("N".to_owned(), |n| n.to_string());
+        return Err(arg_err(
+            name,
+            format!(
+                "expected shape ({want}, {C}), got ({}, {})",
+                shape[0], shape[1]
+            ),
+        ));
+    }
+    let flat = contiguous(name, a)?;
+    Ok(flat
+        .chunks_exact(C)
+        .map(|c| {
+            let mut row = [0.0; C];
+            row.copy_from_slice(c);
+            row
+        })
+        .collect())
+}
+
+/// A new `(gy, gx)` float64 array.
+type GridArray<'py> = Bound<'py, PyArray2<f64>>;
+
+fn to_grid_array<'py>(
+    py: Python<'py>,
+    v: Vec<f64>,
+    gy: usize,
+    gx: usize,
+) -> PyResult<Bound<'py, PyArray2<f64>>> {
+    Array2::from_shape_vec((gy, gx), v)
+        .map(|a| a.into_pyarray(py))
+        .map_err(|e| arg_err("output", e))
+}
+
+/// The LGCP belief over a `(Gy, Gx)` grid (see `hbrl._core.pyi`).
+#[pyclass(module = "hbrl._core", name = "Belief")]
+struct Belief {
+    inner: CoreBelief,
+}
+
+#[pymethods]
+impl Belief {
+    #[new]
+    #[pyo3(signature = (mask, tau, beta, n_newton, n_pcg, gamma_v, sigma2_min, sigma2_max,
+                        likelihood = "cumulative", solver = "pcg", pcg_tol = 1e-10,
+                        pcg_max_iter = 1000))]
+    #[allow(clippy::too_many_arguments)]
+    fn new(
+        mask: PyReadonlyArray2<'_, bool>,
+        tau: f64,
+        beta: f64,
+        n_newton: i64,
+        n_pcg: i64,
+        gamma_v: f64,
+        sigma2_min: f64,
+        sigma2_max: f64,
+        likelihood: &str,
+        solver: &str,
+        pcg_tol: f64,
+        pcg_max_iter: i64,
+    ) -> PyResult<Self> {
+        let shape = mask.shape();
+        let (gy, gx) = (shape[0], shape[1]);
+        let m = contiguous("mask", &mask)?;
+        let params = BeliefParams {
+            tau,
+            beta,
+            n_newton: count("n_newton", n_newton)?,
+            n_pcg: count("n_pcg", n_pcg)?,
+            gamma_v,
+            sigma2_min,
+            sigma2_max,
+            likelihood: likelihood.parse::<Likelihood>().map_err(core_err)?,
+            solver: Solver::from_name(solver, pcg_tol, count("pcg_max_iter", pcg_max_iter)?)
+                .map_err(core_err)?,
+        };
+        let grid = Grid::from_mask(gy, gx, m).map_err(core_err)?;
+        let inner = CoreBelief::new(grid, params).map_err(core_err)?;
+        Ok(Self { inner })
+    }
+
+    /// One belief step; returns new arrays `(var_pred, var_post)`.
+    fn step<'py>(
+        &mut self,
+        py: Python<'py>,
+        y: PyReadonlyArray2<'py, f64>,
+        exposure: PyReadonlyArray2<'py, bool>,
+    ) -> PyResult<(GridArray<'py>, GridArray<'py>)> {
+        let (gy, gx) = self.inner.shape();
+        let ys = grid_slice("y", &y, gy, gx)?;
+        let es = grid_slice("exposure", &exposure, gy, gx)?;
+        let inner = &mut self.inner;
+        let (var_pred, var_post) = py
+            .detach(|| {
+                let mut var_pred = vec![0.0; gy * gx];
+                let mut var_post = vec![0.0; gy * gx];
+                inner
+                    .step(ys, es, &mut var_pred, &mut var_post)
+                    .map(|()| (var_pred, var_post))
+            })
+            .map_err(core_err)?;
+        Ok((
+            to_grid_array(py, var_pred, gy, gx)?,
+            to_grid_array(py, var_post, gy, gx)?,
+        ))
+    }
+
+    /// Back to the prior.
+    fn reset(&mut self) {
+        self.inner.reset();
+    }
+
+    /// Restores a whole state (full-grid arrays; values outside G are ignored).
+    #[allow(clippy::too_many_arguments)]
+    fn set_state(
+        &mut self,
+        u: PyReadonlyArray2<'_, f64>,
+        var: PyReadonlyArray2<'_, f64>,
+        visits: PyReadonlyArray2<'_, f64>,
+        staleness: PyReadonlyArray2<'_, f64>,
+        counts: PyReadonlyArray2<'_, f64>,
+        exposure: PyReadonlyArray2<'_, f64>,
+    ) -> PyResult<()> {
+        let (gy, gx) = self.inner.shape();
+        self.inner
+            .set_state(
+                grid_slice("u", &u, gy, gx)?,
+                grid_slice("var", &var, gy, gx)?,
+                grid_slice("visits", &visits, gy, gx)?,
+                grid_slice("staleness", &staleness, gy, gx)?,
+                grid_slice("counts", &counts, gy, gx)?,
+                grid_slice("exposure", &exposure, gy, gx)?,
+            )
+            .map_err(core_err)
+    }
+
+    /// `(mean exp(u), mean var, mean visits)` over G.
+    fn summary(&self) -> (f64, f64, f64) {
+        self.inner.summary()
+    }
+
+    /// Log posterior (up to a constant) at the current u.
+    fn log_posterior(
+        &self,
+        y: PyReadonlyArray2<'_, f64>,
+        exposure: PyReadonlyArray2<'_, bool>,
+    ) -> PyResult<f64> {
+        let (gy, gx) = self.inner.shape();
+        let ys = grid_slice("y", &y, gy, gx)?;
+        let es = grid_slice("exposure", &exposure, gy, gx)?;
+        self.inner.log_posterior(ys, es).map_err(core_err)
+    }
+
+    #[getter]
+    fn u<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyArray2<f64>>> {
+        let (gy, gx) = self.inner.shape();
+        to_grid_array(py, self.inner.u(), gy, gx)
+    }
+
+    #[getter]
+    fn var<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyArray2<f64>>> {
+        let (gy, gx) = self.inner.shape();
+        to_grid_array(py, self.inner.var(), gy, gx)
+    }
+
+    #[getter]
+    fn visits<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyArray2<f64>>> {
+        let (gy, gx) = self.inner.shape();
+        to_grid_array(py, self.inner.visits(), gy, gx)
+    }
+
+    #[getter]
+    fn staleness<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyArray2<f64>>> {
+        let (gy, gx) = self.inner.shape();
+        to_grid_array(py, self.inner.staleness(), gy, gx)
+    }
+
+    #[getter]
+    fn counts<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyArray2<f64>>> {
+        let (gy, gx) = self.inner.shape();
+        to_grid_array(py, self.inner.counts(), gy, gx)
+    }
+
+    #[getter]
+    fn exposure<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyArray2<f64>>> {
+        let (gy, gx) = self.inner.shape();
+        to_grid_array(py, self.inner.exposure(), gy, gx)
+    }
+
+    #[getter]
+    fn shape(&self) -> (usize, usize) {
+        self.inner.shape()
+    }
+
+    #[getter]
+    fn n_active(&self) -> usize {
+        self.inner.n_active()
+    }
+
+    fn __repr__(&self) -> String {
+        let (gy, gx) = self.inner.shape();
+        let p = self.inner.params();
+        format!(
+            "Belief(shape=({gy}, {gx}), n_active={}, tau={}, beta={}, likelihood={:?}, solver={:?})",
+            self.inner.n_active(),
+            p.tau,
+            p.beta,
+            p.likelihood,
+            p.solver
+        )
+    }
+}
+
+/// Shared argument handling of `pathmi_scores` and `pathmi_actions`.
+struct PathMiArgs<'a> {
+    gy: usize,
+    gx: usize,
+    delta: f64,
+    mask: &'a [bool],
+    var: &'a [f64],
+    visits: &'a [f64],
+    staleness: &'a [f64],
+    positions: Vec<[f64; 2]>,
+    bounds: Vec<[f64; 4]>,
+    params: PathMiParams,
+}
+
+impl<'a> PathMiArgs<'a> {
+    #[allow(clippy::too_many_arguments)]
+    fn new(
+        var: &'a PyReadonlyArray2<'_, f64>,
+        visits: &'a PyReadonlyArray2<'_, f64>,
+        staleness: &'a PyReadonlyArray2<'_, f64>,
+        mask: &'a PyReadonlyArray2<'_, bool>,
+        positions: &PyReadonlyArray2<'_, f64>,
+        bounds: &PyReadonlyArray2<'_, f64>,
+        delta: f64,
+        params: PathMiParams,
+    ) -> PyResult<Self> {
+        let shape = mask.shape();
+        let (gy, gx) = (shape[0], shape[1]);
+        let positions = rows::<2>("positions", positions, None)?;
+        let bounds = rows::<4>("bounds", bounds, Some(positions.len()))?;
+        Ok(Self {
+            gy,
+            gx,
+            delta,
+            mask: contiguous("mask", mask)?,
+            var: grid_slice("var", var, gy, gx)?,
+            visits: grid_slice("visits", visits, gy, gx)?,
+            staleness: grid_slice("staleness", staleness, gy, gx)?,
+            positions,
+            bounds,
+            params,
+        })
+    }
+
+    fn grid(&self) -> hbrl_core::Result<GridRef<'a>> {
+        GridRef::new(self.gy, self.gx, self.delta, self.mask)
+    }
+
+    fn fields(&self) -> PathMiFields<'a> {
+        PathMiFields {
+            var: self.var,
+            visits: self.visits,
+            staleness: self.staleness,
+        }
+    }
+}
+
+/// PathMI scores of the 8 directions per agent, `(N, 8)`.
+#[pyfunction]
+#[pyo3(signature = (var, visits, staleness, mask, positions, bounds, delta, r_c, d_max, L,
+                    omega_s, s_max))]
+#[allow(non_snake_case, clippy::too_many_arguments)]
+fn pathmi_scores<'py>(
+    py: Python<'py>,
+    var: PyReadonlyArray2<'py, f64>,
+    visits: PyReadonlyArray2<'py, f64>,
+    staleness: PyReadonlyArray2<'py, f64>,
+    mask: PyReadonlyArray2<'py, bool>,
+    positions: PyReadonlyArray2<'py, f64>,
+    bounds: PyReadonlyArray2<'py, f64>,
+    delta: f64,
+    r_c: f64,
+    d_max: f64,
+    L: i64,
+    omega_s: f64,
+    s_max: f64,
+) -> PyResult<Bound<'py, PyArray2<f64>>> {
+    let params = PathMiParams {
+        r_c,
+        d_max,
+        l: count("L", L)?,
+        omega_s,
+        s_max,
+    };
+    let a = PathMiArgs::new(
+        &var, &visits, &staleness, &mask, &positions, &bounds, delta, params,
+    )?;
+    let n = a.positions.len();
+    let scores = py
+        .detach(|| {
+            hbrl_core::pathmi_scores(&a.grid()?, &a.fields(), &a.positions, &a.bounds, &a.params)
+        })
+        .map_err(core_err)?;
+    to_grid_array(py, scores, n, hbrl_core::pathmi::N_DIRECTIONS)
+}
+
+/// PathMI actions in `[-1, 1]^2` per agent, `(N, 2)`.
+#[pyfunction]
+#[pyo3(signature = (var, visits, staleness, mask, positions, bounds, delta, r_c, d_max, L,
+                    omega_s, s_max))]
+#[allow(non_snake_case, clippy::too_many_arguments)]
+fn pathmi_actions<'py>(
+    py: Python<'py>,
+    var: PyReadonlyArray2<'py, f64>,
+    visits: PyReadonlyArray2<'py, f64>,
+    staleness: PyReadonlyArray2<'py, f64>,
+    mask: PyReadonlyArray2<'py, bool>,
+    positions: PyReadonlyArray2<'py, f64>,
+    bounds: PyReadonlyArray2<'py, f64>,
+    delta: f64,
+    r_c: f64,
+    d_max: f64,
+    L: i64,
+    omega_s: f64,
+    s_max: f64,
+) -> PyResult<Bound<'py, PyArray2<f64>>> {
+    let params = PathMiParams {
+        r_c,
+        d_max,
+        l: count("L", L)?,
+        omega_s,
+        s_max,
+    };
+    let a = PathMiArgs::new(
+        &var, &visits, &staleness, &mask, &positions, &bounds, delta, params,
+    )?;
+    let n = a.positions.len();
+    let actions = py
+        .detach(|| {
+            hbrl_core::pathmi_actions(&a.grid()?, &a.fields(), &a.positions, &a.bounds, &a.params)
+        })
+        .map_err(core_err)?;
+    let flat: Vec<f64> = actions.into_iter().flatten().collect();
+    to_grid_array(py, flat, n, 2)
+}
+
+/// Per agent, the flat indices (ascending, int64) of the cells of G within `r_c` of it.
+#[pyfunction]
+#[pyo3(signature = (mask, positions, delta, r_c))]
+fn footprint_cells<'py>(
+    py: Python<'py>,
+    mask: PyReadonlyArray2<'py, bool>,
+    positions: PyReadonlyArray2<'py, f64>,
+    delta: f64,
+    r_c: f64,
+) -> PyResult<Vec<Bound<'py, PyArray1<i64>>>> {
+    let shape = mask.shape();
+    let (gy, gx) = (shape[0], shape[1]);
+    let m = contiguous("mask", &mask)?;
+    let pos = rows::<2>("positions", &positions, None)?;
+    let cells = py
+        .detach(|| {
+            let grid = GridRef::new(gy, gx, delta, m)?;
+            hbrl_core::footprint_cells(&grid, &pos, r_c)
+        })
+        .map_err(core_err)?;
+    Ok(cells
+        .into_iter()
+        .map(|c| {
+            let v: Vec<i64> = c.into_iter().map(|k| k as i64).collect();
+            PyArray1::from_vec(py, v)
+        })
+        .collect())
+}
+
+/// Sets the number of threads of the core's pool (`n >= 1`; results do not depend on it).
+#[pyfunction]
+fn set_num_threads(n: i64) -> PyResult<()> {
+    let n = count("n", n)?;
+    hbrl_core::set_num_threads(n).map_err(core_err)
+}
+
+/// The number of threads of the core's pool.
+#[pyfunction]
+fn num_threads() -> usize {
+    hbrl_core::num_threads()
+}
+
+#[pymodule]
+fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add("__version__", env!("CARGO_PKG_VERSION"))?;
+    m.add("U_BOUND", hbrl_core::U_BOUND)?;
+    m.add_class::<Belief>()?;
+    m.add_function(wrap_pyfunction!(pathmi_scores, m)?)?;
+    m.add_function(wrap_pyfunction!(pathmi_actions, m)?)?;
+    m.add_function(wrap_pyfunction!(footprint_cells, m)?)?;
+    m.add_function(wrap_pyfunction!(set_num_threads, m)?)?;
+    m.add_function(wrap_pyfunction!(num_threads, m)?)?;
+    Ok(())
+}
