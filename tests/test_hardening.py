@@ -273,3 +273,26 @@ def test_kill_9_during_train_then_resume(tmp_path: Path) -> None:
     rows = read_metrics(run / "metrics.csv")
     assert [row["episode"] for row in rows] == list(range(1, 15))
     assert (run / "model.pt").is_file()
+
+
+def test_long_run_memory_stays_flat() -> None:
+    """3 x 10^4 env steps: the resident set does not grow (the soak benchmark runs 10^5 at paper
+    scale and reports time per block; timing is never asserted in tests)."""
+    from hbrl.config import EnvConfig
+    from hbrl.env import MultiUAVEnv
+
+    def rss_kib() -> int:
+        with open("/proc/self/status", encoding="ascii") as fh:
+            return next(int(line.split()[1]) for line in fh if line.startswith("VmRSS:"))
+
+    env = MultiUAVEnv(EnvConfig.preset("small"))
+    env.reset(seed=0)
+    rng = np.random.default_rng(0)
+    actions = rng.uniform(-1, 1, (1000, 4)).astype(np.float32)
+    samples = []
+    for i in range(30_000):
+        if env.step(actions[i % 1000])[2]:
+            env.reset()
+        if i % 5000 == 4999:
+            samples.append(rss_kib())
+    assert samples[-1] - samples[1] < 8 * 1024, samples  # < 8 MiB growth after warm-up

@@ -11,7 +11,7 @@ import pytest
 
 from hbrl.config import ConfigError
 from hbrl.io import read_metrics
-from hbrl.sweep import aggregate, load_experiment, run_status, run_sweep
+from hbrl.sweep import aggregate, load_experiment, paired, run_status, run_sweep
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = ROOT / "experiments" / "tiny.toml"
@@ -69,6 +69,16 @@ def test_local_pool_runs_resumes_and_aggregates(tmp_path: Path) -> None:
     assert {row["method"] for row in table} == {"lgcp", "sac"}
     assert all(row["seeds"] == 2 and row["final_reward_ci95"] is not None for row in table)
     assert (out / "summary.csv").is_file()
+    from hbrl.report import run_metrics
+
+    pair = paired(exp, out, "sac")
+    assert len(pair) == 1 and pair[0]["method"] == "lgcp" and pair[0]["n"] == 2
+    final = {(r.method, r.seed): run_metrics(read_metrics(out / "runs" / r.name / "metrics.csv"))[
+        "final_reward"] for r in runs}
+    diffs = [final[("lgcp", s)] - final[("sac", s)] for s in (0, 1)]
+    assert pair[0]["diff"] == pytest.approx(sum(diffs) / 2)
+    assert pair[0]["rel_pct"] == pytest.approx(100 * sum(diffs) / abs(final[("sac", 0)]
+                                                                      + final[("sac", 1)]))
 
 
 def test_failed_runs_are_reported_and_retried(tmp_path: Path) -> None:

@@ -391,3 +391,59 @@ def fmt_stat(mean: float | None, ci: float | None) -> str:
 
 def elapsed(t0: float) -> str:
     return f"{time.perf_counter() - t0:.0f} s"
+
+
+def paired(exp: Experiment, out: Path, baseline: str, metric: str = "final_reward"
+           ) -> list[dict[str, Any]]:
+    """Paired comparison of every method against ``baseline`` on ``metric``: for each grid point,
+    the per-seed differences (method - baseline, same seed = same scenario), their mean, 95% CI,
+    the relative difference in % of the baseline mean, and the minimum detectable effect at 80%
+    power (``(t_0.975 + t_0.8) * sd / sqrt(n)``)."""
+    from scipy.stats import t as student
+
+    from hbrl.io import read_metrics
+    from hbrl.report import run_metrics
+
+    root = out / "runs"
+    values: dict[tuple[str, str, int], float] = {}
+    points: dict[str, dict[str, Any]] = {}
+    sac: dict[tuple[str, int], float] = {}
+    specs = [s for s in exp.runs() if run_status(root / s.name) == "complete"]
+    for s in specs:  # the baseline SAC final reward per (point, seed), for episodes_to_sac_final
+        if s.method == "sac":
+            key = json.dumps(s.overrides, sort_keys=True)
+            sac[(key, s.seed)] = run_metrics(read_metrics(root / s.name / "metrics.csv"))[
+                "final_reward"]  # type: ignore[assignment]
+    for s in specs:
+        key = json.dumps(s.overrides, sort_keys=True)
+        points[key] = s.overrides
+        m = run_metrics(read_metrics(root / s.name / "metrics.csv"), sac.get((key, s.seed)))
+        v = m.get(metric)
+        if v is not None and math.isfinite(float(v)):
+            values[(key, s.method, s.seed)] = float(v)
+    rows = []
+    for key, point in points.items():
+        for method in exp.methods:
+            if method == baseline:
+                continue
+            diffs, base = [], []
+            for seed in exp.seeds:
+                a, b = values.get((key, method, seed)), values.get((key, baseline, seed))
+                if a is not None and b is not None:
+                    diffs.append(a - b)
+                    base.append(b)
+            n = len(diffs)
+            if n == 0:
+                continue
+            mean = sum(diffs) / n
+            sd = math.sqrt(sum((d - mean) ** 2 for d in diffs) / (n - 1)) if n > 1 else math.nan
+            ci = float(student.ppf(0.975, n - 1)) * sd / math.sqrt(n) if n > 1 else math.nan
+            mde = (float(student.ppf(0.975, n - 1)) + float(student.ppf(0.8, n - 1))) * sd / \
+                math.sqrt(n) if n > 1 else math.nan
+            bmean = sum(base) / n
+            rel = 100.0 * mean / abs(bmean) if bmean else math.nan
+            rows.append({"method": method, "baseline": baseline, "metric": metric, **point,
+                         "n": n, "diff": mean, "diff_ci95": ci, "rel_pct": rel,
+                         "rel_ci95_pct": 100.0 * ci / abs(bmean) if bmean else math.nan,
+                         "mde_pct": 100.0 * mde / abs(bmean) if bmean else math.nan})
+    return rows
