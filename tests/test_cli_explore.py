@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from conftest import rewrite_npz
 from hbrl import buffer
 from hbrl.config import Config
 from hbrl.io import METRIC_COLUMNS, read_metrics
@@ -89,31 +90,19 @@ def test_buffer_round_trip(explored: Path, tmp_path: Path) -> None:
     assert back.config == buf.config
 
 
-def _rewrite(src: Path, dst: Path, **changes: object) -> Path:
-    with np.load(src, allow_pickle=False) as npz:
-        arrays = {k: npz[k] for k in npz.files}
-    for k, v in changes.items():
-        if v is None:
-            arrays.pop(k)
-        else:
-            arrays[k] = v  # type: ignore[assignment]
-    np.savez(dst, **arrays)  # type: ignore[arg-type]
-    return dst
-
-
 def test_loader_names_what_is_wrong(explored: Path, tmp_path: Path) -> None:
     with np.load(explored, allow_pickle=False) as npz:
         obs = npz["obs"]
         rewards = npz["rewards"]
     cases = {
-        "missing keys": _rewrite(explored, tmp_path / "a.npz", dones=None),
-        "obs: expected shape": _rewrite(explored, tmp_path / "b.npz", obs=obs[:, :5]),
-        "rewards: holds NaN": _rewrite(explored, tmp_path / "c.npz",
+        "missing keys": rewrite_npz(explored, tmp_path / "a.npz", dones=None),
+        "obs: expected shape": rewrite_npz(explored, tmp_path / "b.npz", obs=obs[:, :5]),
+        "rewards: holds NaN": rewrite_npz(explored, tmp_path / "c.npz",
                                        rewards=np.where(np.arange(rewards.size) == 3, np.nan,
                                                         rewards)),
-        "dones: expected dtype": _rewrite(explored, tmp_path / "d.npz",
+        "dones: expected dtype": rewrite_npz(explored, tmp_path / "d.npz",
                                           dones=np.zeros(rewards.size)),
-        "pickled": _rewrite(explored, tmp_path / "e.npz",
+        "pickled": rewrite_npz(explored, tmp_path / "e.npz",
                             obs=np.array([{"x": 1}] * 3, dtype=object)),
     }
     (tmp_path / "f.npz").write_bytes(b"not a zip at all")

@@ -15,6 +15,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from conftest import rewrite_npz
 from hbrl import buffer
 from hbrl.belief import U_BOUND, LGCPBelief
 from hbrl.io import OutputError, atomic_write
@@ -31,18 +32,6 @@ def good_buffer(tmp_path_factory: pytest.TempPathFactory) -> Path:
     r = hbrl("explore", "--preset", "small", "--episodes", "2", "--out", str(out))
     assert r.returncode == 0, r.stderr
     return out
-
-
-def _variant(src: Path, dst: Path, **changes: object) -> Path:
-    with np.load(src, allow_pickle=False) as npz:
-        arrays = {k: npz[k] for k in npz.files}
-    for k, v in changes.items():
-        if v is None:
-            arrays.pop(k)
-        else:
-            arrays[k] = v  # type: ignore[assignment]
-    np.savez(dst, **arrays)  # type: ignore[arg-type]
-    return dst
 
 
 def _bad_inputs(tmp: Path, buf: Path) -> list[tuple[str, list[str], str]]:
@@ -62,12 +51,12 @@ def _bad_inputs(tmp: Path, buf: Path) -> list[tuple[str, list[str], str]]:
     empty = tmp / "empty.npz"
     with zipfile.ZipFile(empty, "w"):
         pass
-    pickled = _variant(buf, tmp / "pickled.npz", obs=np.array([object()] * 4, dtype=object))
-    missing = _variant(buf, tmp / "missing.npz", belief_u=None)
-    shape = _variant(buf, tmp / "shape.npz", obs=obs[:, :-1])
-    dtype = _variant(buf, tmp / "dtype.npz", obs=obs.astype(np.int64))
-    nan = _variant(buf, tmp / "nan.npz", rewards=np.full_like(rewards, np.nan))
-    inf = _variant(buf, tmp / "inf.npz", belief_u=np.full_like(u, np.inf))
+    pickled = rewrite_npz(buf, tmp / "pickled.npz", obs=np.array([object()] * 4, dtype=object))
+    missing = rewrite_npz(buf, tmp / "missing.npz", belief_u=None)
+    shape = rewrite_npz(buf, tmp / "shape.npz", obs=obs[:, :-1])
+    dtype = rewrite_npz(buf, tmp / "dtype.npz", obs=obs.astype(np.int64))
+    nan = rewrite_npz(buf, tmp / "nan.npz", rewards=np.full_like(rewards, np.nan))
+    inf = rewrite_npz(buf, tmp / "inf.npz", belief_u=np.full_like(u, np.inf))
     raster = tmp / "raster.npy"
     np.save(raster, np.ones((3, 4)))
     negative = tmp / "negative.npy"

@@ -1,0 +1,23 @@
+"""Shared test helpers."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+
+os.environ.setdefault("MPLBACKEND", "Agg")
+
+
+def rewrite_npz(src: Path, dst: Path, **changes: object) -> Path:
+    """Copy the archive ``src`` to ``dst`` with some arrays replaced (``None`` removes one)."""
+    with np.load(src, allow_pickle=False) as npz:
+        arrays = {k: npz[k] for k in npz.files}
+    for k, v in changes.items():
+        if v is None:
+            arrays.pop(k)
+        else:
+            arrays[k] = v  # type: ignore[assignment]
+    np.savez(dst, **arrays)  # type: ignore[arg-type]
+    return dst
