@@ -2,9 +2,10 @@
 //!
 //! [`Belief::step`] runs one environment step (SPEC section 2): variance predict, `n_newton`
 //! Newton iterations on the log posterior (each solving `H d = g` by Jacobi-preconditioned CG or
-//! by sparse Cholesky), variance update on the covered cells, visit counts and staleness. All
-//! state lives over the active cells; cells outside `G` keep their prior values forever. The step
-//! does not allocate: every buffer is made at construction.
+//! by sparse Cholesky), variance update on the covered cells, visit counts and staleness. State
+//! and solver vectors use a padded full-grid layout (see `Pad`) so the stencil loops run over
+//! contiguous memory; cells outside `G` keep their prior values forever and take no part in the
+//! solve. The step does not allocate: every buffer is made at construction.
 
 use std::str::FromStr;
 
@@ -15,8 +16,10 @@ use faer::{Conj, MatMut, Par, Side};
 
 use crate::error::{check_nonneg, check_positive, check_shape, Error, Result};
 use crate::gmrf::Precision;
-use crate::grid::{Grid, NOT_ACTIVE};
-use crate::parallel::{chunk_sum, for_chunks, n_chunks, reduce, reduce_owned, sum_partials, Exec};
+use crate::grid::Grid;
+use crate::parallel::{
+    combine, for_chunks, for_rows, n_chunks, reduce_owned, sum_partials, sum_partials2, Exec, LANES,
+};
 
 /// Bound on the log-intensity: `u` is clamped to `[-U_BOUND, U_BOUND]` after every Newton
 /// update, and every `exp(u)` uses the clamped value, so `u` and `exp(u)` stay finite.
@@ -278,44 +281,315 @@ impl std::fmt::Debug for Chol {
     }
 }
 
-/// Preallocated work buffers of one step (length `n_active` unless noted).
+/// The padded layout of the belief's vectors. Cell `(iy, ix)` of the grid sits at
+/// `(iy + 1) * w + ix + 1` with `w = gx + 2`: a ring of cells around the grid, so that the four
+/// neighbours of every grid cell are at the fixed offsets `-w, -1, +1, +w` in contiguous memory
+/// (the stencil loops vectorise). Cells outside `G` (the ring included) keep `u = 0`,
+/// `var = sigma2_max` and zero everywhere else; in the solver vectors they stay exactly 0.
+/// The step works on the `gy` interior rows `[w, w + gy * w)`, so every stencil access is in
+/// bounds.
+#[derive(Debug, Clone)]
+struct Pad {
+    gx: usize,
+    gy: usize,
+    w: usize,
+    np: usize,
+    /// Padded index of each active cell, in [`Grid::active`] order.
+    of_active: Vec<usize>,
+}
+
+impl Pad {
+    fn new(grid: &Grid) -> Self {
+        let (gy, gx) = grid.shape();
+        let w = gx + 2;
+        let of_active = grid
+            .active()
+            .iter()
+            .map(|&k| (k / gx + 1) * w + k % gx + 1)
+            .collect();
+        Self {
+            gx,
+            gy,
+            w,
+            np: (gy + 2) * w,
+            of_active,
+        }
+    }
+
+    /// Length of the interior rows, `gy * w` (they start at `w`).
+    fn len(&self) -> usize {
+        self.gy * self.w
+    }
+
+    /// `x` over the active cells, in [`Grid::active`] order.
+    fn gather(&self, x: &[f64]) -> Vec<f64> {
+        self.of_active
+            .iter()
+            .map(|&i| x.get(i).copied().unwrap_or(0.0))
+            .collect()
+    }
+
+    /// Copies the grid cells of the padded `x` into the full-grid `out` (`gy * gx`), row by row.
+    fn copy_out(&self, exec: &Exec, x: &[f64], out: &mut [f64]) {
+        let (gx, w) = (self.gx, self.w);
+        if gx == 0 {
+            return;
+        }
+        for_rows!(exec, gx, (out), |iy: usize, row: &mut [f64]| {
+            let lo = (iy + 1) * w + 1;
+            if let Some(src) = x.get(lo..lo + gx) {
+                row.copy_from_slice(src);
+            }
+        });
+    }
+}
+
+/// Preallocated work buffers of one step: padded vectors of length `np` unless noted.
 #[derive(Debug)]
 struct Scratch {
-    /// Current exposure as 0/1.
+    /// Current exposure as 0/1 (0 outside `G`).
     e: Vec<f64>,
-    /// Current counts.
-    y: Vec<f64>,
-    /// Self coefficient of `H` in the branch-free row form: `w_i + tau + 4 beta`.
-    hs: Vec<f64>,
-    /// Jacobi preconditioner `diag(H) = w + tau + beta deg`.
-    m: Vec<f64>,
+    /// Current `e * y`.
+    ey: Vec<f64>,
+    /// Diagonal of `H`, `w + tau + beta deg` on `G` (the Jacobi preconditioner), 0 outside.
+    hd: Vec<f64>,
+    /// `1 / hd` on `G`, 0 outside.
+    mi: Vec<f64>,
     r: Vec<f64>,
-    z: Vec<f64>,
     p: Vec<f64>,
     ap: Vec<f64>,
     d: Vec<f64>,
-    /// Chunk partials over the active cells.
+    /// Chunk partials over the interior rows.
     partials: Vec<f64>,
-    /// Chunk partials over the full grid (scatter loops).
-    partials_cells: Vec<f64>,
+    partials2: Vec<[f64; 2]>,
+    /// Right-hand side / solution and diagonal of `H` in active order (Cholesky only).
+    cx: Vec<f64>,
+    cm: Vec<f64>,
 }
 
 impl Scratch {
-    fn new(n: usize, n_cells: usize) -> Self {
+    fn new(np: usize, n_interior: usize, n_chol: usize) -> Self {
         Self {
-            e: vec![0.0; n],
-            y: vec![0.0; n],
-            hs: vec![0.0; n],
-            m: vec![0.0; n],
-            r: vec![0.0; n],
-            z: vec![0.0; n],
-            p: vec![0.0; n],
-            ap: vec![0.0; n],
-            d: vec![0.0; n],
-            partials: vec![0.0; n_chunks(n)],
-            partials_cells: vec![0.0; n_chunks(n_cells)],
+            e: vec![0.0; np],
+            ey: vec![0.0; np],
+            hd: vec![0.0; np],
+            mi: vec![0.0; np],
+            r: vec![0.0; np],
+            p: vec![0.0; np],
+            ap: vec![0.0; np],
+            d: vec![0.0; np],
+            partials: vec![0.0; n_chunks(n_interior)],
+            partials2: vec![[0.0; 2]; n_chunks(n_interior)],
+            cx: vec![0.0; n_chol],
+            cm: vec![0.0; n_chol],
         }
     }
+}
+
+/// `x[at..at + LANES]` as an array (`None` past the end).
+#[inline(always)]
+fn blk(x: &[f64], at: usize) -> Option<&[f64; LANES]> {
+    x.get(at..at + LANES)?.try_into().ok()
+}
+
+/// `x[at..at + LANES]` as a mutable array (`None` past the end).
+#[inline(always)]
+fn blk_mut(x: &mut [f64], at: usize) -> Option<&mut [f64; LANES]> {
+    x.get_mut(at..at + LANES)?.try_into().ok()
+}
+
+/// Newton start on one chunk of `n` interior cells: `w = b exp(u)` (exp only where `b > 0`),
+/// `g = a - w - Q u`, `hd = w + diag(Q)`, `mi = 1 / hd`, `r = g`, `p = mi g`. `uw` is `u` from
+/// one row before the chunk to one row after it (`n + 2 w` values). Returns `[r.z, g.g]` (the
+/// second only when `TOL`), accumulated in lanes as [`crate::parallel::chunk_sum`] does.
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+fn init_chunk<const TOL: bool>(
+    w: usize,
+    beta: f64,
+    uw: &[f64],
+    a: &[f64],
+    b: &[f64],
+    qd: &[f64],
+    hd: &mut [f64],
+    mi: &mut [f64],
+    r: &mut [f64],
+    p: &mut [f64],
+) -> [f64; 2] {
+    let n = hd.len();
+    let (mi, r, p) = (&mut mi[..n], &mut r[..n], &mut p[..n]);
+    let (a, b, qd) = (&a[..n], &b[..n], &qd[..n]);
+    let up = &uw[..n];
+    let left = &uw[w - 1..w - 1 + n];
+    let mid = &uw[w..w + n];
+    let right = &uw[w + 1..w + 1 + n];
+    let down = &uw[2 * w..2 * w + n];
+    // exp only where it is used (cumulative: E > 0; instant: covered cells).
+    for ((h, &bj), &uj) in hd.iter_mut().zip(b).zip(mid) {
+        *h = if bj > 0.0 {
+            bj * clamp_u(uj).exp()
+        } else {
+            0.0
+        };
+    }
+    // (w, a, q, u, neighbour sum) -> (hd, mi, g, z)
+    let f = |wj: f64, aj: f64, q: f64, uj: f64, nb: f64| {
+        let bm = if q > 0.0 { beta } else { 0.0 };
+        let qu = q * uj - bm * nb;
+        let g = aj - wj - qu;
+        let m = wj + q;
+        let inv = if q > 0.0 { 1.0 / m } else { 0.0 };
+        (m, inv, g, g * inv)
+    };
+    let mut acc0 = [0.0; LANES];
+    let mut acc1 = [0.0; LANES];
+    let mut at = 0;
+    while at + LANES <= n {
+        if let (Some(hd), Some(mi), Some(r), Some(p)) = (
+            blk_mut(hd, at),
+            blk_mut(mi, at),
+            blk_mut(r, at),
+            blk_mut(p, at),
+        ) {
+            if let (Some(a), Some(qd), Some(up), Some(le), Some(mid), Some(ri), Some(dn)) = (
+                blk(a, at),
+                blk(qd, at),
+                blk(up, at),
+                blk(left, at),
+                blk(mid, at),
+                blk(right, at),
+                blk(down, at),
+            ) {
+                for l in 0..LANES {
+                    let (m, inv, g, z) =
+                        f(hd[l], a[l], qd[l], mid[l], up[l] + le[l] + ri[l] + dn[l]);
+                    hd[l] = m;
+                    mi[l] = inv;
+                    r[l] = g;
+                    p[l] = z;
+                    acc0[l] += g * z;
+                    if TOL {
+                        acc1[l] += g * g;
+                    }
+                }
+            }
+        }
+        at += LANES;
+    }
+    for (l, j) in (at..n).enumerate() {
+        let (m, inv, g, z) = f(
+            hd[j],
+            a[j],
+            qd[j],
+            mid[j],
+            up[j] + left[j] + right[j] + down[j],
+        );
+        hd[j] = m;
+        mi[j] = inv;
+        r[j] = g;
+        p[j] = z;
+        acc0[l] += g * z;
+        if TOL {
+            acc1[l] += g * g;
+        }
+    }
+    [combine(&acc0), combine(&acc1)]
+}
+
+/// `ap = H p` on one chunk (0 outside `G`, where `hd = 0`); returns the partial `p.ap`. `pw` is
+/// `p` from one row before the chunk to one row after it.
+#[inline(always)]
+fn matvec_chunk(w: usize, beta: f64, pw: &[f64], hd: &[f64], ap: &mut [f64]) -> f64 {
+    let n = ap.len();
+    let hd = &hd[..n];
+    let up = &pw[..n];
+    let left = &pw[w - 1..w - 1 + n];
+    let mid = &pw[w..w + n];
+    let right = &pw[w + 1..w + 1 + n];
+    let down = &pw[2 * w..2 * w + n];
+    let f = |h: f64, pj: f64, nb: f64| {
+        let v = h * pj - beta * nb;
+        if h > 0.0 {
+            v
+        } else {
+            0.0
+        }
+    };
+    let mut acc = [0.0; LANES];
+    let mut at = 0;
+    while at + LANES <= n {
+        if let (Some(ap), Some(hd), Some(up), Some(le), Some(mid), Some(ri), Some(dn)) = (
+            blk_mut(ap, at),
+            blk(hd, at),
+            blk(up, at),
+            blk(left, at),
+            blk(mid, at),
+            blk(right, at),
+            blk(down, at),
+        ) {
+            for l in 0..LANES {
+                let v = f(hd[l], mid[l], up[l] + le[l] + ri[l] + dn[l]);
+                ap[l] = v;
+                acc[l] += mid[l] * v;
+            }
+        }
+        at += LANES;
+    }
+    for (l, j) in (at..n).enumerate() {
+        let v = f(hd[j], mid[j], up[j] + left[j] + right[j] + down[j]);
+        ap[j] = v;
+        acc[l] += mid[j] * v;
+    }
+    combine(&acc)
+}
+
+/// `d += alpha p` (`d = alpha p` when `FIRST`), `r -= alpha ap`, on one chunk; returns
+/// `[r.z, r.r]` with `z = mi r` (the second only when `TOL`).
+#[inline(always)]
+fn update_chunk<const FIRST: bool, const TOL: bool>(
+    alpha: f64,
+    p: &[f64],
+    ap: &[f64],
+    mi: &[f64],
+    d: &mut [f64],
+    r: &mut [f64],
+) -> [f64; 2] {
+    let n = d.len();
+    let (p, ap, mi, r) = (&p[..n], &ap[..n], &mi[..n], &mut r[..n]);
+    let fd = |dj: f64, pj: f64| if FIRST { alpha * pj } else { dj + alpha * pj };
+    let mut acc0 = [0.0; LANES];
+    let mut acc1 = [0.0; LANES];
+    let mut at = 0;
+    while at + LANES <= n {
+        if let (Some(d), Some(r), Some(p), Some(ap), Some(mi)) = (
+            blk_mut(d, at),
+            blk_mut(r, at),
+            blk(p, at),
+            blk(ap, at),
+            blk(mi, at),
+        ) {
+            for l in 0..LANES {
+                d[l] = fd(d[l], p[l]);
+                let rj = r[l] - alpha * ap[l];
+                r[l] = rj;
+                acc0[l] += rj * (rj * mi[l]);
+                if TOL {
+                    acc1[l] += rj * rj;
+                }
+            }
+        }
+        at += LANES;
+    }
+    for (l, j) in (at..n).enumerate() {
+        d[j] = fd(d[j], p[j]);
+        let rj = r[j] - alpha * ap[j];
+        r[j] = rj;
+        acc0[l] += rj * (rj * mi[j]);
+        if TOL {
+            acc1[l] += rj * rj;
+        }
+    }
+    [combine(&acc0), combine(&acc1)]
 }
 
 /// The LGCP belief over a grid. See the module docs for the step.
@@ -324,6 +598,9 @@ pub struct Belief {
     grid: Grid,
     q: Precision,
     params: BeliefParams,
+    pad: Pad,
+    /// `diag(Q) = tau + beta deg` on `G`, 0 outside (padded); `> 0` exactly on `G`.
+    qd: Vec<f64>,
     u: Vec<f64>,
     var: Vec<f64>,
     visits: Vec<f64>,
@@ -339,21 +616,31 @@ impl Belief {
     pub fn new(grid: Grid, params: BeliefParams) -> Result<Self> {
         params.validate()?;
         let q = Precision::new(&grid, params.tau, params.beta)?;
-        let n = grid.n_active();
         let chol = match params.solver {
             Solver::Cholesky => Some(Chol::new(&q)?),
             _ => None,
         };
-        let scratch = Scratch::new(n, grid.n_cells());
+        let pad = Pad::new(&grid);
+        let mut qd = vec![0.0; pad.np];
+        for (&i, &v) in pad.of_active.iter().zip(q.diag()) {
+            if let Some(slot) = qd.get_mut(i) {
+                *slot = v;
+            }
+        }
+        let n_chol = if chol.is_some() { grid.n_active() } else { 0 };
+        let scratch = Scratch::new(pad.np, pad.len(), n_chol);
+        let np = pad.np;
         let mut b = Self {
             q,
             params,
-            u: vec![0.0; n],
-            var: vec![0.0; n],
-            visits: vec![0.0; n],
-            staleness: vec![0.0; n],
-            counts: vec![0.0; n],
-            exposure: vec![0.0; n],
+            pad,
+            qd,
+            u: vec![0.0; np],
+            var: vec![0.0; np],
+            visits: vec![0.0; np],
+            staleness: vec![0.0; np],
+            counts: vec![0.0; np],
+            exposure: vec![0.0; np],
             scratch,
             chol,
             grid,
@@ -367,7 +654,9 @@ impl Belief {
         self.u.fill(0.0);
         self.var.fill(self.params.sigma2_max);
         self.visits.fill(0.0);
-        self.staleness.fill(1.0);
+        for (s, &q) in self.staleness.iter_mut().zip(&self.qd) {
+            *s = if q > 0.0 { 1.0 } else { 0.0 };
+        }
         self.counts.fill(0.0);
         self.exposure.fill(0.0);
     }
@@ -398,63 +687,60 @@ impl Belief {
     }
 
     /// `u` over the active cells (in [`Grid::active`] order).
-    pub fn u_active(&self) -> &[f64] {
-        &self.u
+    pub fn u_active(&self) -> Vec<f64> {
+        self.pad.gather(&self.u)
     }
 
     /// `var` over the active cells.
-    pub fn var_active(&self) -> &[f64] {
-        &self.var
+    pub fn var_active(&self) -> Vec<f64> {
+        self.pad.gather(&self.var)
     }
 
     /// Accumulated counts `Y` over the active cells.
-    pub fn counts_active(&self) -> &[f64] {
-        &self.counts
+    pub fn counts_active(&self) -> Vec<f64> {
+        self.pad.gather(&self.counts)
     }
 
     /// Accumulated exposure `E` over the active cells.
-    pub fn exposure_active(&self) -> &[f64] {
-        &self.exposure
+    pub fn exposure_active(&self) -> Vec<f64> {
+        self.pad.gather(&self.exposure)
     }
 
-    fn scatter(&self, x: &[f64], outside: f64) -> Vec<f64> {
-        let mut out = vec![outside; self.grid.n_cells()];
-        for (&k, &v) in self.grid.active().iter().zip(x) {
-            if let Some(o) = out.get_mut(k) {
-                *o = v;
-            }
-        }
+    fn full(&self, x: &[f64]) -> Vec<f64> {
+        let mut out = vec![0.0; self.grid.n_cells()];
+        self.pad
+            .copy_out(&Exec::for_len(self.pad.len()), x, &mut out);
         out
     }
 
     /// Mean log-intensity `u` on the full grid (0 outside `G`).
     pub fn u(&self) -> Vec<f64> {
-        self.scatter(&self.u, 0.0)
+        self.full(&self.u)
     }
 
     /// Variance on the full grid (`sigma2_max` outside `G`).
     pub fn var(&self) -> Vec<f64> {
-        self.scatter(&self.var, self.params.sigma2_max)
+        self.full(&self.var)
     }
 
     /// Visit counts on the full grid (0 outside `G`).
     pub fn visits(&self) -> Vec<f64> {
-        self.scatter(&self.visits, 0.0)
+        self.full(&self.visits)
     }
 
     /// Staleness on the full grid (0 outside `G`).
     pub fn staleness(&self) -> Vec<f64> {
-        self.scatter(&self.staleness, 0.0)
+        self.full(&self.staleness)
     }
 
     /// Accumulated counts `Y` on the full grid (0 outside `G`; always 0 in the instant mode).
     pub fn counts(&self) -> Vec<f64> {
-        self.scatter(&self.counts, 0.0)
+        self.full(&self.counts)
     }
 
     /// Accumulated exposure `E` on the full grid (0 outside `G`; always 0 in the instant mode).
     pub fn exposure(&self) -> Vec<f64> {
-        self.scatter(&self.exposure, 0.0)
+        self.full(&self.exposure)
     }
 
     /// Restores a whole state (full-grid slices; values outside `G` are ignored). Checked on `G`:
@@ -502,6 +788,7 @@ impl Belief {
             }
         }
         let active = self.grid.active();
+        let of_active = &self.pad.of_active;
         for (dst, src) in [
             (&mut self.u, u),
             (&mut self.var, var),
@@ -510,8 +797,10 @@ impl Belief {
             (&mut self.counts, counts),
             (&mut self.exposure, exposure),
         ] {
-            for (d, &k) in dst.iter_mut().zip(active) {
-                *d = src.get(k).copied().unwrap_or(0.0);
+            for (&i, &k) in of_active.iter().zip(active) {
+                if let Some(d) = dst.get_mut(i) {
+                    *d = src.get(k).copied().unwrap_or(0.0);
+                }
             }
         }
         Ok(())
@@ -519,12 +808,21 @@ impl Belief {
 
     /// `(mean exp(u), mean var, mean visits)` over `G` (fixed-chunk reductions).
     pub fn summary(&self) -> (f64, f64, f64) {
-        let n = self.n_active();
-        let exec = Exec::for_len(n);
-        let nf = n as f64;
-        let lam = reduce_owned(&exec, n, |i| clamp_u(self.u[i]).exp());
-        let var = reduce_owned(&exec, n, |i| self.var[i]);
-        let vis = reduce_owned(&exec, n, |i| self.visits[i]);
+        let len = self.pad.len();
+        let base = self.pad.w;
+        let exec = Exec::for_len(len);
+        let nf = self.n_active() as f64;
+        let (u, qd) = (&self.u[base..base + len], &self.qd[base..base + len]);
+        let (var, visits) = (&self.var[base..base + len], &self.visits[base..base + len]);
+        let lam = reduce_owned(&exec, len, |i| {
+            if qd[i] > 0.0 {
+                clamp_u(u[i]).exp()
+            } else {
+                0.0
+            }
+        });
+        let var = reduce_owned(&exec, len, |i| if qd[i] > 0.0 { var[i] } else { 0.0 });
+        let vis = reduce_owned(&exec, len, |i| visits[i]);
         (lam / nf, var / nf, vis / nf)
     }
 
@@ -532,14 +830,20 @@ impl Belief {
         let (gy, gx) = self.shape();
         check_shape("y", y.len(), gy, gx)?;
         check_shape("exposure", e.len(), gy, gx)?;
-        for (k, &v) in y.iter().enumerate() {
-            if !(v.is_finite() && v >= 0.0) {
-                return Err(Error::bad_value(
-                    "y",
-                    "counts must be finite and >= 0",
-                    k,
-                    v,
-                ));
+        // Branch-free scan first, then locate the offending cell.
+        let ok = y
+            .iter()
+            .fold(true, |ok, &v| ok & (0.0..f64::INFINITY).contains(&v));
+        if !ok {
+            for (k, &v) in y.iter().enumerate() {
+                if !(v.is_finite() && v >= 0.0) {
+                    return Err(Error::bad_value(
+                        "y",
+                        "counts must be finite and >= 0",
+                        k,
+                        v,
+                    ));
+                }
             }
         }
         Ok(())
@@ -549,8 +853,11 @@ impl Belief {
     /// sums `Y`, `E` (`y` and `e` are only validated); instant mode: with `y` and `e`.
     pub fn log_posterior(&self, y: &[f64], e: &[bool]) -> Result<f64> {
         self.check_obs(y, e)?;
+        let u = self.u_active();
         match self.params.likelihood {
-            Likelihood::Cumulative => log_posterior(&self.q, &self.u, &self.counts, &self.exposure),
+            Likelihood::Cumulative => {
+                log_posterior(&self.q, &u, &self.counts_active(), &self.exposure_active())
+            }
             Likelihood::Instant => {
                 let (a, b): (Vec<f64>, Vec<f64>) = self
                     .grid
@@ -565,7 +872,7 @@ impl Belief {
                         (ek * y.get(k).copied().unwrap_or(0.0), ek)
                     })
                     .unzip();
-                log_posterior(&self.q, &self.u, &a, &b)
+                log_posterior(&self.q, &u, &a, &b)
             }
         }
     }
@@ -584,50 +891,63 @@ impl Belief {
         let (gy, gx) = self.shape();
         check_shape("var_pred_out", var_pred_out.len(), gy, gx)?;
         check_shape("var_post_out", var_post_out.len(), gy, gx)?;
-        let n = self.n_active();
-        let exec = Exec::for_len(n);
+        let (w, len) = (self.pad.w, self.pad.len());
+        let exec = Exec::for_len(len);
         let p = self.params.clone();
         let cumulative = p.likelihood == Likelihood::Cumulative;
 
-        // Gather the observation, step 1 (variance predict), likelihood sums.
+        // Gather the observation, step 1 (variance predict), likelihood sums; row by row, the
+        // ring columns keep their constant values.
         {
-            let active = self.grid.active();
-            let Scratch {
-                e: se,
-                y: sy,
-                partials,
-                ..
-            } = &mut self.scratch;
-            let (var, counts, exposure) = (&mut self.var, &mut self.counts, &mut self.exposure);
+            let mask = self.grid.mask();
+            let Scratch { e: se, ey, .. } = &mut self.scratch;
+            let se = &mut se[w..w + len];
+            let ey = &mut ey[w..w + len];
+            let var = &mut self.var[w..w + len];
+            let counts = &mut self.counts[w..w + len];
+            let exposure = &mut self.exposure[w..w + len];
             let grow = 1.0 + p.gamma_v;
-            for_chunks!(
+            let s2max = p.sigma2_max;
+            for_rows!(
                 exec,
-                n,
-                partials,
-                (se, sy, var, counts, exposure),
-                |lo: usize,
+                w,
+                (se, ey, var, counts, exposure),
+                |iy: usize,
                  se: &mut [f64],
-                 sy: &mut [f64],
+                 ey: &mut [f64],
                  var: &mut [f64],
                  counts: &mut [f64],
                  exposure: &mut [f64]| {
-                    for j in 0..se.len() {
-                        let k = active[lo + j];
-                        let ek = if e[k] { 1.0 } else { 0.0 };
-                        let yk = y[k];
-                        se[j] = ek;
-                        sy[j] = yk;
-                        var[j] = (var[j] * grow).min(p.sigma2_max);
+                    let lo = iy * gx;
+                    let (Some(er), Some(yr), Some(mr)) = (
+                        e.get(lo..lo + gx),
+                        y.get(lo..lo + gx),
+                        mask.get(lo..lo + gx),
+                    ) else {
+                        return;
+                    };
+                    let cells = 1..gx + 1;
+                    let (se, ey, var) = (
+                        &mut se[cells.clone()],
+                        &mut ey[cells.clone()],
+                        &mut var[cells.clone()],
+                    );
+                    let (counts, exposure) = (&mut counts[cells.clone()], &mut exposure[cells]);
+                    for ix in 0..gx {
+                        let ek = if er[ix] & mr[ix] { 1.0 } else { 0.0 };
+                        let eyk = ek * yr[ix];
+                        se[ix] = ek;
+                        ey[ix] = eyk;
+                        var[ix] = (var[ix] * grow).min(s2max);
                         if cumulative {
-                            counts[j] += ek * yk;
-                            exposure[j] += ek;
+                            counts[ix] += eyk;
+                            exposure[ix] += ek;
                         }
                     }
-                    0.0
                 }
             );
         }
-        self.scatter_into(var_pred_out);
+        self.pad.copy_out(&exec, &self.var, var_pred_out);
 
         // Step 2: Newton.
         for _ in 0..p.n_newton {
@@ -639,230 +959,257 @@ impl Belief {
             let Scratch {
                 e: se, partials, ..
             } = &mut self.scratch;
-            let se = &*se;
-            let u = &self.u;
-            let (var, visits, staleness) = (&mut self.var, &mut self.visits, &mut self.staleness);
+            let se = &se[w..w + len];
+            let u = &self.u[w..w + len];
+            let qd = &self.qd[w..w + len];
+            let var = &mut self.var[w..w + len];
+            let visits = &mut self.visits[w..w + len];
+            let staleness = &mut self.staleness[w..w + len];
             for_chunks!(
                 exec,
-                n,
-                partials,
+                len,
+                &mut partials[..],
                 (var, visits, staleness),
                 |lo: usize, var: &mut [f64], visits: &mut [f64], staleness: &mut [f64]| {
-                    for j in 0..var.len() {
-                        let i = lo + j;
-                        let ei = se[i];
+                    let n = var.len();
+                    let (visits, staleness) = (&mut visits[..n], &mut staleness[..n]);
+                    let (se, u, qd) = (&se[lo..lo + n], &u[lo..lo + n], &qd[lo..lo + n]);
+                    for j in 0..n {
+                        let ei = se[j];
                         if ei > 0.0 {
-                            let lam = clamp_u(u[i]).exp();
+                            let lam = clamp_u(u[j]).exp();
                             var[j] = (1.0 / (lam + p.tau + 4.0 * p.beta))
                                 .max(p.sigma2_min)
                                 .min(p.sigma2_max);
                             staleness[j] = 0.0;
                         }
                         visits[j] += ei;
-                        staleness[j] += 1.0;
+                        staleness[j] += if qd[j] > 0.0 { 1.0 } else { 0.0 };
                     }
                     0.0
                 }
             );
         }
-        self.scatter_into(var_post_out);
+        self.pad.copy_out(&exec, &self.var, var_post_out);
         Ok(())
-    }
-
-    /// Writes the stored variance on the full grid into `out` (`sigma2_max` outside `G`).
-    fn scatter_into(&mut self, out: &mut [f64]) {
-        let n_cells = self.grid.n_cells();
-        let exec = Exec::for_len(n_cells);
-        let index_of = self.grid.index_of();
-        let var = &self.var;
-        let outside = self.params.sigma2_max;
-        let partials = &mut self.scratch.partials_cells;
-        for_chunks!(
-            exec,
-            n_cells,
-            partials,
-            (out),
-            |lo: usize, out: &mut [f64]| {
-                for (j, o) in out.iter_mut().enumerate() {
-                    let idx = index_of[lo + j];
-                    *o = if idx == NOT_ACTIVE { outside } else { var[idx] };
-                }
-                0.0
-            }
-        );
     }
 
     /// One Newton iteration: gradient and Hessian at `u`, solve `H d = g`, `u += d`, clamp.
     fn newton_iteration(&mut self, exec: &Exec, cumulative: bool) -> Result<()> {
-        let n = self.n_active();
-        let q = &self.q;
-        let qdiag = q.diag();
-        let c_self = q.c_self();
+        let (w, len) = (self.pad.w, self.pad.len());
+        let beta = self.params.beta;
+        let tol = match self.params.solver {
+            Solver::PcgTol { tol, .. } => Some(tol),
+            _ => None,
+        };
         let Scratch {
             e: se,
-            y: sy,
-            hs,
-            m,
+            ey,
+            hd,
+            mi,
             r,
-            z,
             p,
             ap,
             d,
             partials,
-            ..
+            partials2,
+            cx,
+            cm,
         } = &mut self.scratch;
-        let (u, counts, exposure) = (&self.u, &self.counts, &self.exposure);
-        let (se, sy) = (&*se, &*sy);
+        let (a, b) = if cumulative {
+            (&self.counts, &self.exposure)
+        } else {
+            (&*ey, &*se)
+        };
+        let (a, b, qd) = (&a[w..w + len], &b[w..w + len], &self.qd[w..w + len]);
+        let u_all = &self.u[..];
 
-        // Gradient, Hessian diagonal, CG initialisation (r = g, z = r/M, p = z, d = 0).
-        for_chunks!(
-            exec,
-            n,
-            partials,
-            (hs, m, r, z, p, d),
-            |lo: usize,
-             hs: &mut [f64],
-             m: &mut [f64],
-             r: &mut [f64],
-             z: &mut [f64],
-             p: &mut [f64],
-             d: &mut [f64]| {
-                let len = hs.len();
-                let (m, r, z, p, d) = (
-                    &mut m[..len],
-                    &mut r[..len],
-                    &mut z[..len],
-                    &mut p[..len],
-                    &mut d[..len],
-                );
-                chunk_sum(len, |j| {
-                    let i = lo + j;
-                    let lam = clamp_u(u[i]).exp();
-                    let qu = q.row_dot(c_self, i, u);
-                    let (w, g) = if cumulative {
-                        let w = exposure[i] * lam;
-                        (w, counts[i] - w - qu)
-                    } else {
-                        (se[i] * lam, se[i] * (sy[i] - lam) - qu)
-                    };
-                    hs[j] = w + c_self;
-                    let mj = w + qdiag[i];
-                    m[j] = mj;
-                    r[j] = g;
-                    let zj = g / mj;
-                    z[j] = zj;
-                    p[j] = zj;
-                    d[j] = 0.0;
-                    g * zj
-                })
+        // Gradient, Hessian diagonal, CG initialisation (r = g, p = z = r / M).
+        let [mut rz, gg] = {
+            let (hd, mi, r, p) = (
+                &mut hd[w..w + len],
+                &mut mi[w..w + len],
+                &mut r[w..w + len],
+                &mut p[w..w + len],
+            );
+            macro_rules! init {
+                ($tol:expr) => {
+                    for_chunks!(
+                        exec,
+                        len,
+                        &mut partials2[..],
+                        (hd, mi, r, p),
+                        |lo: usize,
+                         hd: &mut [f64],
+                         mi: &mut [f64],
+                         r: &mut [f64],
+                         p: &mut [f64]| {
+                            let n = hd.len();
+                            init_chunk::<{ $tol }>(
+                                w,
+                                beta,
+                                &u_all[lo..lo + n + 2 * w],
+                                &a[lo..lo + n],
+                                &b[lo..lo + n],
+                                &qd[lo..lo + n],
+                                hd,
+                                mi,
+                                r,
+                                p,
+                            )
+                        }
+                    )
+                };
             }
-        );
-        let mut rz = sum_partials(partials);
+            if tol.is_some() {
+                init!(true);
+            } else {
+                init!(false);
+            }
+            sum_partials2(partials2)
+        };
 
+        let mut d_valid = false;
         match self.params.solver {
             Solver::Cholesky => {
-                d.copy_from_slice(r);
+                for (i, &k) in self.pad.of_active.iter().enumerate() {
+                    if let (Some(x), Some(m)) = (cx.get_mut(i), cm.get_mut(i)) {
+                        *x = r.get(k).copied().unwrap_or(0.0);
+                        *m = hd.get(k).copied().unwrap_or(0.0);
+                    }
+                }
                 match self.chol.as_mut() {
-                    Some(chol) => chol.solve(q.diag_positions(), m, d)?,
+                    Some(chol) => chol.solve(self.q.diag_positions(), cm, cx)?,
                     None => return Err(Error::Solver("Cholesky state missing".into())),
                 }
+                for (&k, &x) in self.pad.of_active.iter().zip(cx.iter()) {
+                    if let Some(dk) = d.get_mut(k) {
+                        *dk = x;
+                    }
+                }
+                d_valid = true;
             }
             Solver::Pcg | Solver::PcgTol { .. } => {
-                let (iters, tol) = match self.params.solver {
-                    Solver::PcgTol { tol, max_iter } => (max_iter, Some(tol)),
-                    _ => (self.params.n_pcg, None),
+                let iters = match self.params.solver {
+                    Solver::PcgTol { max_iter, .. } => max_iter,
+                    _ => self.params.n_pcg,
                 };
-                let g_norm = match tol {
-                    Some(_) => reduce(exec, n, partials, |i| r[i] * r[i]).sqrt(),
-                    None => 0.0,
-                };
-                let beta_q = q.beta();
-                for _ in 0..iters {
+                let g_norm = gg.sqrt();
+                let (hd, mi) = (&hd[w..w + len], &mi[w..w + len]);
+                for k in 0..iters {
                     if rz == 0.0 {
                         break;
                     }
                     // ap = H p, partial dot(p, ap).
                     {
-                        let (p, hs) = (&*p, &*hs);
-                        let nbr = q.neighbours();
-                        for_chunks!(exec, n, partials, (ap), |lo: usize, ap: &mut [f64]| {
-                            let len = ap.len();
-                            let (pc, hc, nc) =
-                                (&p[lo..lo + len], &hs[lo..lo + len], &nbr[lo..lo + len]);
-                            chunk_sum(len, |j| {
-                                let [n0, n1, n2, n3] = nc[j];
-                                let v = hc[j] * pc[j]
-                                    - beta_q
-                                        * (p[n0 as usize]
-                                            + p[n1 as usize]
-                                            + p[n2 as usize]
-                                            + p[n3 as usize]);
-                                ap[j] = v;
-                                pc[j] * v
-                            })
-                        });
+                        let p_all = &p[..];
+                        let ap = &mut ap[w..w + len];
+                        for_chunks!(
+                            exec,
+                            len,
+                            &mut partials[..],
+                            (ap),
+                            |lo: usize, ap: &mut [f64]| {
+                                let n = ap.len();
+                                matvec_chunk(
+                                    w,
+                                    beta,
+                                    &p_all[lo..lo + n + 2 * w],
+                                    &hd[lo..lo + n],
+                                    ap,
+                                )
+                            }
+                        );
                     }
                     let pap = sum_partials(partials);
                     if pap == 0.0 || !pap.is_finite() {
                         break;
                     }
                     let alpha = rz / pap;
-                    // d += alpha p; r -= alpha ap; z = r / M; partial dot(r, z).
+                    // d += alpha p; r -= alpha ap; partial dot(r, M^-1 r) (and dot(r, r)).
                     {
-                        let (p, ap, m) = (&*p, &*ap, &*m);
-                        for_chunks!(
-                            exec,
-                            n,
-                            partials,
-                            (d, r, z),
-                            |lo: usize, d: &mut [f64], r: &mut [f64], z: &mut [f64]| {
-                                let len = d.len();
-                                let (r, z) = (&mut r[..len], &mut z[..len]);
-                                let (pc, apc, mc) =
-                                    (&p[lo..lo + len], &ap[lo..lo + len], &m[lo..lo + len]);
-                                chunk_sum(len, |j| {
-                                    d[j] += alpha * pc[j];
-                                    let rj = r[j] - alpha * apc[j];
-                                    r[j] = rj;
-                                    let zj = rj / mc[j];
-                                    z[j] = zj;
-                                    rj * zj
-                                })
-                            }
-                        );
+                        let (pc, apc) = (&p[w..w + len], &ap[w..w + len]);
+                        let (d, r) = (&mut d[w..w + len], &mut r[w..w + len]);
+                        macro_rules! update {
+                            ($first:expr, $tol:expr) => {
+                                for_chunks!(
+                                    exec,
+                                    len,
+                                    &mut partials2[..],
+                                    (d, r),
+                                    |lo: usize, d: &mut [f64], r: &mut [f64]| {
+                                        let n = d.len();
+                                        update_chunk::<{ $first }, { $tol }>(
+                                            alpha,
+                                            &pc[lo..lo + n],
+                                            &apc[lo..lo + n],
+                                            &mi[lo..lo + n],
+                                            d,
+                                            r,
+                                        )
+                                    }
+                                )
+                            };
+                        }
+                        match (k == 0, tol.is_some()) {
+                            (true, true) => update!(true, true),
+                            (true, false) => update!(true, false),
+                            (false, true) => update!(false, true),
+                            (false, false) => update!(false, false),
+                        }
                     }
-                    let rz_new = sum_partials(partials);
+                    d_valid = true;
+                    let [rz_new, rr] = sum_partials2(partials2);
                     if let Some(tol) = tol {
-                        let r = &*r;
-                        let r_norm = reduce(exec, n, partials, |i| r[i] * r[i]).sqrt();
-                        if r_norm <= tol * g_norm {
+                        if rr.sqrt() <= tol * g_norm {
                             break;
                         }
                     }
+                    if k + 1 == iters {
+                        break; // p is not needed any more
+                    }
                     let beta_cg = rz_new / rz;
                     {
-                        let z = &*z;
-                        for_chunks!(exec, n, partials, (p), |lo: usize, p: &mut [f64]| {
-                            for (j, pj) in p.iter_mut().enumerate() {
-                                *pj = z[lo + j] + beta_cg * *pj;
+                        let rc = &r[w..w + len];
+                        let pm = &mut p[w..w + len];
+                        for_chunks!(
+                            exec,
+                            len,
+                            &mut partials[..],
+                            (pm),
+                            |lo: usize, pm: &mut [f64]| {
+                                let n = pm.len();
+                                let (rc, mc) = (&rc[lo..lo + n], &mi[lo..lo + n]);
+                                for ((pj, &rj), &mj) in pm.iter_mut().zip(rc).zip(mc) {
+                                    *pj = rj * mj + beta_cg * *pj;
+                                }
+                                0.0
                             }
-                            0.0
-                        });
+                        );
                     }
                     rz = rz_new;
                 }
             }
         }
 
-        // u += d, clamp.
-        let d = &*d;
-        let u = &mut self.u;
-        for_chunks!(exec, n, partials, (u), |lo: usize, u: &mut [f64]| {
-            for (j, uj) in u.iter_mut().enumerate() {
-                *uj = clamp_u(*uj + d[lo + j]);
-            }
-            0.0
-        });
+        // u += d, clamp (nothing to do when no update of d ran: d = 0).
+        if d_valid {
+            let d = &d[w..w + len];
+            let u = &mut self.u[w..w + len];
+            for_chunks!(
+                exec,
+                len,
+                &mut partials[..],
+                (u),
+                |lo: usize, u: &mut [f64]| {
+                    let n = u.len();
+                    for (uj, &dj) in u.iter_mut().zip(&d[lo..lo + n]) {
+                        *uj = clamp_u(*uj + dj);
+                    }
+                    0.0
+                }
+            );
+        }
         Ok(())
     }
 }

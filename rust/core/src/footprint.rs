@@ -51,12 +51,6 @@ pub(crate) fn disc_rows(grid: &GridRef<'_>, w: &Point2<f64>, r: f64) -> Option<(
     axis_range(w.y, r, grid.delta(), grid.gy())
 }
 
-/// Columns `[lo, hi]` that may hold cells of the disc (a superset), or `None`.
-#[inline]
-pub(crate) fn disc_cols(grid: &GridRef<'_>, w: &Point2<f64>, r: f64) -> Option<(usize, usize)> {
-    axis_range(w.x, r, grid.delta(), grid.gx())
-}
-
 /// Largest coordinate (in cells) for which the estimate of [`disc_span`] is trusted.
 const FAST_MAX_COORD: f64 = 1e5;
 /// Largest radius (in cells) for which the estimate is trusted.
@@ -97,19 +91,48 @@ pub(crate) fn disc_span(
     if dy2 > rr {
         return None;
     }
-    let gx = grid.gx();
-    let last = gx - 1;
+    span_at(grid, w, rr, cy, (rr - dy2).sqrt())
+}
+
+/// The rest of [`disc_span`] for row centre `cy`, given `h = sqrt(rr - (cy - w.y)^2)` (the row
+/// must meet the disc, `(cy - w.y)^2 <= rr`). Split off so that callers with many discs on the
+/// same rows can share `h`.
+#[inline]
+pub(crate) fn span_at(
+    grid: &GridRef<'_>,
+    w: &Point2<f64>,
+    rr: f64,
+    cy: f64,
+    h: f64,
+) -> Option<(usize, usize)> {
+    span_at_with(grid, w, rr, cy, h, disc_is_sane(grid, w, rr))
+}
+
+/// The parts of the fast-path condition of [`span_at`] that depend on the disc only.
+#[inline(always)]
+pub(crate) fn disc_is_sane(grid: &GridRef<'_>, w: &Point2<f64>, rr: f64) -> bool {
     let inv = grid.inv_delta();
-    let h = (rr - dy2).sqrt();
-    let a = (w.x - h) * inv - 0.5;
-    let b = (w.x + h) * inv - 0.5;
-    let hc = h * inv;
-    let sane = hc > FAST_MIN_HALF
-        && rr * inv * inv < FAST_MAX_RADIUS * FAST_MAX_RADIUS
+    rr * inv * inv < FAST_MAX_RADIUS * FAST_MAX_RADIUS
         && (w.x * inv).abs() < FAST_MAX_COORD
         && (w.y * inv).abs() < FAST_MAX_COORD
-        && (gx as f64) < FAST_MAX_COORD;
-    if sane {
+        && (grid.gx() as f64) < FAST_MAX_COORD
+}
+
+/// [`span_at`] with `sane = disc_is_sane(grid, w, rr)` computed once per disc.
+#[inline(always)]
+pub(crate) fn span_at_with(
+    grid: &GridRef<'_>,
+    w: &Point2<f64>,
+    rr: f64,
+    cy: f64,
+    h: f64,
+    sane: bool,
+) -> Option<(usize, usize)> {
+    let last = grid.gx() - 1;
+    let inv = grid.inv_delta();
+    let a = (w.x - h) * inv - 0.5;
+    let b = (w.x + h) * inv - 0.5;
+    if sane && h * inv > FAST_MIN_HALF {
         // ceil(a) and floor(b), and how far a and b are from the integers around them.
         let (fa, fb) = (floor_i(a), floor_i(b));
         let (ra, rb) = (a - fa as f64, b - fb as f64);
@@ -123,6 +146,22 @@ pub(crate) fn disc_span(
             };
         }
     }
+    span_exact_at(grid, w, rr, cy, a, b)
+}
+
+/// The exact search of [`span_at`] (when the estimate `a, b` is not trusted).
+#[inline(never)]
+fn span_exact_at(
+    grid: &GridRef<'_>,
+    w: &Point2<f64>,
+    rr: f64,
+    cy: f64,
+    a: f64,
+    b: f64,
+) -> Option<(usize, usize)> {
+    let gx = grid.gx();
+    let last = gx - 1;
+    let inv = grid.inv_delta();
     let test = |ix: usize| within(grid.centre_x(ix), cy, w, rr);
     // Seed: the column nearest to w.x (or a neighbour, if the estimate is off by one).
     let ic = clamp_index(est(w.x * inv), gx);

@@ -142,10 +142,6 @@ impl Precision {
         &self.diag_pos
     }
 
-    pub(crate) fn neighbours(&self) -> &[[u32; 4]] {
-        &self.nbr
-    }
-
     /// `(Q x)_i` for one active cell, with `x` of length [`Precision::n`].
     ///
     /// Computed as `(tau + 4 beta) x_i - beta * (x_up + x_left + x_right + x_down)` where a missing

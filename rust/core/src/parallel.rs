@@ -2,8 +2,9 @@
 //!
 //! **Thread-count independence.** Every reduction (dot products, sums, means) is computed the same
 //! way whatever the number of threads: the vector is cut into chunks of [`CHUNK`] elements, each
-//! chunk's partial sum is accumulated sequentially in element order, and the partials are then
-//! added sequentially in chunk order. Elementwise loops and the matvec write each output element
+//! chunk's partial sum is accumulated in element order into `LANES` lanes (element `j` of the
+//! chunk into lane `j % LANES`, so LLVM can vectorise), the lanes are added in lane order, and
+//! the chunk partials are then added sequentially in chunk order. Elementwise loops and the matvec write each output element
 //! independently. So results are bit-identical for every thread count, serial or parallel.
 //!
 //! **Pool.** The pool is never rayon's global pool. It is built lazily on first use with
@@ -135,7 +136,7 @@ macro_rules! for_chunks {
     ($exec:expr, $len:expr, $partials:expr, ($($buf:ident),+), $kernel:expr) => {{
         let kernel = $kernel;
         let len: usize = $len;
-        let partials: &mut [f64] = $partials;
+        let partials = $partials;
         match $exec.pool() {
             None => {
                 for (ci, part) in partials.iter_mut().enumerate() {
@@ -171,11 +172,7 @@ pub(crate) fn reduce(
     let kernel = |ci: usize| {
         let lo = ci * CHUNK;
         let hi = usize::min(lo + CHUNK, len);
-        let mut s = 0.0;
-        for i in lo..hi {
-            s += f(i);
-        }
-        s
+        chunk_sum(hi - lo, |j| f(lo + j))
     };
     match exec.pool() {
         None => {
@@ -202,13 +199,95 @@ pub(crate) fn reduce_owned(exec: &Exec, len: usize, f: impl Fn(usize) -> f64 + S
     reduce(exec, len, &mut partials, f)
 }
 
-/// Sequential sum of `f(j)` for `j` in `0..len`, called in increasing `j`: the partial sum of
-/// one chunk. (A 4-lane variant was measured slower here: the kernels are load-bound.)
+/// Number of accumulator lanes inside a chunk (element `j` of a chunk goes to lane `j % LANES`).
+pub(crate) const LANES: usize = 4;
+
+/// Adds the lanes in lane order (fixed, so results do not depend on anything but the data).
+#[inline(always)]
+pub(crate) fn combine(acc: &[f64; LANES]) -> f64 {
+    acc.iter().fold(0.0, |s, &a| s + a)
+}
+
+/// The partial sum of one chunk: `f(j)` for `j` in `0..len` in increasing `j`, accumulated into
+/// [`LANES`] lanes (`j % LANES`) that are then added in lane order. Fixed for a given chunk, so
+/// still independent of the thread count, and the lanes let LLVM vectorise the loop.
 #[inline(always)]
 pub(crate) fn chunk_sum(len: usize, mut f: impl FnMut(usize) -> f64) -> f64 {
-    let mut s = 0.0;
-    for j in 0..len {
-        s += f(j);
+    let mut acc = [0.0; LANES];
+    let mut base = 0;
+    while base + LANES <= len {
+        for (l, a) in acc.iter_mut().enumerate() {
+            *a += f(base + l);
+        }
+        base += LANES;
     }
-    s
+    for (a, j) in acc.iter_mut().zip(base..len) {
+        *a += f(j);
+    }
+    combine(&acc)
 }
+
+/// Adds two-component chunk partials in chunk order.
+#[inline]
+pub(crate) fn sum_partials2(partials: &[[f64; 2]]) -> [f64; 2] {
+    partials
+        .iter()
+        .fold([0.0, 0.0], |acc, p| [acc[0] + p[0], acc[1] + p[1]])
+}
+
+/// Runs `kernel(row, rows...)` over the rows (`row_len` elements each) of equally long mutable
+/// buffers, serially or on the pool as `exec` says. For elementwise loops only (no reduction).
+macro_rules! for_rows {
+    ($exec:expr, $row_len:expr, ($($buf:ident),+), $kernel:expr) => {{
+        let kernel = $kernel;
+        let row_len: usize = $row_len;
+        #[allow(unused_parens)]
+        let () = match $exec.pool() {
+            None => {
+                for (iy, ($($buf),+)) in
+                    $crate::parallel::multizip!($($buf.chunks_exact_mut(row_len)),+).enumerate()
+                {
+                    kernel(iy, $($buf),+);
+                }
+            }
+            Some(pool) => {
+                use rayon::prelude::*;
+                pool.install(|| {
+                    ($($buf.par_chunks_exact_mut(row_len)),+)
+                        .into_par_iter()
+                        .with_min_len(4)
+                        .enumerate()
+                        .for_each(|(iy, ($($buf),+))| kernel(iy, $($buf),+));
+                });
+            }
+        };
+    }};
+}
+pub(crate) use for_rows;
+
+/// Zips serial iterators into tuples `(a, b, c, ...)` (flat, like rayon's multizip).
+macro_rules! multizip {
+    ($a:expr) => {
+        $a
+    };
+    ($a:expr, $b:expr) => {
+        $a.zip($b)
+    };
+    ($a:expr, $b:expr, $c:expr) => {
+        $a.zip($b).zip($c).map(|((a, b), c)| (a, b, c))
+    };
+    ($a:expr, $b:expr, $c:expr, $d:expr) => {
+        $a.zip($b)
+            .zip($c)
+            .zip($d)
+            .map(|(((a, b), c), d)| (a, b, c, d))
+    };
+    ($a:expr, $b:expr, $c:expr, $d:expr, $e:expr) => {
+        $a.zip($b)
+            .zip($c)
+            .zip($d)
+            .zip($e)
+            .map(|((((a, b), c), d), e)| (a, b, c, d, e))
+    };
+}
+pub(crate) use multizip;

@@ -4,13 +4,16 @@
 //! `clip(p + l * d_max * d, bounds)`, `l = 1..L`; the path observes the union of the waypoints'
 //! footprints (each cell once) and scores
 //! `sum_c (1 / (1 + n_c) + omega_s * min(s_c / s_max, 1)) * var_c`, summed in ascending flat
-//! index order. The union is scanned row by row: each waypoint's disc covers one column interval
-//! per row, the intervals are merged, so no per-cell scratch is needed.
+//! index order. The union is built row by row as a bitmap over the agent's window (the
+//! bounding box of all its discs): each waypoint's disc covers one column interval per row
+//! (found with the exact test of [`crate::footprint`]), the intervals are OR-ed in, and the
+//! weights of the set bits are added in ascending order. Row half-widths are shared by the
+//! discs on the same `y`, the weights are computed once per agent over the window.
 
 use nalgebra::{Point2, Vector2};
 
 use crate::error::{check_nonneg, check_positive, check_shape, Error, Result};
-use crate::footprint::{check_point, disc_cols, disc_rows, disc_span};
+use crate::footprint::{check_point, disc_is_sane, disc_rows, span_at_with};
 use crate::grid::GridRef;
 
 /// The candidate directions, in this order (not normalised).
@@ -136,60 +139,52 @@ pub fn waypoint(
     Point2::new(x, y)
 }
 
-/// Per-cell weight `(1 / (1 + n_c) + omega_s * min(s_c / s_max, 1)) * var_c`, and whether the
-/// three values are valid (finite and `>= 0`).
-#[inline(always)]
-fn weight(f: &PathMiFields<'_>, prm: &PathMiParams, k: usize) -> (f64, bool) {
-    let (v, n, s) = (
-        f.var.get(k).copied().unwrap_or(f64::NAN),
-        f.visits.get(k).copied().unwrap_or(f64::NAN),
-        f.staleness.get(k).copied().unwrap_or(f64::NAN),
-    );
-    let ok = (0.0..f64::INFINITY).contains(&v)
-        & (0.0..f64::INFINITY).contains(&n)
-        & (0.0..f64::INFINITY).contains(&s);
-    (
-        (1.0 / (1.0 + n) + prm.omega_s * (s / prm.s_max).min(1.0)) * v,
-        ok,
-    )
-}
-
 /// Reusable buffers of the scoring loop.
 struct Work {
     /// Waypoints of the agent's 8 paths, `8 * L`, direction-major.
     waypoints: Vec<Point2<f64>>,
-    /// Row range of each waypoint's disc (`None`: misses the grid).
-    rows: Vec<Option<(usize, usize)>>,
+    /// Distinct waypoint `y` values of the agent (discs on the same `y` share their row
+    /// half-widths), and the key of each waypoint into it.
+    ys: Vec<f64>,
+    ykey: Vec<usize>,
+    /// Per distinct `y`: the row range its discs may touch and where its half-widths start.
+    yrows: Vec<Option<(usize, usize)>>,
+    yoff: Vec<usize>,
+    /// Half-width `sqrt(r^2 - dy^2)` of the disc in each row of the range (`-1`: row missed).
+    hs: Vec<f64>,
     /// Column span of every waypoint's disc in each row of its row range, flat (an empty span is
     /// stored as `(1, 0)`), and where each waypoint's spans start.
     wspans: Vec<(usize, usize)>,
     wspan_off: Vec<usize>,
-    /// The spans of one row, sorted.
-    spans: Vec<(usize, usize)>,
-    /// Weights over the agent's bounding box (0 outside `G`).
+    /// Bitmap of the covered columns of one row of the window.
+    bits: Vec<u64>,
+    /// Weights over the agent's window (0 outside `G`).
     weights: Vec<f64>,
+    /// Fixed-point prefix sums of the weights per window row (`bw + 1` per row).
+    prefix: Vec<i128>,
     /// Set when a value read is invalid (negative, NaN or infinite).
     bad: bool,
 }
 
-/// The agent's bounding box of cells any of its paths can read: `(y0, y1, x0, x1)`.
-fn agent_bbox(grid: &GridRef<'_>, work: &Work, r: f64) -> Option<(usize, usize, usize, usize)> {
-    let mut bb: Option<(usize, usize, usize, usize)> = None;
-    for (w, rows) in work.waypoints.iter().zip(&work.rows) {
-        let Some((y0, y1)) = *rows else { continue };
-        let Some((x0, x1)) = disc_cols(grid, w, r) else {
-            continue;
-        };
-        bb = Some(match bb {
-            None => (y0, y1, x0, x1),
-            Some((a, b, c, d)) => (a.min(y0), b.max(y1), c.min(x0), d.max(x1)),
-        });
+/// Sets bits `a..=b` of a multi-word bitmap.
+#[inline]
+fn set_bits(bits: &mut [u64], a: usize, b: usize) {
+    let (wa, wb) = (a / 64, b / 64);
+    for (wi, word) in bits.iter_mut().enumerate().take(wb + 1).skip(wa) {
+        let lo = if wi == wa { a % 64 } else { 0 };
+        let hi = if wi == wb { b % 64 } else { 63 };
+        *word |= (u64::MAX >> (63 - hi)) & (u64::MAX << lo);
     }
-    bb
 }
 
 /// Scores of one agent's 8 paths, appended to `out`; `work.bad` is set when a value read is
 /// invalid.
+///
+/// Each disc's covered columns per row come from [`span_at`] (the exact test of
+/// [`crate::footprint`]); the union of a path's discs is a bitmap per row of the agent's window
+/// (the bounding box of all spans), and the weights of its set bits are added in ascending
+/// column order, rows ascending: exactly the cells of the union, each once, in ascending flat
+/// index order (cells outside `G` weigh `+0.0`, which leaves the non-negative sum unchanged).
 fn agent_scores(
     grid: &GridRef<'_>,
     f: &PathMiFields<'_>,
@@ -201,123 +196,238 @@ fn agent_scores(
 ) {
     let r = prm.r_c;
     let rr = r * r;
-    let (gx, mask) = (grid.gx(), grid.mask());
+    let gx = grid.gx();
     work.waypoints.clear();
     for dir in &DIRECTIONS {
         work.waypoints
             .extend((1..=prm.l).map(|l| waypoint(p, dir, l, prm.d_max, b)));
     }
-    work.rows.clear();
-    work.rows
-        .extend(work.waypoints.iter().map(|w| disc_rows(grid, w, r)));
-    let Some((by0, by1, bx0, bx1)) = agent_bbox(grid, work, r) else {
+    // Row half-widths, once per distinct y.
+    work.ys.clear();
+    work.ykey.clear();
+    work.yrows.clear();
+    work.yoff.clear();
+    work.hs.clear();
+    for w in &work.waypoints {
+        let key = match work.ys.iter().position(|&y| y.to_bits() == w.y.to_bits()) {
+            Some(k) => k,
+            None => {
+                work.ys.push(w.y);
+                let rows = disc_rows(grid, w, r);
+                work.yrows.push(rows);
+                work.yoff.push(work.hs.len());
+                if let Some((a, b)) = rows {
+                    for iy in a..=b {
+                        let cy = grid.centre_y(iy);
+                        let dy2 = (cy - w.y) * (cy - w.y);
+                        work.hs
+                            .push(if dy2 > rr { -1.0 } else { (rr - dy2).sqrt() });
+                    }
+                }
+                work.ys.len() - 1
+            }
+        };
+        work.ykey.push(key);
+    }
+    // Spans of every waypoint's disc, and the window.
+    work.wspans.clear();
+    work.wspan_off.clear();
+    let mut bb: Option<(usize, usize, usize, usize)> = None;
+    for (w, &key) in work.waypoints.iter().zip(&work.ykey) {
+        work.wspan_off.push(work.wspans.len());
+        let (Some(&Some((a, b))), Some(&off)) = (work.yrows.get(key), work.yoff.get(key)) else {
+            continue;
+        };
+        let sane = disc_is_sane(grid, w, rr);
+        let hs = work.hs.get(off..off + (b - a + 1)).unwrap_or(&[]);
+        for (iy, &h) in (a..=b).zip(hs) {
+            let span = if h < 0.0 {
+                None
+            } else {
+                span_at_with(grid, w, rr, grid.centre_y(iy), h, sane)
+            };
+            match span {
+                Some((x0, x1)) => {
+                    work.wspans.push((x0, x1));
+                    bb = Some(match bb {
+                        None => (iy, iy, x0, x1),
+                        Some((y0, y1, c0, c1)) => (y0.min(iy), y1.max(iy), c0.min(x0), c1.max(x1)),
+                    });
+                }
+                None => work.wspans.push((1, 0)),
+            }
+        }
+    }
+    let Some((by0, by1, bx0, bx1)) = bb else {
         out.extend([0.0; N_DIRECTIONS]);
         return;
     };
-    work.wspans.clear();
-    work.wspan_off.clear();
-    for (w, rows) in work.waypoints.iter().zip(&work.rows) {
-        work.wspan_off.push(work.wspans.len());
-        if let Some((a, b)) = *rows {
-            for iy in a..=b {
-                work.wspans
-                    .push(disc_span(grid, w, rr, iy).unwrap_or((1, 0)));
-            }
-        }
-    }
     let bw = bx1 - bx0 + 1;
+    let bh = by1 - by0 + 1;
+    // Weights over the window, row by row (0 outside G and for invalid values).
     work.weights.clear();
-    for iy in by0..=by1 {
-        for ix in bx0..=bx1 {
-            let k = iy * gx + ix;
-            let wk = if mask.get(k).copied().unwrap_or(false) {
-                let (wk, ok) = weight(f, prm, k);
-                work.bad |= !ok;
-                wk
-            } else {
-                0.0
-            };
-            work.weights.push(wk);
+    work.weights.resize(bw * bh, 0.0);
+    let (omega, s_max) = (prm.omega_s, prm.s_max);
+    let valid = |v: f64| (0.0..f64::INFINITY).contains(&v);
+    let mut bad = false;
+    let mut w_max = 0.0f64;
+    for (iy, wrow) in (by0..=by1).zip(work.weights.chunks_exact_mut(bw)) {
+        let k0 = iy * gx + bx0;
+        let (Some(var), Some(vis), Some(st), Some(mask)) = (
+            f.var.get(k0..k0 + bw),
+            f.visits.get(k0..k0 + bw),
+            f.staleness.get(k0..k0 + bw),
+            grid.mask().get(k0..k0 + bw),
+        ) else {
+            bad = true;
+            continue;
+        };
+        for ((((wk, &v), &n), &s), &m) in wrow.iter_mut().zip(var).zip(vis).zip(st).zip(mask) {
+            let wv = (1.0 / (1.0 + n) + omega * (s / s_max).min(1.0)) * v;
+            let ok = valid(v) & valid(n) & valid(s);
+            *wk = if m & ok { wv } else { 0.0 };
+            bad |= m & !ok;
+            w_max = w_max.max(*wk); // NaN never wins; +inf does (then `exact` is off)
         }
     }
+    work.bad |= bad;
+    // Exact fixed-point prefix sums per window row: q = trunc(weight * 2^e) as an integer with
+    // the largest weight near 2^100, so any union sums exactly (order-free: paths over the same
+    // multiset of weights tie exactly) and the result is the correctly rounded sum of the q.
+    let e = fixed_point_exponent(w_max);
+    let (scale, unscale) = (pow2(e), pow2(-e));
+    work.prefix.clear();
+    work.prefix.reserve(bh * (bw + 1));
+    for wrow in work.weights.chunks_exact(bw) {
+        let mut acc: i128 = 0;
+        work.prefix.push(0);
+        for &wk in wrow {
+            acc = acc.wrapping_add(to_fixed(wk * scale));
+            work.prefix.push(acc);
+        }
+    }
+    // Per path: the union bitmap of its rows, runs of set bits summed by prefix differences
+    // (or, if a weight overflowed to infinity, by adding the weights in ascending order).
+    let exact = w_max.is_finite();
+    let nw = bw.div_ceil(64);
+    work.bits.clear();
+    work.bits.resize(nw * bh, 0);
     let Work {
-        rows,
+        yrows,
+        ykey,
         wspans,
         wspan_off,
-        spans,
+        bits,
+        prefix,
         weights,
-        bad,
         ..
     } = work;
-    // Sum of the weights of columns x0..=x1 of row iy, in ascending order. Cells outside G
-    // weigh +0.0, which leaves the (non-negative) sum unchanged, bit for bit.
-    let row_sum = |iy: usize, x0: usize, x1: usize, acc: &mut f64, bad: &mut bool| {
-        let in_box = iy >= by0 && iy <= by1 && x0 >= bx0 && x1 <= bx1;
-        let off = (iy.wrapping_sub(by0)) * bw;
-        match weights.get(off + x0.wrapping_sub(bx0)..=off + x1.wrapping_sub(bx0)) {
-            Some(ws) if in_box => {
-                for &v in ws {
-                    *acc += v;
-                }
-            }
-            // Outside the box (cannot happen: the box covers every disc): compute directly.
-            _ => {
-                for ix in x0..=x1 {
-                    let k = iy * gx + ix;
-                    if mask.get(k).copied().unwrap_or(false) {
-                        let (v, ok) = weight(f, prm, k);
-                        *bad |= !ok;
-                        *acc += v;
+    for d in 0..N_DIRECTIONS {
+        bits.fill(0);
+        let (mut ylo, mut yhi) = (usize::MAX, 0);
+        for wi in d * prm.l..(d + 1) * prm.l {
+            let Some((a, b)) = ykey.get(wi).and_then(|&k| yrows.get(k).copied().flatten()) else {
+                continue;
+            };
+            let Some(spans) = wspan_off
+                .get(wi)
+                .and_then(|&o| wspans.get(o..o + (b - a + 1)))
+            else {
+                continue;
+            };
+            for (iy, &(x0, x1)) in (a..=b).zip(spans) {
+                if x0 <= x1 {
+                    let ry = iy - by0;
+                    if let Some(row) = bits.get_mut(ry * nw..(ry + 1) * nw) {
+                        set_bits(row, x0 - bx0, x1 - bx0);
                     }
+                    ylo = ylo.min(ry);
+                    yhi = yhi.max(ry);
                 }
             }
         }
-    };
-    for (wrows, woff) in rows.chunks_exact(prm.l).zip(wspan_off.chunks_exact(prm.l)) {
+        let mut total: i128 = 0;
         let mut acc = 0.0;
-        let (mut y0, mut y1) = (usize::MAX, 0);
-        for &(a, b) in wrows.iter().flatten() {
-            y0 = y0.min(a);
-            y1 = y1.max(b);
-        }
-        for iy in y0..=y1 {
-            spans.clear();
-            for (wr, &off) in wrows.iter().zip(woff) {
-                let Some((a, b)) = *wr else { continue };
-                if iy < a || iy > b {
-                    continue;
+        for ry in ylo..=yhi {
+            let (Some(row), Some(prow), Some(wrow)) = (
+                bits.get(ry * nw..(ry + 1) * nw),
+                prefix.get(ry * (bw + 1)..(ry + 1) * (bw + 1)),
+                weights.get(ry * bw..(ry + 1) * bw),
+            ) else {
+                continue;
+            };
+            let mut add_run = |s0: usize, end: usize| {
+                if exact {
+                    let at = |c: usize| prow.get(c).copied().unwrap_or(0);
+                    total = total.wrapping_add(at(end).wrapping_sub(at(s0)));
+                } else {
+                    acc = wrow
+                        .get(s0..end)
+                        .unwrap_or(&[])
+                        .iter()
+                        .fold(acc, |a, &v| a + v);
                 }
-                let Some(&span) = wspans.get(off + (iy - a)) else {
-                    continue;
-                };
-                if span.0 > span.1 {
-                    continue;
-                }
-                // Insertion keeps the spans sorted (L is small).
-                spans.push(span);
-                let mut j = spans.len() - 1;
-                while j > 0 && spans[j - 1] > spans[j] {
-                    spans.swap(j - 1, j);
-                    j -= 1;
-                }
-            }
-            let mut merged: Option<(usize, usize)> = None;
-            for &(a, b) in spans.iter() {
-                merged = match merged {
-                    Some((lo, hi)) if a <= hi + 1 => Some((lo, hi.max(b))),
-                    Some((lo, hi)) => {
-                        row_sum(iy, lo, hi, &mut acc, bad);
-                        Some((a, b))
+            };
+            // Runs [start, end) of set bits, across words.
+            let mut start: Option<usize> = None;
+            for (wi, &word) in row.iter().enumerate() {
+                let base = wi * 64;
+                let mut pos = 0u32;
+                while pos < 64 {
+                    match start {
+                        Some(s0) => {
+                            let zeros = !word >> pos;
+                            if zeros == 0 {
+                                break; // the run goes on into the next word
+                            }
+                            pos += zeros.trailing_zeros();
+                            add_run(s0, base + pos as usize);
+                            start = None;
+                        }
+                        None => {
+                            let ones = word >> pos;
+                            if ones == 0 {
+                                break;
+                            }
+                            pos += ones.trailing_zeros();
+                            start = Some(base + pos as usize);
+                        }
                     }
-                    None => Some((a, b)),
-                };
+                }
             }
-            if let Some((lo, hi)) = merged {
-                row_sum(iy, lo, hi, &mut acc, bad);
+            if let Some(s0) = start {
+                add_run(s0, bw);
             }
         }
-        out.push(acc);
+        out.push(if exact { total as f64 * unscale } else { acc });
     }
+}
+
+/// Exponent `e` of the fixed-point scale `2^e` for weights up to `w_max`: the largest weight
+/// maps near `2^100`, so a window of up to `2^26` cells sums without overflow in `i128`.
+fn fixed_point_exponent(w_max: f64) -> i32 {
+    if !(w_max > 0.0 && w_max.is_finite()) {
+        return 0;
+    }
+    // Binary exponent of w_max (normal numbers; subnormal ones are treated as 2^-1023).
+    let ex = ((w_max.to_bits() >> 52) & 0x7ff) as i32 - 1023;
+    (100 - ex).clamp(-1000, 1000)
+}
+
+/// `2^e` for `|e| <= 1022`, exactly.
+fn pow2(e: i32) -> f64 {
+    f64::from_bits(((e.clamp(-1022, 1023) + 1023) as u64) << 52)
+}
+
+/// `trunc(x)` as an integer for `0 <= x < 2^104` (exact for integral `x`; saturating beyond,
+/// 0 for NaN or negative values).
+#[inline(always)]
+fn to_fixed(x: f64) -> i128 {
+    const TWO52: f64 = 4_503_599_627_370_496.0;
+    // i64 conversions (one instruction each); both parts are below 2^52.
+    let hi = ((x * (1.0 / TWO52)) as i64).clamp(0, 1 << 52);
+    let lo = ((x - hi as f64 * TWO52) as i64).clamp(0, 1 << 52);
+    (i128::from(hi) << 52) + i128::from(lo)
 }
 
 /// PathMI scores, `N * 8` values row-major (agent, direction in [`DIRECTIONS`] order).
@@ -342,11 +452,16 @@ pub fn pathmi_scores(
     let n_wp = N_DIRECTIONS * params.l;
     let mut work = Work {
         waypoints: Vec::with_capacity(n_wp),
-        rows: Vec::with_capacity(n_wp),
+        ys: Vec::with_capacity(n_wp),
+        ykey: Vec::with_capacity(n_wp),
+        yrows: Vec::with_capacity(n_wp),
+        yoff: Vec::with_capacity(n_wp),
+        hs: Vec::new(),
         wspans: Vec::new(),
         wspan_off: Vec::with_capacity(n_wp),
-        spans: Vec::with_capacity(params.l),
+        bits: Vec::new(),
         weights: Vec::new(),
+        prefix: Vec::new(),
         bad: false,
     };
     let mut scores = Vec::with_capacity(points.len() * N_DIRECTIONS);

@@ -221,7 +221,7 @@ fn newton_converges_to_stationary_point() {
         step(&mut b, &y, &e);
         let q = b.precision();
         let (a, bb): (Vec<f64>, Vec<f64>) = match mode {
-            Likelihood::Cumulative => (b.counts_active().to_vec(), b.exposure_active().to_vec()),
+            Likelihood::Cumulative => (b.counts_active(), b.exposure_active()),
             Likelihood::Instant => b
                 .grid()
                 .active()
@@ -230,12 +230,12 @@ fn newton_converges_to_stationary_point() {
                 .unzip(),
         };
         let mut g = vec![0.0; q.n()];
-        log_posterior_gradient(q, b.u_active(), &a, &bb, &mut g).unwrap();
+        log_posterior_gradient(q, &b.u_active(), &a, &bb, &mut g).unwrap();
         let gmax = g.iter().fold(0.0f64, |m, v| m.max(v.abs()));
         assert!(gmax < 1e-9, "{mode:?}: gradient {gmax}");
         // The Belief's own log posterior equals the public one.
         let lp = b.log_posterior(&y, &e).unwrap();
-        let lp2 = log_posterior(q, b.u_active(), &a, &bb).unwrap();
+        let lp2 = log_posterior(q, &b.u_active(), &a, &bb).unwrap();
         assert!((lp - lp2).abs() <= 1e-12 * lp.abs().max(1.0));
     }
 }
@@ -269,6 +269,7 @@ fn pcg_50_equals_cholesky() {
             step(&mut bt, &y, &e);
             // Keep them on the same iterate so each step compares one solve.
             let (uc, up, ut) = (bc.u_active(), bp.u_active(), bt.u_active());
+            let (uc, up, ut) = (&uc[..], &up[..], &ut[..]);
             let norm = uc.iter().map(|v| v * v).sum::<f64>().sqrt();
             let diff = |x: &[f64]| {
                 x.iter()

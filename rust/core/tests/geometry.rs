@@ -191,10 +191,18 @@ fn pathmi_equals_brute_force_union() {
         };
         let got = pathmi_scores(&grid, &f, &positions, &bounds, &p).unwrap();
         let want = brute_scores(&c, &positions, &bounds, &p);
-        assert_eq!(got, want, "case {t}");
+        // Same cells; the sums (exact fixed-point prefix sums) differ from the sequential
+        // brute-force sum only by the latter's rounding.
+        assert_eq!(got.len(), want.len(), "case {t}");
+        for (g, w) in got.iter().zip(&want) {
+            assert!(
+                (g - w).abs() <= 1e-12 * w.abs(),
+                "case {t}: {got:?} vs {want:?}"
+            );
+        }
         let acts = pathmi_actions(&grid, &f, &positions, &bounds, &p).unwrap();
         for (i, a) in acts.iter().enumerate() {
-            let row = &want[i * 8..i * 8 + 8];
+            let row = &got[i * 8..i * 8 + 8];
             let best = best_direction(row);
             assert!(row.iter().all(|&v| v <= row[best]));
             assert!(
