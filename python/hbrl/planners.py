@@ -11,6 +11,7 @@ core; `pathmi_scores_reference` is the NumPy transcription it is tested against.
 
 from __future__ import annotations
 
+import abc
 from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
@@ -165,17 +166,17 @@ def pathmi_actions(scores: NDArray[np.float64], positions: NDArray[np.float64],
     return _toward(first, positions)
 
 
-class Planner:
+class Planner(abc.ABC):
     """Interface of a Phase-1 planner."""
 
     name: ClassVar[str] = ""
 
-    def reset(self, env: MultiUAVEnv) -> None:
+    def reset(self, env: MultiUAVEnv) -> None:  # noqa: B027 - optional hook, default no-op
         """Called after ``env.reset``."""
 
+    @abc.abstractmethod
     def act(self, env: MultiUAVEnv) -> NDArray[np.float32]:
         """Joint action ``(2N,)`` float32 in [-1, 1] for the current state of ``env``."""
-        raise NotImplementedError  # pragma: no cover - interface
 
 
 class PathMI(Planner):
