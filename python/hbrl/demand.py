@@ -33,6 +33,10 @@ class Demand:
 
     rho_bar: NDArray[np.float64]  #: (Gy, Gx) cell-averaged normalised density in [0, 1]
 
+    def rho_bar_at(self, cells: NDArray[np.int64]) -> NDArray[np.float64]:
+        """``rho_bar`` at some cells (flat indices): what sensing needs each step."""
+        return self.rho_bar.ravel()[cells]
+
     def reset(self, rng: np.random.Generator) -> None:
         """Start an episode (draws the per-episode perturbation from ``rng``)."""
 
@@ -69,24 +73,42 @@ class GaussianHotspots(Demand):
         self._ys = (np.arange(grid.gy) * grid.delta)[:, None] + off[None, :]
         self.centres = self.base.copy()
         self.rho_max = 1.0
-        self.rho_bar = np.zeros(grid.shape)
+        self._rho_bar: NDArray[np.float64] | None = None  # the full field, made when asked for
 
     @property
     def J(self) -> int:
         return int(self.sigma.size)
 
-    def _profiles(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-        """Per-hotspot sub-sample profiles: ``px`` (J, Gx, k), ``py`` (J, Gy, k)."""
+    def _profiles(self, cols: NDArray[np.int64] | slice = slice(None),
+                  rows: NDArray[np.int64] | slice = slice(None)
+                  ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Per-hotspot sub-sample profiles of some columns and rows: ``px`` (J, cols, k),
+        ``py`` (J, rows, k)."""
         s2 = 2.0 * self.sigma[:, None, None] ** 2
-        px = np.exp(-((self._xs[None] - self.centres[:, 0, None, None]) ** 2) / s2)
-        py = np.exp(-((self._ys[None] - self.centres[:, 1, None, None]) ** 2) / s2)
+        px = np.exp(-((self._xs[cols][None] - self.centres[:, 0, None, None]) ** 2) / s2)
+        py = np.exp(-((self._ys[rows][None] - self.centres[:, 1, None, None]) ** 2) / s2)
         return px, py
 
-    def _update_rho_bar(self) -> None:
-        px, py = self._profiles()
-        # eq. (cell_density): mean over the k x k sub-grid = (mean over x) * (mean over y)
-        ax, ay = px.mean(axis=2), py.mean(axis=2)  # (J, Gx), (J, Gy)
-        self.rho_bar = np.minimum((ay.T @ ax) / self.rho_max, 1.0)
+    @property
+    def rho_bar(self) -> NDArray[np.float64]:  # type: ignore[override]
+        """Eq. (cell_density) on the whole grid: the mean over the k x k sub-grid of a separable
+        Gaussian is (mean over x) * (mean over y), so the field is ``(Gy, J) @ (J, Gx)``."""
+        if self._rho_bar is None:
+            px, py = self._profiles()
+            ax, ay = px.mean(axis=2), py.mean(axis=2)  # (J, Gx), (J, Gy)
+            self._rho_bar = np.minimum((ay.T @ ax) / self.rho_max, 1.0)
+        return self._rho_bar
+
+    def rho_bar_at(self, cells: NDArray[np.int64]) -> NDArray[np.float64]:
+        """Eq. (cell_density) at some cells only: the profiles of just their rows and columns."""
+        if self._rho_bar is not None or cells.size == 0:
+            return self.rho_bar.ravel()[cells]
+        iy, ix = np.divmod(cells, self.grid.gx)
+        ucol, col_of = np.unique(ix, return_inverse=True)
+        urow, row_of = np.unique(iy, return_inverse=True)
+        px, py = self._profiles(ucol, urow)
+        ax, ay = px.mean(axis=2), py.mean(axis=2)  # (J, cols), (J, rows)
+        return np.minimum((ay[:, row_of] * ax[:, col_of]).sum(axis=0) / self.rho_max, 1.0)
 
     def reset(self, rng: np.random.Generator) -> None:
         pert = np.clip(rng.normal(0.0, self.r_b / 5.0, size=self.base.shape), -self.r_b, self.r_b)
@@ -98,14 +120,14 @@ class GaussianHotspots(Demand):
         self.rho_max = float(full.max()) if full.size else 1.0
         if self.rho_max <= 0.0:
             self.rho_max = 1.0
-        self._update_rho_bar()
+        self._rho_bar = None
 
     def step(self, rng: np.random.Generator) -> None:
         # eq. (hotspot_drift): bounded random walk, box clip to mu^(0) +- r_b
         eps = rng.normal(size=self.centres.shape)
         self.centres = np.clip(self.centres + self.sigma_h * eps, self.base - self.r_b,
                                self.base + self.r_b)
-        self._update_rho_bar()
+        self._rho_bar = None
 
 
 class RasterDemand(Demand):

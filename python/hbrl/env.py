@@ -154,9 +154,8 @@ class MultiUAVEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         exposure[covered] = True
         # 3. eq. (observation_model): one binomial count per covered cell
         assert self.demand is not None
-        rho = self.demand.rho_bar.ravel()
         y = np.zeros(self._ncell)
-        y[covered] = self.np_random.binomial(cfg.n_s, cfg.pi_req * rho[covered])
+        y[covered] = self.np_random.binomial(cfg.n_s, cfg.pi_req * self.demand.rho_bar_at(covered))
         self._last_y = y.reshape(grid.shape)
         # 4. belief step (variance predict, Laplace/Newton, variance update)
         var_pred, var_post = self.belief.step(self._last_y, exposure.reshape(grid.shape))
