@@ -248,7 +248,7 @@ class TrainConfig(_Section):
     bc_batch_size: int = 256
     bc_learning_rate: float = 1e-3
     checkpoint_every: int = 10  #: episodes between checkpoints
-    torch_threads: int = 1  #: torch intra-op threads (the Rust pool takes the other core)
+    torch_threads: int = 0  #: torch intra-op threads; 0: all cores (env steps and updates alternate)
 
     _presets: ClassVar[dict[str, dict[str, Any]]] = {
         "paper": {},
@@ -259,8 +259,9 @@ class TrainConfig(_Section):
     def validate(self) -> None:
         s = "train"
         for name in ("K", "buffer_size", "batch_size", "bc_epochs", "bc_batch_size",
-                     "checkpoint_every", "torch_threads"):
+                     "checkpoint_every"):
             _check(s, name, getattr(self, name) >= 1, "must be >= 1")
+        _check(s, "torch_threads", self.torch_threads >= 0, "must be >= 0 (0: all cores)")
         _check(s, "learning_starts", self.learning_starts >= 0, "must be >= 0")
         for name in ("learning_rate", "bc_learning_rate", "reward_scale"):
             _check(s, name, getattr(self, name) > 0, "must be > 0")

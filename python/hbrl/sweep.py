@@ -207,11 +207,11 @@ def execute_run(spec: RunSpec, run_dir: str, rust_threads: int = 1, pack: bool =
     bytes. Returns ``{"name", "status", "error", "files"}``."""
     from hbrl import training
 
-    _set_threads(rust_threads, 1)
+    _set_threads(rust_threads, rust_threads)
     target = Path(tempfile.mkdtemp(prefix="hbrl-run-")) if pack else Path(run_dir)
     result: dict[str, Any] = {"name": spec.name, "status": "complete", "error": "", "files": {}}
     try:
-        cfg = spec.config.override({"train": {"torch_threads": 1}})
+        cfg = spec.config.override({"train": {"torch_threads": rust_threads}})
         resume = (target / "config.toml").is_file() and (target / "run.json").is_file()
         training.train(cfg, target, method=spec.method, seed=spec.seed, resume=resume)
     except KeyboardInterrupt:

@@ -26,6 +26,7 @@ import hashlib
 import io
 import json
 import math
+import os
 import time
 import warnings
 from collections.abc import Callable
@@ -614,7 +615,9 @@ def _run(out: Path, config: Config, info: dict[str, Any], buf: WarmStartBuffer |
          old_rows: list[dict[str, Any]] | None,
          on_episode: Callable[[dict[str, Any]], None] | None) -> TrainResult:
     method, seed = info["method"], info["seed"]
-    th.set_num_threads(config.train.torch_threads)  # deliberate: the Rust pool takes the other core
+    # deliberate: env steps (Rust pool) and SAC updates alternate in this process, so torch may use
+    # every core; a sweep with W workers sets cores // W (docs/training.md)
+    th.set_num_threads(config.train.torch_threads or os.cpu_count() or 1)
     t0 = time.perf_counter()
     stats: dict[str, Any] = {"phase1_s": 0.0}
     try:
