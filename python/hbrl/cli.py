@@ -277,8 +277,10 @@ def train(
                                     episodes=episodes, p_loss=None, resume=resume,
                                     on_episode=tick)
         wall = time.perf_counter() - t0
-        out.print(f"{name}: {K} episodes in {wall:.1f} s; final reward "
-                  f"{getattr(result, 'final_reward', float('nan')):.1f}; run directory {out_dir}")
+        learned = [r for r in result.metrics if r["phase"] == "train"] or result.metrics
+        final = sum(r["reward"] for r in learned[-20:]) / max(len(learned[-20:]), 1)
+        out.print(f"{name}: {len(result.metrics)} episodes in {wall:.1f} s; final reward (mean of "
+                  f"the last {len(learned[-20:])} episodes) {final:.1f}; run directory {out_dir}")
 
 
 @app.command()
