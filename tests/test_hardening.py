@@ -285,3 +285,30 @@ def test_long_run_memory_stays_flat() -> None:
         if i % 5000 == 4999:
             samples.append(rss_kib())
     assert samples[-1] - samples[1] < 8 * 1024, samples  # < 8 MiB growth after warm-up
+
+
+def test_ctrl_c_in_sweep_keeps_finished_runs_and_resumes(tmp_path: Path) -> None:
+    """Ctrl-C (SIGINT to the whole process group, as a terminal sends it) stops the sweep; finished
+    runs stay complete, interrupted ones are not marked failed, and the next call finishes."""
+    from hbrl.sweep import load_experiment, run_status
+
+    f = tmp_path / "e.toml"
+    f.write_text('name = "e"\npreset = "small"\nmethods = ["lgcp"]\nseeds = 6\nepisodes = 40\n')
+    out = tmp_path / "o"
+    proc = subprocess.Popen([sys.executable, "-m", "hbrl.cli", "sweep", str(f), "--out", str(out),
+                             "--no-report"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, start_new_session=True)
+    exp = load_experiment(f)
+    deadline = time.time() + 180
+    while time.time() < deadline and not any(
+            run_status(out / "runs" / r.name) == "complete" for r in exp.runs()):
+        time.sleep(0.2)
+    os.killpg(proc.pid, signal.SIGINT)
+    _, stderr = proc.communicate(timeout=180)
+    assert proc.returncode == 130, stderr
+    assert "interrupted" in stderr and "Traceback" not in stderr
+    statuses = [run_status(out / "runs" / r.name) for r in exp.runs()]
+    assert "complete" in statuses and "failed" not in statuses
+    r = hbrl("sweep", str(f), "--out", str(out), "--no-report")
+    assert r.returncode == 0, r.stderr
+    assert all(run_status(out / "runs" / x.name) == "complete" for x in exp.runs())

@@ -214,7 +214,7 @@ def execute_run(spec: RunSpec, run_dir: str, rust_threads: int = 1, pack: bool =
         cfg = spec.config.override({"train": {"torch_threads": rust_threads}})
         resume = (target / "config.toml").is_file() and (target / "run.json").is_file()
         training.train(cfg, target, method=spec.method, seed=spec.seed, resume=resume)
-    except KeyboardInterrupt:
+    except (KeyboardInterrupt, training.TrainInterrupted):  # Ctrl-C: checkpointed, resumable
         result["status"] = "interrupted"
     except Exception as exc:  # a failed run is reported, the sweep goes on
         result["status"] = "failed"
