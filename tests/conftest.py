@@ -9,6 +9,13 @@ import numpy as np
 
 os.environ.setdefault("MPLBACKEND", "Agg")
 
+try:  # the belief backend the tests use: the Rust core when it is built, else the reference
+    import hbrl._core  # noqa: F401
+
+    BACKEND = "rust"
+except ImportError:  # pragma: no cover - depends on the build
+    BACKEND = "numpy"
+
 
 def rewrite_npz(src: Path, dst: Path, **changes: object) -> Path:
     """Copy the archive ``src`` to ``dst`` with some arrays replaced (``None`` removes one)."""

@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
+from conftest import BACKEND
 from hbrl.config import Config
 from hbrl.io import write_metrics
 from hbrl.report import (
@@ -32,13 +33,6 @@ from hbrl.report import (
     reach_threshold,
     run_metrics,
 )
-
-try:  # the Rust core, once built; the NumPy reference until then
-    import hbrl._core  # noqa: F401
-
-    BACKEND = "rust"
-except ImportError:  # pragma: no cover - depends on the build
-    BACKEND = "numpy"
 
 T975_3 = 3.182446305284263  # Student t, 97.5 % quantile, 3 degrees of freedom
 T975_1 = 12.706204736174698  # ... 1 degree of freedom

@@ -13,6 +13,7 @@ import pytest
 import torch as th
 from stable_baselines3.common.vec_env import DummyVecEnv
 
+from conftest import BACKEND
 from hbrl import buffer as buffer_io
 from hbrl.config import Config, ConfigError
 from hbrl.env import MultiUAVEnv
@@ -31,13 +32,6 @@ from hbrl.training import (
     seed_replay_buffer,
     train,
 )
-
-try:  # the Rust core, once built; the NumPy reference until then
-    import hbrl._core  # noqa: F401
-
-    BACKEND = "rust"
-except ImportError:  # pragma: no cover - depends on the build
-    BACKEND = "numpy"
 
 K_W, K = 2, 4  # small runs: 2 warm-start episodes, 2 SAC episodes of T = 50 steps
 
