@@ -57,6 +57,38 @@ def test_pathmi_matches_brute_force(seed: int, n: int, L: int, r_cells: float) -
     np.testing.assert_allclose(ref, want, rtol=1e-12, atol=1e-12)
 
 
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), n=st.integers(1, 3), L=st.integers(1, 5),
+       levels=st.sampled_from([0, 2, 50]), d_cells=st.sampled_from([0.0, 0.7, 1.0, 2.5]),
+       on_edge=st.booleans())
+def test_core_actions_equal_argmax_of_scores(seed: int, n: int, L: int, levels: int,
+                                             d_cells: float, on_edge: bool) -> None:
+    """The core's fused score + argmax + eq. (pathmi_action) equals NumPy's argmax over the core's
+    scores, bit for bit, also with many ties (var on few levels, or all 0), agents on the corner
+    of their subregion and d_max = 0 (zero action)."""
+    from hbrl import _core
+    from hbrl.planners import pathmi_actions
+
+    rng = np.random.default_rng(seed)
+    gy, gx, delta = 12, 15, 10.0
+    mask = rng.random((gy, gx)) < 0.9
+    var = rng.uniform(0.0, 1.0, (gy, gx))
+    var = np.round(var * levels) / levels if levels else np.zeros((gy, gx))
+    visits = rng.integers(0, 3, (gy, gx)).astype(float)
+    stale = rng.integers(0, 4, (gy, gx)).astype(float)
+    bounds = np.tile([0.0, gx * delta, 0.0, gy * delta], (n, 1))
+    pos = rng.uniform([0, 0], [gx * delta, gy * delta], (n, 2))
+    if on_edge:
+        pos[0] = [bounds[0, 1], bounds[0, 2]]
+    args = (var, visits, stale, mask, pos, bounds, delta, 2.0 * delta, d_cells * delta, L, 0.4,
+            20.0)
+    scores = _core.pathmi_scores(*args)
+    want = pathmi_actions(scores, pos, bounds, d_cells * delta)
+    got = _core.pathmi_actions(*args)
+    assert np.array_equal(got, want)
+    assert np.all(np.abs(got) <= 1.0)
+
+
 def test_pathmi_ties_go_to_first_direction() -> None:
     """Uniform belief, agent in the middle: all 8 paths see the same number of cells along the
     axes; the planner picks direction 0 = (1, 0)."""

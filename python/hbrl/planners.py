@@ -187,6 +187,15 @@ class PathMI(Planner):
     def act(self, env: MultiUAVEnv) -> NDArray[np.float32]:
         cfg, b = env.cfg, env.belief
         bounds = env.grid.subregions
+        if cfg.backend == "rust":  # scores, argmax and eq. (pathmi_action) in one core call
+            from hbrl import _core
+
+            args = _check_pathmi_args(b.var, b.visits, b.staleness, env.grid.mask,
+                                      env.positions, bounds)
+            acts = _core.pathmi_actions(*args, float(cfg.delta), float(cfg.r_c),
+                                        float(cfg.d_max), int(cfg.L), float(cfg.omega_s),
+                                        float(cfg.staleness_max))
+            return acts.astype(np.float32).ravel()
         scores = pathmi_scores(
             b.var, b.visits, b.staleness, env.grid.mask, env.positions, bounds,
             delta=cfg.delta, r_c=cfg.r_c, d_max=cfg.d_max, L=cfg.L, omega_s=cfg.omega_s,
