@@ -34,6 +34,24 @@ def test_expansion_is_stable_and_paired(tmp_path: Path) -> None:
     assert {r.name for r in other}.isdisjoint({r.name for r in runs})
 
 
+def test_grid_and_methods_options_cut_the_grid_with_the_same_run_names(tmp_path: Path) -> None:
+    f = tmp_path / "e.toml"
+    f.write_text('name = "e"\npreset = "small"\nmethods = ["lgcp", "sac"]\nseeds = 2\n'
+                 '[grid]\n"env.L" = [1, 3, 5]\n"env.overlap" = ["none", "high"]\n')
+    full = {r.name: r for r in load_experiment(f).runs()}
+    cut = load_experiment(f, grid=["env.L=[1, 5]", "env.overlap=high"], methods=["sac"]).runs()
+    assert len(cut) == 2 * 1 * 1 * 2
+    assert {r.name for r in cut} <= set(full)  # a subset runs reuse the full grid's folders
+    assert {(r.overrides["env.L"], r.overrides["env.overlap"], r.method) for r in cut} == {
+        (1, "high", "sac"), (5, "high", "sac")}
+    added = load_experiment(f, grid=["explore.K_w=[2, 4]"]).runs()
+    assert len(added) == 2 * 3 * 2 * 2 * 2 and all(r.config.explore.K_w in (2, 4) for r in added)
+    with pytest.raises(ConfigError, match="--grid"):
+        load_experiment(f, grid=["L=[1]"])
+    with pytest.raises(ConfigError, match="unknown method"):
+        load_experiment(f, methods=["magic"])
+
+
 @pytest.mark.parametrize(("text", "needle"), [
     ('methods = ["magic"]', "unknown method"),
     ('seeds = "many"', "seeds"),
@@ -109,9 +127,10 @@ def test_ray_local_mode(tmp_path: Path) -> None:
 
 def test_cli_sweep_end_to_end(tmp_path: Path) -> None:
     f = tmp_path / "cli.toml"
-    f.write_text('name = "cli"\npreset = "small"\nmethods = ["lgcp"]\nseeds = 2\nepisodes = 2\n')
+    f.write_text('name = "cli"\npreset = "small"\nmethods = ["lgcp", "sac"]\nseeds = 2\n'
+                 'episodes = 2\n[grid]\n"env.L" = [1, 3]\n')
     r = subprocess.run([sys.executable, "-m", "hbrl.cli", "sweep", str(f), "--out",
-                        str(tmp_path / "o"), "--no-report"], capture_output=True, text=True,
-                       timeout=600)
+                        str(tmp_path / "o"), "--no-report", "--methods", "lgcp",
+                        "--grid", "env.L=[3]"], capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr
     assert "2 runs" in r.stdout and (tmp_path / "o" / "summary.csv").is_file()

@@ -324,13 +324,21 @@ def sweep(
     overrides: Annotated[list[str] | None, typer.Option(
         "--set", help="Override a base field for every run, e.g. --set env.T=100 (TOML value).")
     ] = None,
+    grid: Annotated[list[str] | None, typer.Option(
+        "--grid", help="Replace or add one grid axis, e.g. --grid 'env.L=[1, 5]' (TOML list).")
+    ] = None,
+    methods: Annotated[str | None, typer.Option(
+        "--methods", help="Comma-separated methods instead of the file's, e.g. hbrl,sac.")
+    ] = None,
 ) -> None:
     """Run an experiment grid (methods x overrides x seeds), skip finished runs, aggregate."""
     with _errors():
         from hbrl import sweep as sw
 
         exp = sw.load_experiment(experiment, seeds=seeds, episodes=episodes,
-                                 overrides=overrides or [])
+                                 overrides=overrides or [], grid=grid or [],
+                                 methods=[m.strip() for m in methods.split(",") if m.strip()]
+                                 if methods else None)
         folder = out_dir or Path("sweeps") / exp.name
         specs = exp.runs()
         t0 = time.perf_counter()

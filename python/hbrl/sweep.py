@@ -104,10 +104,10 @@ class Experiment:
         return specs
 
 
-def parse_override(text: str) -> tuple[str, str, Any]:
+def parse_override(text: str, option: str = "--set") -> tuple[str, str, Any]:
     """``"env.T=100"`` -> ``("env", "T", 100)``; the value is read as TOML (strings may be bare)."""
     if "=" not in text or "." not in text.split("=", 1)[0]:
-        raise ConfigError(f"--set {text}: expected section.field=value, e.g. env.T=100")
+        raise ConfigError(f"{option} {text}: expected section.field=value, e.g. env.T=100")
     key, raw = text.split("=", 1)
     section, name = key.strip().split(".", 1)
     try:
@@ -118,10 +118,14 @@ def parse_override(text: str) -> tuple[str, str, Any]:
 
 
 def load_experiment(path: str | Path, *, seeds: int | None = None, episodes: int | None = None,
-                    overrides: list[str] | None = None) -> Experiment:
+                    overrides: list[str] | None = None, grid: list[str] | None = None,
+                    methods: list[str] | None = None) -> Experiment:
     """Read and check an experiment TOML file (errors name the file and field). ``seeds``,
     ``episodes`` and ``overrides`` (``section.field=value``) replace the file's for a run at
-    another scale; the runs' hashes change with them, so scales never mix."""
+    another scale; the runs' hashes change with them, so scales never mix. ``grid``
+    (``section.field=[v1, v2]``) replaces or adds one axis of the grid and ``methods`` replaces
+    the file's methods: a subset of a grid gives the same run names as the full grid, so its
+    runs are reused when the full grid runs later into the same folder."""
     p = Path(path)
     try:
         data = tomllib.loads(p.read_text(encoding="utf-8"))
@@ -142,6 +146,12 @@ def load_experiment(path: str | Path, *, seeds: int | None = None, episodes: int
         section, name, value = parse_override(text)
         extra.setdefault(section, {})[name] = value
     base = base.override(extra, " (--set)")
+    for text in grid or []:
+        section, name, value = parse_override(text, "--grid")
+        data.setdefault("grid", {})[f"{section}.{name}"] = value if isinstance(value, list) \
+            else [value]
+    if methods:
+        data["methods"] = list(methods)
     if seeds is not None:
         data["seeds"] = seeds
     if episodes is not None:
