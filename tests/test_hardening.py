@@ -106,6 +106,9 @@ def _bad_inputs(tmp: Path, buf: Path) -> list[tuple[str, list[str], str]]:
         ("foreign run", ["evaluate", str(tmp)], str(tmp)),
         ("missing experiment", ["sweep", str(tmp / "exp.toml")], "exp.toml"),
         ("bad experiment", ["sweep", cfg("e.toml", 'preset = "small"\nmethods = ["x"]\n')], "method"),
+        ("bad grid option (brackets printed as typed)",
+         ["sweep", str(tmp / "e.toml"), "--grid", "L=[abc]"], "--grid L=[abc]"),
+        ("bad methods option", ["sweep", str(tmp / "e.toml"), "--methods", "hbrl,magic"], "magic"),
     ]
     return [(name, [*args, *(["--out", train_out] if args[0] in ("train",) else [])], needle)
             for name, args, needle in cases]

@@ -203,6 +203,25 @@ def test_no_evaluation_writes_summary_only(tmp_path: Path) -> None:
     assert len(s["runs"]) == 1 and s["groups"][0]["metrics"]["final_reward"]["ci95"] is None
 
 
+def test_variant_labels_are_printed_verbatim(tmp_path: Path) -> None:
+    """Runs of one method that differ in gamma_v get labels ``hbrl [gamma_v=...]``; the console
+    table prints the brackets (a lower-case ``[name=...]`` is not read as rich markup)."""
+    from rich.console import Console
+
+    runs = []
+    for g in (0.0, 0.002):
+        r = make_run(tmp_path / f"g{g}", "hbrl", 0)
+        cfg = Config.from_toml((r / "config.toml").read_text(encoding="utf-8"))
+        (r / "config.toml").write_text(cfg.override({"env": {"gamma_v": g}}).to_toml(),
+                                       encoding="utf-8")
+        runs.append(r)
+    console = Console(record=True, width=200)
+    s = evaluate(runs, episodes=0, console=console)
+    assert {g["label"] for g in s["groups"]} == {"hbrl [gamma_v=0.0]", "hbrl [gamma_v=0.002]"}
+    text = console.export_text()
+    assert "hbrl [gamma_v=0.0]" in text and "hbrl [gamma_v=0.002]" in text
+
+
 def test_interrupted_run_without_model_is_listed_not_evaluated(tmp_path: Path) -> None:
     mod = types.ModuleType("hbrl.training")
 

@@ -19,6 +19,7 @@ from typing import Annotated, Any
 
 import typer
 from rich.console import Console
+from rich.markup import escape
 from rich.progress import (
     BarColumn,
     MofNCompleteColumn,
@@ -64,21 +65,21 @@ def _errors() -> Iterator[None]:
             NotADirectoryError, PermissionError) as exc:
         if _state["debug"]:
             raise
-        err.print(f"[bold red]error:[/] {exc}", highlight=False, soft_wrap=True)
+        err.print(f"[bold red]error:[/] {escape(str(exc))}", highlight=False, soft_wrap=True)
         raise typer.Exit(2) from None
     except _input_errors() as exc:
         if _state["debug"]:
             raise
-        err.print(f"[bold red]error:[/] {exc}", highlight=False, soft_wrap=True)
+        err.print(f"[bold red]error:[/] {escape(str(exc))}", highlight=False, soft_wrap=True)
         raise typer.Exit(2) from None
     except (KeyboardInterrupt, Interrupted, *_interrupt_errors()) as exc:
         msg = str(exc) or "interrupted"
-        err.print(f"[yellow]{msg}[/]", highlight=False, soft_wrap=True)
+        err.print(f"[yellow]{escape(msg)}[/]", highlight=False, soft_wrap=True)
         raise typer.Exit(130) from None
     except Exception as exc:
         if _state["debug"]:
             raise
-        err.print(f"[bold red]internal error:[/] {type(exc).__name__}: {exc} "
+        err.print(f"[bold red]internal error:[/] {type(exc).__name__}: {escape(str(exc))} "
                   "(run with --debug for the traceback)", highlight=False, soft_wrap=True)
         raise typer.Exit(1) from None
 
@@ -350,7 +351,7 @@ def sweep(
             def tick(result: dict[str, Any]) -> None:
                 bar.update(task, advance=1, reward=result["status"], rate="")
                 if result["status"] == "failed":
-                    err.print(f"[red]run {result['name']} failed:[/] {result['error']}",
+                    err.print(f"[red]run {result['name']} failed:[/] {escape(result['error'])}",
                               highlight=False, soft_wrap=True)
 
             try:
@@ -390,7 +391,7 @@ def _sweep_table(name: str, rows: list[dict[str, Any]]) -> None:
     for k in keys + metrics:
         t.add_column(k, justify="right")
     for r in rows:
-        t.add_row(*(str(r.get(k)) for k in keys),
+        t.add_row(*(escape(str(r.get(k))) for k in keys),
                   *(fmt_stat(r.get(m), r.get(f"{m}_ci95")) for m in metrics))
     out.print(t)
 
@@ -414,11 +415,11 @@ def main(argv: list[str] | None = None) -> None:
         where = exc.ctx.command_path if exc.ctx is not None else "hbrl"
         if not exc.format_message():  # no arguments: the help was shown
             sys.exit(2)
-        err.print(f"[bold red]error:[/] {exc.format_message()} (see '{where} --help')",
+        err.print(f"[bold red]error:[/] {escape(exc.format_message())} (see '{where} --help')",
                   highlight=False, soft_wrap=True)
         sys.exit(2)
     except click_exception as exc:  # type: ignore[misc]
-        err.print(f"[bold red]error:[/] {exc.format_message()}", highlight=False, soft_wrap=True)
+        err.print(f"[bold red]error:[/] {escape(exc.format_message())}", highlight=False, soft_wrap=True)
         sys.exit(exc.exit_code)
     except typer.Abort:
         err.print("[yellow]interrupted[/]")

@@ -697,6 +697,7 @@ def _print_table(summary: dict[str, Any], console: Console | None) -> None:
     from rich import box
     from rich.console import Console
     from rich.table import Table
+    from rich.text import Text
 
     con = console if console is not None else Console()
     n = summary["eval_episodes"]
@@ -708,8 +709,8 @@ def _print_table(summary: dict[str, Any], console: Console | None) -> None:
         for i, h in enumerate(head):
             table.add_column(h, justify="left" if i == 0 else "right", overflow="fold",
                              no_wrap=i == 0)
-        for row in rows:
-            table.add_row(*row)
+        for row in rows:  # Text: labels such as "hbrl [K_w=20]" are not rich markup
+            table.add_row(*(Text(c) for c in row))
         con.print(table)
     if any(g["metrics"].get("final_reward", {}).get("n") == 1 for g in summary["groups"]):
         con.print("(n=1): one seed, the confidence interval is undefined")
