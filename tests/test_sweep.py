@@ -134,3 +134,37 @@ def test_cli_sweep_end_to_end(tmp_path: Path) -> None:
                         "--grid", "env.L=[3]"], capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr
     assert "2 runs" in r.stdout and (tmp_path / "o" / "summary.csv").is_file()
+
+
+def test_cli_sweep_paired_on_a_grid_axis_and_export(tmp_path: Path) -> None:
+    """--baseline env.L=1 pairs L = 3 with L = 1 seed by seed; --export copies the runs' metrics
+    under readable names, with summary.csv, paired.csv and the report's figures."""
+    from hbrl.report import run_metrics
+
+    f = tmp_path / "grid.toml"
+    f.write_text('name = "grid"\npreset = "small"\nmethods = ["lgcp"]\nseeds = 2\n'
+                 'episodes = 2\n[grid]\n"env.L" = [1, 3]\n')
+    dest = tmp_path / "export"
+    r = subprocess.run([sys.executable, "-m", "hbrl.cli", "sweep", str(f), "--out",
+                        str(tmp_path / "o"), "--baseline", "env.L=1", "--eval-episodes", "0",
+                        "--export", str(dest)], capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr
+    names = sorted(p.name for p in dest.glob("*.csv"))
+    assert names == ["lgcp-L=1-seed0.csv", "lgcp-L=1-seed1.csv", "lgcp-L=3-seed0.csv",
+                     "lgcp-L=3-seed1.csv", "paired.csv", "summary.csv"]
+    assert (dest / "report" / "report.md").is_file()
+    assert (dest / "report" / "figures" / "learning_curves.png").stat().st_size > 10_000
+    final = {(L, s): run_metrics(read_metrics(dest / f"lgcp-L={L}-seed{s}.csv"))["final_reward"]
+             for L in (1, 3) for s in (0, 1)}
+    import csv
+
+    with (dest / "paired.csv").open() as fh:
+        rows = list(csv.DictReader(fh))
+    assert len(rows) == 1 and rows[0]["env.L"] == "3" and rows[0]["baseline"] == "env.L=1"
+    assert int(rows[0]["n"]) == 2
+    want = sum(final[(3, s)] - final[(1, s)] for s in (0, 1)) / 2
+    assert float(rows[0]["diff"]) == pytest.approx(want)
+    bad = subprocess.run([sys.executable, "-m", "hbrl.cli", "sweep", str(f), "--out",
+                          str(tmp_path / "o"), "--baseline", "env.L=7"], capture_output=True,
+                         text=True, timeout=600)
+    assert bad.returncode == 2 and "env.L=7" in bad.stderr and "values" in bad.stderr

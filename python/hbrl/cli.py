@@ -331,16 +331,32 @@ def sweep(
     methods: Annotated[str | None, typer.Option(
         "--methods", help="Comma-separated methods instead of the file's, e.g. hbrl,sac.")
     ] = None,
+    baselines: Annotated[list[str] | None, typer.Option(
+        "--baseline", help="Paired comparison against a method (sac) or a grid value "
+        "(env.overlap_penalty=none); writes paired.csv.")] = None,
+    metric: Annotated[str, typer.Option(
+        "--metric", help="Metric of the paired comparisons.")] = "final_reward",
+    eval_episodes: Annotated[int | None, typer.Option(
+        "--eval-episodes", min=0, help="Evaluation episodes per run in the report (0: training "
+        "metrics only) instead of the file's.")] = None,
+    export_dir: Annotated[Path | None, typer.Option(
+        "--export", help="Copy each finished run's metrics CSV (readable names), summary.csv, "
+        "paired.csv and the report's figures to this folder.")] = None,
 ) -> None:
     """Run an experiment grid (methods x overrides x seeds), skip finished runs, aggregate."""
     with _errors():
         from hbrl import sweep as sw
+        from hbrl.io import atomic_write
 
         exp = sw.load_experiment(experiment, seeds=seeds, episodes=episodes,
                                  overrides=overrides or [], grid=grid or [],
                                  methods=[m.strip() for m in methods.split(",") if m.strip()]
                                  if methods else None)
         folder = out_dir or Path("sweeps") / exp.name
+        if metric not in sw.AGG_METRICS:
+            raise ConfigError(f"--metric {metric}: unknown metric (choose from {sw.AGG_METRICS})")
+        for b in baselines or []:  # before any run starts
+            sw.check_baseline(exp, b)
         specs = exp.runs()
         t0 = time.perf_counter()
         with _progress("sweep") as bar:
@@ -363,6 +379,10 @@ def sweep(
                                   f"Run the same command again to continue.") from None
         table = sw.aggregate(exp, folder)
         _sweep_table(exp.name, table)
+        pairs = [row for b in baselines or [] for row in sw.paired(exp, folder, b, metric)]
+        if pairs:
+            _paired_table(pairs)
+            sw.write_rows(folder / "paired.csv", pairs)
         out.print(f"{counts['total']} runs: {counts['complete']} ran, {counts['skipped']} already "
                   f"finished, {counts['failed']} failed ({time.perf_counter() - t0:.0f} s); "
                   f"summary in {folder / 'summary.csv'}")
@@ -373,10 +393,46 @@ def sweep(
 
             dirs = [folder / "runs" / s.name for s in specs
                     if sw.run_status(folder / "runs" / s.name) == "complete"]
-            run_evaluate(dirs, out=folder / "report", episodes=exp.eval_episodes, report=True,
-                         console=out)
+            run_evaluate(dirs, out=folder / "report", episodes=exp.eval_episodes
+                         if eval_episodes is None else eval_episodes, report=True, console=out)
+        if export_dir is not None:
+            files = sw.export(exp, folder, export_dir)
+            if pairs:
+                files.append(atomic_write(export_dir / "paired.csv",
+                                          (folder / "paired.csv").read_bytes()))
+            if report and (folder / "report" / "report.md").is_file():
+                for f in [folder / "report" / "report.md",
+                          *sorted((folder / "report" / "figures").glob("*.png"))]:
+                    rel = f.relative_to(folder / "report")
+                    files.append(atomic_write(export_dir / "report" / rel, f.read_bytes()))
+            out.print(f"exported {len(files)} files to {export_dir}")
         if counts["failed"]:
             raise typer.Exit(1)
+
+
+def _paired_table(rows: list[dict[str, Any]]) -> None:
+    t = Table(title=f"paired {rows[0]['metric']} differences (same seeds): mean ± 95% CI; "
+              "MDE at 80% power")
+    fixed = {"method", "baseline", "metric", "n", "baseline_mean", "diff", "diff_ci95", "rel_pct",
+             "rel_ci95_pct", "mde_pct"}
+    axes = [k for k in dict.fromkeys(k for r in rows for k in r) if k not in fixed
+            and k.split(".", 1)[0] in Config.SECTIONS]
+    for col in ["method", "vs", *axes, "n", "difference", "% of baseline", "MDE %"]:
+        t.add_column(col, justify="left" if col in ("method", "vs") else "right")
+    for r in rows:
+        t.add_row(escape(r["method"]), escape(r["baseline"]), *(escape(str(r.get(a, ""))) for a in axes),
+                  str(r["n"]), _diff_stat(r["diff"], r["diff_ci95"]),
+                  _diff_stat(r["rel_pct"], r["rel_ci95_pct"], pct=True),
+                  "–" if r["mde_pct"] != r["mde_pct"] else f"{r['mde_pct']:.0f}")
+    out.print(t)
+
+
+def _diff_stat(mean: float, ci: float, pct: bool = False) -> str:
+    if mean != mean:
+        return "–"
+    unit = "%" if pct else ""
+    text = f"{mean:+.1f}{unit}" if pct else f"{mean:+.4g}"
+    return text if ci != ci else text + (f" ± {ci:.1f}{unit}" if pct else f" ± {ci:.2g}")
 
 
 def _sweep_table(name: str, rows: list[dict[str, Any]]) -> None:

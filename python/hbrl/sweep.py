@@ -44,7 +44,7 @@ import tomllib
 from hbrl.config import Config, ConfigError
 from hbrl.io import atomic_write
 
-__all__ = ["Experiment", "RunSpec", "aggregate", "load_experiment", "run_sweep"]
+__all__ = ["Experiment", "RunSpec", "aggregate", "export", "load_experiment", "paired", "run_sweep"]
 
 METHOD_NAMES = ("hbrl", "buffer_only", "belief_only", "sac", "bc", "lgcp")
 
@@ -378,16 +378,7 @@ def aggregate(exp: Experiment, out: Path) -> list[dict[str, Any]]:
                 row[f"{m}_ci95"] = stat.ci
             table.append(row)
     if table:
-        import csv
-        import io
-
-        buf = io.StringIO()
-        cols = list(dict.fromkeys(k for r in table for k in r))
-        w = csv.DictWriter(buf, fieldnames=cols, lineterminator="\n")
-        w.writeheader()
-        for r in table:
-            w.writerow({k: ("" if v is None else v) for k, v in r.items()})
-        atomic_write(out / "summary.csv", buf.getvalue())
+        write_rows(out / "summary.csv", table)
     return table
 
 
@@ -403,23 +394,61 @@ def elapsed(t0: float) -> str:
     return f"{time.perf_counter() - t0:.0f} s"
 
 
-def paired(exp: Experiment, out: Path, baseline: str, metric: str = "final_reward"
-           ) -> list[dict[str, Any]]:
-    """Paired comparison of every method against ``baseline`` on ``metric``: for each grid point,
-    the per-seed differences (method - baseline, same seed = same scenario), their mean, 95% CI,
-    the relative difference in % of the baseline mean, and the minimum detectable effect at 80%
-    power (``(t_0.975 + t_0.8) * sd / sqrt(n)``)."""
+def _paired_stats(diffs: list[float], base: list[float]) -> dict[str, Any]:
+    """Mean, 95% Student-t CI and 80%-power MDE of paired differences, also in % of the
+    baseline mean."""
     from scipy.stats import t as student
 
+    n = len(diffs)
+    mean = sum(diffs) / n
+    sd = math.sqrt(sum((d - mean) ** 2 for d in diffs) / (n - 1)) if n > 1 else math.nan
+    ci = float(student.ppf(0.975, n - 1)) * sd / math.sqrt(n) if n > 1 else math.nan
+    mde = (float(student.ppf(0.975, n - 1)) + float(student.ppf(0.8, n - 1))) * sd / \
+        math.sqrt(n) if n > 1 else math.nan
+    bmean = sum(base) / n
+    pct = (lambda x: 100.0 * x / abs(bmean)) if bmean else (lambda x: math.nan)
+    return {"n": n, "baseline_mean": bmean, "diff": mean, "diff_ci95": ci, "rel_pct": pct(mean),
+            "rel_ci95_pct": pct(ci), "mde_pct": pct(mde)}
+
+
+def check_baseline(exp: Experiment, baseline: str) -> tuple[str | None, Any]:
+    """Check a ``paired`` baseline: a method of ``exp`` -> ``(None, None)``; a grid value
+    ``section.field=value`` -> ``("section.field", value)``. Errors name the option."""
+    if "=" in baseline:
+        section, fname, value = parse_override(baseline, "--baseline")
+        axis = f"{section}.{fname}"
+        if axis not in exp.grid:
+            raise ConfigError(f"--baseline {baseline}: {axis} is not a grid axis of {exp.name} "
+                              f"(axes: {sorted(exp.grid)})")
+        if value not in exp.grid[axis]:
+            raise ConfigError(f"--baseline {baseline}: {value!r} is not a value of {axis} "
+                              f"(values: {exp.grid[axis]})")
+        return axis, value
+    if baseline not in exp.methods:
+        raise ConfigError(f"--baseline {baseline}: not a method of {exp.name} "
+                          f"(methods: {exp.methods}) nor section.field=value")
+    return None, None
+
+
+def paired(exp: Experiment, out: Path, baseline: str, metric: str = "final_reward"
+           ) -> list[dict[str, Any]]:
+    """Paired comparisons on ``metric`` (same seed = same scenario, hotspot draws and noise).
+
+    ``baseline`` is either a method (``"sac"``): every other method against it at each grid
+    point; or a grid value (``"env.overlap_penalty=none"``): every other value of that axis
+    against it, for the same method and the same values of the other axes. Each row has the
+    per-seed differences' mean, 95% CI, the difference in % of the baseline mean and the minimum
+    detectable effect at 80% power, ``(t_0.975 + t_0.8) * sd / sqrt(n)``."""
     from hbrl.io import read_metrics
     from hbrl.report import run_metrics
 
+    axis, axis_value = check_baseline(exp, baseline)
     root = out / "runs"
     values: dict[tuple[str, str, int], float] = {}
     points: dict[str, dict[str, Any]] = {}
     sac: dict[tuple[str, int], float] = {}
     specs = [s for s in exp.runs() if run_status(root / s.name) == "complete"]
-    for s in specs:  # the baseline SAC final reward per (point, seed), for episodes_to_sac_final
+    for s in specs:  # the SAC final reward per (point, seed), for episodes_to_sac_final
         if s.method == "sac":
             key = json.dumps(s.overrides, sort_keys=True)
             sac[(key, s.seed)] = run_metrics(read_metrics(root / s.name / "metrics.csv"))[
@@ -433,27 +462,56 @@ def paired(exp: Experiment, out: Path, baseline: str, metric: str = "final_rewar
             values[(key, s.method, s.seed)] = float(v)
     rows = []
     for key, point in points.items():
-        for method in exp.methods:
-            if method == baseline:
-                continue
+        if axis is None:
+            pairs = [(method, key, baseline) for method in exp.methods if method != baseline]
+        elif point[axis] == axis_value:
+            continue
+        else:
+            base_key = json.dumps({**point, axis: axis_value}, sort_keys=True)
+            pairs = [(method, base_key, method) for method in exp.methods]
+        for method, base_key, base_method in pairs:
             diffs, base = [], []
             for seed in exp.seeds:
-                a, b = values.get((key, method, seed)), values.get((key, baseline, seed))
+                a = values.get((key, method, seed))
+                b = values.get((base_key, base_method, seed))
                 if a is not None and b is not None:
                     diffs.append(a - b)
                     base.append(b)
-            n = len(diffs)
-            if n == 0:
-                continue
-            mean = sum(diffs) / n
-            sd = math.sqrt(sum((d - mean) ** 2 for d in diffs) / (n - 1)) if n > 1 else math.nan
-            ci = float(student.ppf(0.975, n - 1)) * sd / math.sqrt(n) if n > 1 else math.nan
-            mde = (float(student.ppf(0.975, n - 1)) + float(student.ppf(0.8, n - 1))) * sd / \
-                math.sqrt(n) if n > 1 else math.nan
-            bmean = sum(base) / n
-            rel = 100.0 * mean / abs(bmean) if bmean else math.nan
-            rows.append({"method": method, "baseline": baseline, "metric": metric, **point,
-                         "n": n, "diff": mean, "diff_ci95": ci, "rel_pct": rel,
-                         "rel_ci95_pct": 100.0 * ci / abs(bmean) if bmean else math.nan,
-                         "mde_pct": 100.0 * mde / abs(bmean) if bmean else math.nan})
+            if diffs:
+                rows.append({"method": method, "baseline": baseline, "metric": metric, **point,
+                             **_paired_stats(diffs, base)})
     return rows
+
+
+def write_rows(path: Path, rows: list[dict[str, Any]]) -> None:
+    """Rows of dicts as CSV (columns in first-seen order, None as empty), written atomically."""
+    import csv
+    import io
+
+    buf = io.StringIO()
+    cols = list(dict.fromkeys(k for r in rows for k in r))
+    w = csv.DictWriter(buf, fieldnames=cols, lineterminator="\n")
+    w.writeheader()
+    for r in rows:
+        w.writerow({k: ("" if v is None else v) for k, v in r.items()})
+    atomic_write(path, buf.getvalue())
+
+
+def export(exp: Experiment, out: Path, dest: Path) -> list[Path]:
+    """Copy every finished run's per-episode ``metrics.csv`` to ``dest`` under a readable name,
+    ``<method>[-<field>=<value>...]-seed<k>.csv`` (grid fields without their section), plus
+    ``out/summary.csv`` when present. Returns the files written."""
+    root = out / "runs"
+    written = []
+    for s in exp.runs():
+        src = root / s.name / "metrics.csv"
+        if run_status(root / s.name) != "complete":
+            continue
+        parts = [f"{k.split('.', 1)[1]}={v}" for k, v in sorted(s.overrides.items())]
+        name = "-".join([s.method, *parts, f"seed{s.seed}"]) + ".csv"
+        atomic_write(dest / name, src.read_bytes())
+        written.append(dest / name)
+    if (out / "summary.csv").is_file():
+        atomic_write(dest / "summary.csv", (out / "summary.csv").read_bytes())
+        written.append(dest / "summary.csv")
+    return written
