@@ -74,6 +74,7 @@ class GaussianHotspots(Demand):
         self.centres = self.base.copy()
         self.rho_max = 1.0
         self._rho_bar: NDArray[np.float64] | None = None  # the full field, made when asked for
+        self._axes: tuple[NDArray[np.float64], NDArray[np.float64]] | None = None
 
     @property
     def J(self) -> int:
@@ -100,15 +101,17 @@ class GaussianHotspots(Demand):
         return self._rho_bar
 
     def rho_bar_at(self, cells: NDArray[np.int64]) -> NDArray[np.float64]:
-        """Eq. (cell_density) at some cells only: the profiles of just their rows and columns."""
+        """Eq. (cell_density) at some cells only: the separable factors (mean over the
+        sub-samples of each column and each row, ``(J, Gx)`` and ``(J, Gy)``, cached until the
+        hotspots move) multiplied at just those cells."""
         if self._rho_bar is not None or cells.size == 0:
             return self.rho_bar.ravel()[cells]
+        if self._axes is None:
+            px, py = self._profiles()
+            self._axes = (px.mean(axis=2), py.mean(axis=2))
+        ax, ay = self._axes
         iy, ix = np.divmod(cells, self.grid.gx)
-        ucol, col_of = np.unique(ix, return_inverse=True)
-        urow, row_of = np.unique(iy, return_inverse=True)
-        px, py = self._profiles(ucol, urow)
-        ax, ay = px.mean(axis=2), py.mean(axis=2)  # (J, cols), (J, rows)
-        return np.minimum((ay[:, row_of] * ax[:, col_of]).sum(axis=0) / self.rho_max, 1.0)
+        return np.minimum((ay[:, iy] * ax[:, ix]).sum(axis=0) / self.rho_max, 1.0)
 
     def reset(self, rng: np.random.Generator) -> None:
         pert = np.clip(rng.normal(0.0, self.r_b / 5.0, size=self.base.shape), -self.r_b, self.r_b)
@@ -121,6 +124,7 @@ class GaussianHotspots(Demand):
         if self.rho_max <= 0.0:
             self.rho_max = 1.0
         self._rho_bar = None
+        self._axes = None
 
     def step(self, rng: np.random.Generator) -> None:
         # eq. (hotspot_drift): bounded random walk, box clip to mu^(0) +- r_b
@@ -128,6 +132,7 @@ class GaussianHotspots(Demand):
         self.centres = np.clip(self.centres + self.sigma_h * eps, self.base - self.r_b,
                                self.base + self.r_b)
         self._rho_bar = None
+        self._axes = None
 
 
 class RasterDemand(Demand):
