@@ -140,7 +140,9 @@ def test_run_metrics_on_a_hand_made_csv(tmp_path: Path) -> None:
     run = load_run(make_run(tmp_path / "r", "hbrl", 0, REWARDS, PHASES, K_w=2,
                             mean_var=[nan, nan, 0.5, 0.4, 0.3, 0.2, 0.1],
                             belief_corr=[0.9, 0.9, 0.1, 0.2, 0.3, 0.4, 0.5],
-                            wall_s=[1.0, 1.0, 2.0, 2.0, 2.0, 2.0, 4.0]))
+                            wall_s=[1.0, 1.0, 2.0, 2.0, 2.0, 2.0, 4.0],
+                            service=[9.0, 9.0, 1.0, 2.0, 3.0, 4.0, 5.0],
+                            overlap=[7.0, 7.0, 0.0, 0.0, 1.0, 0.0, 4.0]))
     assert (run.method, run.seed, run.K, run.K_w, run.status) == ("hbrl", 0, 7, 2, "complete")
     m = run_metrics(run.rows, sac_target=85.0)
     assert m["final_reward"] == pytest.approx(64.0)
@@ -149,6 +151,8 @@ def test_run_metrics_on_a_hand_made_csv(tmp_path: Path) -> None:
     assert m["mean_var"] == pytest.approx(0.3)  # NaN (not recorded) rows left out
     assert m["belief_corr_final"] == pytest.approx(0.3)  # over the train rows
     assert m["wall_s_per_episode"] == pytest.approx(2.0)
+    assert m["final_service"] == pytest.approx(3.0)  # the reward's terms over the train rows
+    assert m["final_overlap"] == pytest.approx(1.0)
 
 
 # -- run directory errors -----------------------------------------------------------------------

@@ -187,8 +187,9 @@ def episodes_to_reach(episodes: Sequence[int], rewards: Sequence[float], target:
 def run_metrics(rows: Sequence[dict[str, Any]], sac_target: float | None = None,
                 window: int = FINAL_WINDOW) -> dict[str, float | int | None]:
     """The per-run training metrics of one metrics CSV (rows of `hbrl.io.read_metrics`):
-    ``final_reward``, ``convergence_episode``, ``episodes_to_sac_final`` (when ``sac_target`` is
-    given), ``mean_var`` (mean of ``mean_var`` over all episodes), ``belief_corr_final`` (mean
+    ``final_reward``, ``final_service`` and ``final_overlap`` (the episode sums of the reward's
+    service and overlap terms, same window), ``convergence_episode``, ``episodes_to_sac_final``
+    (when ``sac_target`` is given), ``mean_var`` (mean of ``mean_var`` over all episodes), ``belief_corr_final`` (mean
     ``belief_corr`` over the same final window as the reward) and ``wall_s_per_episode`` (mean
     ``wall_s``). NaN entries (not recorded) are left out of these means; None if all are NaN."""
     ep = [int(r["episode"]) for r in rows]
@@ -198,6 +199,10 @@ def run_metrics(rows: Sequence[dict[str, Any]], sac_target: float | None = None,
     learn_corr = np.asarray([r["belief_corr"] for r in rows], dtype=np.float64)[use]
     out: dict[str, float | int | None] = {
         "final_reward": final_reward(np.asarray(rew)[use], window),
+        # the reward's terms over the same window: service N_req is comparable across reward
+        # weights and overlap modes, where the reward itself is not
+        "final_service": _nanmean(np.asarray([r["service"] for r in rows], float)[use][-window:]),
+        "final_overlap": _nanmean(np.asarray([r["overlap"] for r in rows], float)[use][-window:]),
         "convergence_episode": convergence_episode(ep, rew, ph, window=window),
         "mean_var": _nanmean([r["mean_var"] for r in rows]),
         "belief_corr_final": _nanmean(learn_corr[-window:]),

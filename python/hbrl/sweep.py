@@ -340,8 +340,8 @@ def run_sweep(
 
 # -- aggregation --------------------------------------------------------------------------------
 
-AGG_METRICS = ("final_reward", "convergence_episode", "episodes_to_sac_final", "mean_var",
-               "belief_corr_final", "wall_s_per_episode")
+AGG_METRICS = ("final_reward", "final_service", "final_overlap", "convergence_episode",
+               "episodes_to_sac_final", "mean_var", "belief_corr_final", "wall_s_per_episode")
 
 
 def aggregate(exp: Experiment, out: Path) -> list[dict[str, Any]]:
