@@ -189,9 +189,10 @@ def run_metrics(rows: Sequence[dict[str, Any]], sac_target: float | None = None,
     """The per-run training metrics of one metrics CSV (rows of `hbrl.io.read_metrics`):
     ``final_reward``, ``final_service`` and ``final_overlap`` (the episode sums of the reward's
     service and overlap terms, same window), ``convergence_episode``, ``episodes_to_sac_final``
-    (when ``sac_target`` is given), ``mean_var`` (mean of ``mean_var`` over all episodes), ``belief_corr_final`` (mean
-    ``belief_corr`` over the same final window as the reward) and ``wall_s_per_episode`` (mean
-    ``wall_s``). NaN entries (not recorded) are left out of these means; None if all are NaN."""
+    (when ``sac_target`` is given), ``mean_var`` (mean of ``mean_var`` over all episodes),
+    ``belief_corr_final`` (mean ``belief_corr`` over the same final window as the reward) and
+    ``wall_s_per_episode`` (mean ``wall_s``). NaN entries (not recorded) are left out of these
+    means; None if all are NaN."""
     ep = [int(r["episode"]) for r in rows]
     rew = [float(r["reward"]) for r in rows]
     ph = [str(r["phase"]) for r in rows]
