@@ -147,6 +147,7 @@ def test_cli_sweep_paired_on_a_grid_axis_and_export(tmp_path: Path) -> None:
     dest = tmp_path / "export"
     r = subprocess.run([sys.executable, "-m", "hbrl.cli", "sweep", str(f), "--out",
                         str(tmp_path / "o"), "--baseline", "env.L=1", "--eval-episodes", "0",
+                        "--metric", "final_reward", "--metric", "mean_var",
                         "--export", str(dest)], capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr
     names = sorted(p.name for p in dest.glob("*.csv"))
@@ -160,7 +161,9 @@ def test_cli_sweep_paired_on_a_grid_axis_and_export(tmp_path: Path) -> None:
 
     with (dest / "paired.csv").open() as fh:
         rows = list(csv.DictReader(fh))
-    assert len(rows) == 1 and rows[0]["env.L"] == "3" and rows[0]["baseline"] == "env.L=1"
+    assert [r["metric"] for r in rows] == ["final_reward", "mean_var"]
+    rows = rows[:1]
+    assert rows[0]["env.L"] == "3" and rows[0]["baseline"] == "env.L=1"
     assert int(rows[0]["n"]) == 2
     want = sum(final[(3, s)] - final[(1, s)] for s in (0, 1)) / 2
     assert float(rows[0]["diff"]) == pytest.approx(want)

@@ -334,8 +334,9 @@ def sweep(
     baselines: Annotated[list[str] | None, typer.Option(
         "--baseline", help="Paired comparison against a method (sac) or a grid value "
         "(env.overlap_penalty=none); writes paired.csv.")] = None,
-    metric: Annotated[str, typer.Option(
-        "--metric", help="Metric of the paired comparisons.")] = "final_reward",
+    metrics: Annotated[list[str] | None, typer.Option(
+        "--metric", help="Metric of the paired comparisons (repeatable; default final_reward).")
+    ] = None,
     eval_episodes: Annotated[int | None, typer.Option(
         "--eval-episodes", min=0, help="Evaluation episodes per run in the report (0: training "
         "metrics only) instead of the file's.")] = None,
@@ -353,8 +354,11 @@ def sweep(
                                  methods=[m.strip() for m in methods.split(",") if m.strip()]
                                  if methods else None)
         folder = out_dir or Path("sweeps") / exp.name
-        if metric not in sw.AGG_METRICS:
-            raise ConfigError(f"--metric {metric}: unknown metric (choose from {sw.AGG_METRICS})")
+        metrics = metrics or ["final_reward"]
+        for metric in metrics:
+            if metric not in sw.AGG_METRICS:
+                raise ConfigError(f"--metric {metric}: unknown metric (choose from "
+                                  f"{sw.AGG_METRICS})")
         for b in baselines or []:  # before any run starts
             sw.check_baseline(exp, b)
         specs = exp.runs()
@@ -379,9 +383,11 @@ def sweep(
                                   f"Run the same command again to continue.") from None
         table = sw.aggregate(exp, folder)
         _sweep_table(exp.name, table)
-        pairs = [row for b in baselines or [] for row in sw.paired(exp, folder, b, metric)]
+        pairs = [row for m in metrics for b in baselines or [] for row in sw.paired(exp, folder, b, m)]
+        for m in metrics:
+            if any(r["metric"] == m for r in pairs):
+                _paired_table([r for r in pairs if r["metric"] == m])
         if pairs:
-            _paired_table(pairs)
             sw.write_rows(folder / "paired.csv", pairs)
         out.print(f"{counts['total']} runs: {counts['complete']} ran, {counts['skipped']} already "
                   f"finished, {counts['failed']} failed ({time.perf_counter() - t0:.0f} s); "
