@@ -129,11 +129,16 @@ def test_cli_sweep_end_to_end(tmp_path: Path) -> None:
     f = tmp_path / "cli.toml"
     f.write_text('name = "cli"\npreset = "small"\nmethods = ["lgcp", "sac"]\nseeds = 2\n'
                  'episodes = 2\n[grid]\n"env.L" = [1, 3]\n')
-    r = subprocess.run([sys.executable, "-m", "hbrl.cli", "sweep", str(f), "--out",
-                        str(tmp_path / "o"), "--no-report", "--methods", "lgcp",
-                        "--grid", "env.L=[3]"], capture_output=True, text=True, timeout=600)
+    args = [sys.executable, "-m", "hbrl.cli", "sweep", str(f), "--out", str(tmp_path / "o"),
+            "--no-report", "--methods", "lgcp", "--grid", "env.L=[3]"]
+    dry = subprocess.run([*args, "--dry-run"], capture_output=True, text=True, timeout=600)
+    assert dry.returncode == 0, dry.stderr
+    assert "2 new (nothing was run)" in dry.stdout and not (tmp_path / "o").exists()
+    r = subprocess.run(args, capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr
     assert "2 runs" in r.stdout and (tmp_path / "o" / "summary.csv").is_file()
+    dry = subprocess.run([*args, "--dry-run"], capture_output=True, text=True, timeout=600)
+    assert "2 complete (nothing was run)" in dry.stdout
 
 
 def test_cli_sweep_paired_on_a_grid_axis_and_export(tmp_path: Path) -> None:

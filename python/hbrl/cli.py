@@ -340,6 +340,9 @@ def sweep(
     eval_episodes: Annotated[int | None, typer.Option(
         "--eval-episodes", min=0, help="Evaluation episodes per run in the report (0: training "
         "metrics only) instead of the file's.")] = None,
+    dry_run: Annotated[bool, typer.Option(
+        "--dry-run", help="List the runs with their status and exit without running any.")
+    ] = False,
     export_dir: Annotated[Path | None, typer.Option(
         "--export", help="Copy each finished run's metrics CSV (readable names), summary.csv, "
         "paired.csv and the report's figures to this folder.")] = None,
@@ -362,6 +365,9 @@ def sweep(
         for b in baselines or []:  # before any run starts
             sw.check_baseline(exp, b)
         specs = exp.runs()
+        if dry_run:
+            _dry_run_table(exp.name, specs, folder)
+            return
         t0 = time.perf_counter()
         with _progress("sweep") as bar:
             task = bar.add_task(f"sweep {exp.name}", total=len(specs), reward="-", rate="")
@@ -414,6 +420,22 @@ def sweep(
             out.print(f"exported {len(files)} files to {export_dir}")
         if counts["failed"]:
             raise typer.Exit(1)
+
+
+def _dry_run_table(name: str, specs: list[Any], folder: Path) -> None:
+    from hbrl.sweep import run_status
+
+    t = Table(title=f"{name}: {len(specs)} runs in {folder}")
+    for col in ("run", "method", "seed", "grid point", "status"):
+        t.add_column(col)
+    counts: dict[str, int] = {}
+    for s in specs:
+        status = run_status(folder / "runs" / s.name)
+        counts[status] = counts.get(status, 0) + 1
+        point = ", ".join(f"{k}={v}" for k, v in s.overrides.items())
+        t.add_row(s.name, s.method, str(s.seed), escape(point), status)
+    out.print(t)
+    out.print(", ".join(f"{n} {k}" for k, n in sorted(counts.items())) + " (nothing was run)")
 
 
 def _paired_table(rows: list[dict[str, Any]]) -> None:
