@@ -13,7 +13,8 @@ S3=(--seeds 3 "${R[@]}")
 
 # Appendix A planners, full scale
 hbrl sweep experiments/planners.toml --workers "$W" --eval-episodes 0 --out "$OUT/planners" \
-  --baseline explore.planner=lawnmower --metric belief_corr_final --metric wall_s_per_episode \
+  --baseline explore.planner=lawnmower --baseline explore.planner=pathmi \
+  --metric belief_corr_final --metric wall_s_per_episode \
   --metric mean_var --export "$RAW/planners-full"
 # methods and transfer channels: paper scale, HBRL and pure SAC, 3 seeds
 hbrl sweep experiments/methods.toml --methods hbrl,sac --seeds 3 --workers "$W" --eval-episodes 0 \
