@@ -76,6 +76,7 @@ def test_overlap_penalty_matches_the_papers_table(var: float, per_cell_variance:
     assert fixed["overlap"] == pytest.approx(n * 1.0)
     _, none = _two_agents_over_the_same_cells("none", var)
     assert none["overlap"] == 0.0
+    assert info["overlap_cells"] == fixed["overlap_cells"] == none["overlap_cells"] == n
 
 
 def test_reward_is_the_weighted_sum_of_independently_computed_terms() -> None:

@@ -47,8 +47,9 @@ class MultiUAVEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
     `LGCPBelief.get_state` (the warm start's channel 1): ``u``, ``var`` and the likelihood sums are
     restored, visits and staleness restart (Algorithm 2). Without the option the belief is the prior.
     ``info`` of every step holds ``service, explore, overlap, travel`` (the unscaled reward terms),
-    ``n_req``, ``coverage`` (fraction of G seen this episode), ``mean_var`` (mean variance over G)
-    and, at the last step, ``belief_corr`` (Pearson of exp(u) and rho_bar over G).
+    ``n_req``, ``coverage`` (fraction of G seen this episode), ``mean_var`` (mean variance over G),
+    ``overlap_cells`` (cells covered by two or more agents, counted in every penalty mode) and, at
+    the last step, ``belief_corr`` (Pearson of exp(u) and rho_bar over G).
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 8}  # noqa: RUF012 (gymnasium API)
@@ -189,6 +190,7 @@ class MultiUAVEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         info = {
             "service": service, "explore": explore, "overlap": overlap, "travel": travel,
             "n_req": service, "coverage": self._seen_count / self._n_active,
+            "overlap_cells": int(multi.size),  # cells with m_c >= 2, whatever the penalty mode
             "mean_var": self._phi[1],
         }
         if terminated:  # measured before any auto-reset of a vector env
