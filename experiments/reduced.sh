@@ -20,9 +20,13 @@ hbrl sweep experiments/planners.toml --workers "$W" --eval-episodes 0 --out "$OU
 hbrl sweep experiments/methods.toml --methods hbrl,sac --seeds 3 --workers "$W" --eval-episodes 0 \
   --out "$OUT/methods_paper" --baseline sac --metric final_reward --metric convergence_episode \
   --export "$RAW/methods-paper-hbrl-sac"
-# methods and transfer channels: reduced, all six methods, 5 seeds
-hbrl sweep experiments/methods.toml --seeds 5 "${R[@]}" --out "$OUT/methods" --baseline sac \
-  --metric final_reward --metric convergence_episode --export "$RAW/methods-T100-K40-Kw10"
+# methods and transfer channels: reduced, all six methods with 5 seeds, HBRL and SAC with 8
+hbrl sweep experiments/methods.toml --seeds 5 "${R[@]}" --out "$OUT/methods" --no-report
+hbrl sweep experiments/methods.toml --methods hbrl,sac --seeds 8 "${R[@]}" --out "$OUT/methods" \
+  --no-report
+hbrl sweep experiments/methods.toml --seeds 8 "${R[@]}" --out "$OUT/methods" --no-run \
+  --baseline sac --metric final_reward --metric convergence_episode \
+  --export "$RAW/methods-T100-K40-Kw10"
 hbrl sweep experiments/decay.toml "${S3[@]}" --out "$OUT/decay" --baseline env.gamma_v=0.0 \
   --metric final_reward --metric mean_var \
   --export "$RAW/decay-T100-K40-Kw10"

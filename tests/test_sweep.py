@@ -172,6 +172,12 @@ def test_cli_sweep_paired_on_a_grid_axis_and_export(tmp_path: Path) -> None:
     assert int(rows[0]["n"]) == 2
     want = sum(final[(3, s)] - final[(1, s)] for s in (0, 1)) / 2
     assert float(rows[0]["diff"]) == pytest.approx(want)
+    more = subprocess.run([sys.executable, "-m", "hbrl.cli", "sweep", str(f), "--out",
+                           str(tmp_path / "o"), "--seeds", "3", "--no-run", "--no-report",
+                           "--baseline", "env.L=1"], capture_output=True, text=True, timeout=600)
+    assert more.returncode == 0, more.stderr
+    assert "2 unfinished runs were left out" in more.stdout
+    assert len(list((tmp_path / "o" / "runs").iterdir())) == 4  # nothing new was started
     bad = subprocess.run([sys.executable, "-m", "hbrl.cli", "sweep", str(f), "--out",
                           str(tmp_path / "o"), "--baseline", "env.L=7"], capture_output=True,
                          text=True, timeout=600)

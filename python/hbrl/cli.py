@@ -340,6 +340,9 @@ def sweep(
     eval_episodes: Annotated[int | None, typer.Option(
         "--eval-episodes", min=0, help="Evaluation episodes per run in the report (0: training "
         "metrics only) instead of the file's.")] = None,
+    no_run: Annotated[bool, typer.Option(
+        "--no-run", help="Run nothing: aggregate, compare, report and export the finished runs.")
+    ] = False,
     dry_run: Annotated[bool, typer.Option(
         "--dry-run", help="List the runs with their status and exit without running any.")
     ] = False,
@@ -381,9 +384,15 @@ def sweep(
                               highlight=False, soft_wrap=True)
 
             try:
-                counts = sw.run_sweep(exp, folder, workers=workers, use_ray=ray,
-                                      ray_address=ray_address, retry_failed=retry_failed,
-                                      on_done=tick)
+                if no_run:
+                    done = sum(sw.run_status(folder / "runs" / s.name) == "complete"
+                               for s in specs)
+                    counts = {"total": len(specs), "complete": 0, "skipped": done,
+                              "failed": 0, "not_run": len(specs) - done}
+                else:
+                    counts = sw.run_sweep(exp, folder, workers=workers, use_ray=ray,
+                                          ray_address=ray_address, retry_failed=retry_failed,
+                                          on_done=tick)
             except KeyboardInterrupt:
                 raise Interrupted(f"sweep interrupted; finished runs are kept in {folder}/runs. "
                                   f"Run the same command again to continue.") from None
@@ -398,6 +407,8 @@ def sweep(
         out.print(f"{counts['total']} runs: {counts['complete']} ran, {counts['skipped']} already "
                   f"finished, {counts['failed']} failed ({time.perf_counter() - t0:.0f} s); "
                   f"summary in {folder / 'summary.csv'}")
+        if counts.get("not_run"):
+            out.print(f"--no-run: {counts['not_run']} unfinished runs were left out")
         if counts["failed"]:
             out.print("failed runs keep error.txt in their folder; retry with --retry-failed")
         if report and table:
