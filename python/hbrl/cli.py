@@ -353,7 +353,6 @@ def sweep(
     """Run an experiment grid (methods x overrides x seeds), skip finished runs, aggregate."""
     with _errors():
         from hbrl import sweep as sw
-        from hbrl.io import atomic_write
 
         exp = sw.load_experiment(experiment, seeds=seeds, episodes=episodes,
                                  overrides=overrides or [], grid=grid or [],
@@ -419,15 +418,7 @@ def sweep(
             run_evaluate(dirs, out=folder / "report", episodes=exp.eval_episodes
                          if eval_episodes is None else eval_episodes, report=True, console=out)
         if export_dir is not None:
-            files = sw.export(exp, folder, export_dir)
-            if pairs:
-                files.append(atomic_write(export_dir / "paired.csv",
-                                          (folder / "paired.csv").read_bytes()))
-            if report and (folder / "report" / "report.md").is_file():
-                for f in [folder / "report" / "report.md",
-                          *sorted((folder / "report" / "figures").glob("*.png"))]:
-                    rel = f.relative_to(folder / "report")
-                    files.append(atomic_write(export_dir / "report" / rel, f.read_bytes()))
+            files = sw.export(exp, folder, export_dir, paired=bool(pairs), report=report)
             out.print(f"exported {len(files)} files to {export_dir}")
         if counts["failed"]:
             raise typer.Exit(1)

@@ -43,24 +43,27 @@ DIRECTIONS = np.array(
 EPS = 1e-6  #: epsilon of eq. (pathmi_action)
 
 
-def _as_f64(name: str, a: Any, shape: tuple[int, ...] | None = None) -> NDArray[np.float64]:
+def _as_f64(name: str, a: Any, shape: tuple[int, ...] | None = None, finite: bool = True
+            ) -> NDArray[np.float64]:
     arr = np.ascontiguousarray(a, dtype=np.float64)
     if shape is not None and arr.shape != shape:
         raise ValueError(f"{name}: expected shape {shape}, got {arr.shape}")
-    if not np.isfinite(arr).all():
+    if finite and not np.isfinite(arr).all():
         raise ValueError(f"{name}: values must be finite")
     return arr
 
 
-def _check_pathmi_args(var, visits, staleness, mask, positions, bounds):
+def _check_pathmi_args(var, visits, staleness, mask, positions, bounds, finite: bool = True):
+    """Shapes, dtypes and bounds of the PathMI inputs; with ``finite``, also that every value is
+    finite (the core checks the cells its paths read either way)."""
     m = np.asarray(mask)
     if m.ndim != 2:
         raise ValueError(f"mask: expected a (Gy, Gx) array, got shape {m.shape}")
     shape = (int(m.shape[0]), int(m.shape[1]))
     m = np.ascontiguousarray(m, dtype=bool)
-    var = _as_f64("var", var, shape)
-    visits = _as_f64("visits", visits, shape)
-    staleness = _as_f64("staleness", staleness, shape)
+    var = _as_f64("var", var, shape, finite)
+    visits = _as_f64("visits", visits, shape, finite)
+    staleness = _as_f64("staleness", staleness, shape, finite)
     pos = _as_f64("positions", positions)
     if pos.ndim != 2 or pos.shape[1] != 2:
         raise ValueError(f"positions: expected shape (N, 2), got {pos.shape}")
@@ -190,8 +193,10 @@ class PathMI(Planner):
         if cfg.backend == "rust":  # scores, argmax and eq. (pathmi_action) in one core call
             from hbrl import _core
 
+            # the belief's arrays are finite by its invariants, and the core checks the cells
+            # its paths read: no second pass over the grid here
             args = _check_pathmi_args(b.var, b.visits, b.staleness, env.grid.mask,
-                                      env.positions, bounds)
+                                      env.positions, bounds, finite=False)
             acts = _core.pathmi_actions(*args, float(cfg.delta), float(cfg.r_c),
                                         float(cfg.d_max), int(cfg.L), float(cfg.omega_s),
                                         float(cfg.staleness_max))

@@ -395,20 +395,18 @@ def elapsed(t0: float) -> str:
 
 
 def _paired_stats(diffs: list[float], base: list[float]) -> dict[str, Any]:
-    """Mean, 95% Student-t CI and 80%-power MDE of paired differences, also in % of the
-    baseline mean."""
-    from scipy.stats import t as student
+    """`report.mean_ci` of the paired differences, the 80%-power MDE
+    ``(t_0.975 + t_0.8) * sd / sqrt(n)``, and all three in % of the baseline mean."""
+    from hbrl.report import _t_quantile, mean_ci
 
-    n = len(diffs)
-    mean = sum(diffs) / n
-    sd = math.sqrt(sum((d - mean) ** 2 for d in diffs) / (n - 1)) if n > 1 else math.nan
-    ci = float(student.ppf(0.975, n - 1)) * sd / math.sqrt(n) if n > 1 else math.nan
-    mde = (float(student.ppf(0.975, n - 1)) + float(student.ppf(0.8, n - 1))) * sd / \
-        math.sqrt(n) if n > 1 else math.nan
+    stat = mean_ci(diffs)
+    n = stat.n
+    ci = math.nan if stat.ci is None else stat.ci
+    mde = ci * (1.0 + _t_quantile(0.8, n - 1) / _t_quantile(0.975, n - 1)) if n > 1 else math.nan
     bmean = sum(base) / n
     pct = (lambda x: 100.0 * x / abs(bmean)) if bmean else (lambda x: math.nan)
-    return {"n": n, "baseline_mean": bmean, "diff": mean, "diff_ci95": ci, "rel_pct": pct(mean),
-            "rel_ci95_pct": pct(ci), "mde_pct": pct(mde)}
+    return {"n": n, "baseline_mean": bmean, "diff": stat.mean, "diff_ci95": ci,
+            "rel_pct": pct(stat.mean), "rel_ci95_pct": pct(ci), "mde_pct": pct(mde)}
 
 
 def check_baseline(exp: Experiment, baseline: str) -> tuple[str | None, Any]:
@@ -497,21 +495,23 @@ def write_rows(path: Path, rows: list[dict[str, Any]]) -> None:
     atomic_write(path, buf.getvalue())
 
 
-def export(exp: Experiment, out: Path, dest: Path) -> list[Path]:
+def export(exp: Experiment, out: Path, dest: Path, *, paired: bool = False,
+           report: bool = False) -> list[Path]:
     """Copy every finished run's per-episode ``metrics.csv`` to ``dest`` under a readable name,
     ``<method>[-<field>=<value>...]-seed<k>.csv`` (grid fields without their section), plus
-    ``out/summary.csv`` when present. Returns the files written."""
+    ``out/summary.csv``; with ``paired``, ``out/paired.csv``; with ``report``, the report's
+    ``report.md`` and figures. Returns the files written."""
     root = out / "runs"
-    written = []
+    copies = []
     for s in exp.runs():
-        src = root / s.name / "metrics.csv"
         if run_status(root / s.name) != "complete":
             continue
         parts = [f"{k.split('.', 1)[1]}={v}" for k, v in sorted(s.overrides.items())]
-        name = "-".join([s.method, *parts, f"seed{s.seed}"]) + ".csv"
-        atomic_write(dest / name, src.read_bytes())
-        written.append(dest / name)
-    if (out / "summary.csv").is_file():
-        atomic_write(dest / "summary.csv", (out / "summary.csv").read_bytes())
-        written.append(dest / "summary.csv")
-    return written
+        copies.append((root / s.name / "metrics.csv",
+                       "-".join([s.method, *parts, f"seed{s.seed}"]) + ".csv"))
+    extra = ["summary.csv"] + (["paired.csv"] if paired else [])
+    if report and (out / "report" / "report.md").is_file():
+        extra += ["report/report.md",
+                  *(str(f.relative_to(out)) for f in sorted((out / "report" / "figures").glob("*.png")))]
+    copies += [(out / rel, rel) for rel in extra if (out / rel).is_file()]
+    return [atomic_write(dest / rel, src.read_bytes()) for src, rel in copies]
