@@ -1,0 +1,77 @@
+"""The methods: one record each, read by config, training, sweep and report.
+
+A method says which of Phase 1's outputs Phase 2 uses (the paper's two transfer channels), whether
+SAC learns at all, and how the report names and colours it. Adding a method is one `Method` record
+in `METHODS` and, if it trains differently, its branch in `hbrl.training`.
+
+| name | Phase 1 | channel 1: belief B* | channel 2: replay seeding | other |
+| --- | --- | --- | --- | --- |
+| ``hbrl`` | yes | yes | yes | the paper's method (Algorithm 2) |
+| ``hbrl_plus`` | yes | yes | own demo buffer | the improved warm start (docs/training.md) |
+| ``buffer_only`` | yes | no | yes | ablation |
+| ``belief_only`` | yes | yes | no | ablation |
+| ``bc`` | yes | yes | no | behaviour cloning of the actor, then SAC |
+| ``sac`` | no | no | no | pure SAC |
+| ``lgcp`` | planner only | - | - | pure LGCP: the Phase-1 planner for all K episodes |
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+__all__ = ["METHODS", "METHOD_ORDER", "PLANNER_LABEL", "Method", "get_method", "method_names"]
+
+
+@dataclass(frozen=True)
+class Method:
+    """One method of Phase 2 (or the planner alone)."""
+
+    name: str
+    label: str  #: the report's name for it
+    colour: str  #: the report's colour for it (matplotlib colour string)
+    needs_buffer: bool  #: uses Phase-1 data (a warm-start buffer, or Phase 1 run inline)
+    seeds_replay: bool  #: channel 2: Phase-1 transitions seed SAC's replay buffer
+    transfers_belief: bool  #: channel 1: the Phase-1 belief B* starts the first SAC episode
+    learns: bool = True  #: SAC trains (False: the planner flies every episode)
+    bc: bool = False  #: behaviour-cloning pre-training of the actor on the buffer
+    ablation: str = ""  #: label in the transfer-channel ablation figure ("" : not in it)
+
+
+METHODS: dict[str, Method] = {m.name: m for m in (
+    Method("hbrl", "HBRL", "#d62728", needs_buffer=True, seeds_replay=True,
+           transfers_belief=True, ablation="HBRL\n(both)"),
+    Method("hbrl_plus", "HBRL+", "#e377c2", needs_buffer=True, seeds_replay=True,
+           transfers_belief=True, bc=True),
+    Method("buffer_only", "SAC + buffer seeding", "#2ca02c", needs_buffer=True, seeds_replay=True,
+           transfers_belief=False, ablation="buffer\nonly"),
+    Method("belief_only", "SAC + belief transfer", "#9467bd", needs_buffer=True,
+           seeds_replay=False, transfers_belief=True, ablation="belief\nonly"),
+    Method("bc", "BC + SAC", "#ff7f0e", needs_buffer=True, seeds_replay=False,
+           transfers_belief=True, bc=True),
+    Method("sac", "Pure SAC", "#1f77b4", needs_buffer=False, seeds_replay=False,
+           transfers_belief=False, ablation="Pure SAC\n(no transfer)"),
+    Method("lgcp", "Pure LGCP (PathMI)", "#7f7f7f", needs_buffer=False, seeds_replay=False,
+           transfers_belief=False, learns=False),
+)}
+
+#: The order in which reports list methods.
+METHOD_ORDER: tuple[str, ...] = ("hbrl_plus", "hbrl", "buffer_only", "belief_only", "bc", "sac",
+                                 "lgcp")
+
+#: The report's name and colour for the Phase-1 planner's own episodes.
+PLANNER_LABEL = ("PathMI planner", "#222222")
+
+
+def method_names() -> tuple[str, ...]:
+    """Every method's name, in `METHODS` order."""
+    return tuple(METHODS)
+
+
+def get_method(name: str, field: str = "train.method") -> Method:
+    """The record of ``name``; `hbrl.config.ConfigError` naming ``field`` if there is none."""
+    try:
+        return METHODS[name]
+    except (KeyError, TypeError):
+        from hbrl.config import ConfigError
+
+        raise ConfigError(f"{field}: must be one of {', '.join(METHODS)}, got {name!r}") from None
