@@ -234,7 +234,7 @@ class TrainConfig(_Section):
     _section: ClassVar[str] = "train"
 
     K: int = 200  #: total episodes, including the K_w warm-start episodes
-    method: str = "hbrl"  #: "hbrl", "sac", "belief_only", "buffer_only", "bc", "lgcp"
+    method: str = "hbrl"  #: a name of `hbrl.methods.METHODS`
     learning_rate: float = 3e-4
     buffer_size: int = 10_000
     batch_size: int = 256
@@ -270,7 +270,9 @@ class TrainConfig(_Section):
         _check(s, "p_loss", 0 <= self.p_loss < 1, "must be in [0, 1)")
         _check(s, "hidden", len(self.hidden) >= 1 and all(h >= 1 for h in self.hidden),
                "must be a non-empty list of positive layer widths")
-        _choice(s, "method", self.method, ("hbrl", "sac", "belief_only", "buffer_only", "bc", "lgcp"))
+        from hbrl.methods import method_names  # the one method registry
+
+        _choice(s, "method", self.method, method_names())
 
 
 PRESETS = ("paper", "small")
