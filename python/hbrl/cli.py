@@ -10,7 +10,6 @@ Ctrl-C. Outputs are written atomically, so a failed command leaves no partial fi
 from __future__ import annotations
 
 import contextlib
-import os
 import sys
 import time
 from collections.abc import Iterator
@@ -120,11 +119,9 @@ def _main(
 ) -> None:
     _state["debug"] = debug
     if threads is not None:
-        os.environ["HBRL_NUM_THREADS"] = str(threads)
-        with contextlib.suppress(ImportError):
-            from hbrl import _core
+        from hbrl.threads import set_rust_threads
 
-            _core.set_num_threads(threads)
+        set_rust_threads(threads)
 
 
 PresetOpt = Annotated[str | None, typer.Option(
@@ -151,7 +148,30 @@ def _progress(description: str) -> Progress:
 
 
 def _sidecar(path: Path, suffix: str) -> Path:
-    return path.with_name(path.stem + suffix)
+    from hbrl.rundir import sidecar
+
+    return sidecar(path, suffix)
+
+
+@app.command()
+def info() -> None:
+    """Print the version, the Rust core's instruction set and the thread counts."""
+    with _errors():
+        from hbrl import __version__
+        from hbrl.threads import cpu_count, rust_threads, torch_threads_for
+
+        try:
+            from hbrl import _core
+
+            simd = str(_core.simd_level()) if hasattr(_core, "simd_level") else "unknown"
+            core = f"Rust core, instruction set {simd}"
+        except ImportError:
+            core = "no Rust core (NumPy reference backend)"
+        out.print(f"hbrl {__version__}", highlight=False)
+        out.print(f"core: {core}", highlight=False)
+        out.print(f"threads: {rust_threads()} in the core's pool, torch "
+                  f"{torch_threads_for(0)} by default (train.torch_threads = 0), "
+                  f"{cpu_count()} cores available", highlight=False)
 
 
 @app.command()
@@ -191,7 +211,7 @@ def explore(
                 bar.update(task, advance=1, reward=f"{row['reward']:.1f}",
                            rate=f"{rate:.0f} steps/s")
 
-            result = run_explore(cfg, K, seed=seed, on_episode=tick)
+            result = run_explore(cfg, seed=seed, on_episode=tick)
         save(out_path, result.buffer)
         write_metrics(_sidecar(out_path, ".metrics.csv"), result.metrics)
         from hbrl.io import atomic_write
@@ -492,21 +512,22 @@ def config_show(preset: PresetOpt = None, config: ConfigOpt = None) -> None:
 
 def main(argv: list[str] | None = None) -> None:
     """Entry point of the ``hbrl`` script: usage errors become one line on stderr, exit 2."""
-    # typer vendors click; its exception classes are reached through typer's public ones
-    click_exception = typer.BadParameter.__mro__[2]  # ClickException
-    usage_error = typer.BadParameter.__mro__[1]  # UsageError
+    # typer >= 0.29 vendors click; `typer.TyperException` is the public base of its errors:
+    # usage errors (exit code 2) carry the context of the command they concern
     try:
         code = app(args=argv, prog_name="hbrl", standalone_mode=False)
-    except usage_error as exc:  # type: ignore[misc]
-        where = exc.ctx.command_path if exc.ctx is not None else "hbrl"
+    except typer.TyperException as exc:
+        if getattr(exc, "exit_code", 1) != 2:
+            err.print(f"[bold red]error:[/] {escape(exc.format_message())}", highlight=False,
+                      soft_wrap=True)
+            sys.exit(getattr(exc, "exit_code", 1))
+        ctx = getattr(exc, "ctx", None)
+        where = ctx.command_path if ctx is not None else "hbrl"
         if not exc.format_message():  # no arguments: the help was shown
             sys.exit(2)
         err.print(f"[bold red]error:[/] {escape(exc.format_message())} (see '{where} --help')",
                   highlight=False, soft_wrap=True)
         sys.exit(2)
-    except click_exception as exc:  # type: ignore[misc]
-        err.print(f"[bold red]error:[/] {escape(exc.format_message())}", highlight=False, soft_wrap=True)
-        sys.exit(exc.exit_code)
     except typer.Abort:
         err.print("[yellow]interrupted[/]")
         sys.exit(130)

@@ -116,51 +116,67 @@ class ExploreResult:
     interrupted: bool = False  #: Ctrl-C stopped the run; the buffer holds the finished episodes
 
 
+@dataclass(frozen=True)
+class _Finished:
+    """One finished Phase-1 episode, committed to the run in one step (a single list append), so an
+    interrupt anywhere leaves the transitions, the metrics and B* holding the same episodes."""
+
+    result: EpisodeResult
+    belief: dict[str, NDArray[np.float64]]
+
+
 def explore(
     config: Config,
     episodes: int | None = None,
     *,
-    planner: str | None = None,
     seed: int = 0,
     on_episode: Callable[[dict[str, Any]], None] | None = None,
 ) -> ExploreResult:
-    """Run Phase 1: ``episodes`` (default ``config.explore.K_w``) episodes with the planner
-    (default ``config.explore.planner``), the env seeded once with ``seed`` (bit-reproducible)."""
-    K = config.explore.K_w if episodes is None else episodes
-    name = planner or config.explore.planner
+    """Run Phase 1: ``config.explore.K_w`` episodes with ``config.explore.planner``, the env seeded
+    once with ``seed`` (bit-reproducible). ``episodes`` is accepted for callers of the earlier
+    signature and must equal ``config.explore.K_w`` when given (the config is the one route).
+
+    Ctrl-C stops after the last finished episode: the result holds those episodes (their
+    transitions, metrics rows and final belief) and ``interrupted=True``; with none finished the
+    interrupt propagates.
+    """
+    if episodes is not None and episodes != config.explore.K_w:
+        raise ValueError(f"explore: episodes={episodes} differs from explore.K_w = "
+                         f"{config.explore.K_w}; set explore.K_w in the config")
+    K = config.explore.K_w
     env = MultiUAVEnv(config.env)
-    plan = make_planner(name, kappa=config.explore.kappa, seed=seed)
+    plan = make_planner(config.explore.planner, kappa=config.explore.kappa, seed=seed)
     policy = planner_policy(plan)
-    parts: dict[str, list[NDArray[Any]]] = {k: [] for k in ("obs", "actions", "rewards",
-                                                             "next_obs", "dones")}
-    rows = []
+    done: list[_Finished] = []
     t0 = time.perf_counter()
     interrupted = False
     try:
         for k in range(K):
             res = run_episode(env, policy, episode=k + 1, phase="explore",
                               seed=seed if k == 0 else None, record=True, on_reset=plan.reset)
-            for key in parts:
-                parts[key].append(getattr(res, key))
-            rows.append(res.metrics)
-            last_state = env.belief.get_state()
+            done.append(_Finished(res, env.belief.get_state()))  # the one commit point
             if on_episode is not None:
                 on_episode(res.metrics)
     except KeyboardInterrupt:
-        if not rows:
+        if not done:
             raise
-        interrupted = True  # keep the finished episodes; the belief B* is the last one's
-        env.belief.set_state(last_state)
+        interrupted = True  # keep the finished episodes; B* is the last finished one's
     wall = time.perf_counter() - t0
-    state = env.belief.get_state()
-    if len(rows) != config.explore.K_w:
-        config = config.override({"explore": {"K_w": len(rows)}})
-    buf = WarmStartBuffer(
-        obs=np.concatenate(parts["obs"]), actions=np.concatenate(parts["actions"]),
-        rewards=np.concatenate(parts["rewards"]), next_obs=np.concatenate(parts["next_obs"]),
-        dones=np.concatenate(parts["dones"]),
-        belief={k: state[k] for k in ("u", "var", "counts", "exposure")},
-        episode_rewards=np.array([r["reward"] for r in rows]), config=config,
+    return ExploreResult(_buffer(config, done), [d.result.metrics for d in done],
+                         len(done) * config.env.T / wall if wall > 0 else 0.0, interrupted)
+
+
+def _buffer(config: Config, done: list[_Finished]) -> WarmStartBuffer:
+    """The warm-start buffer of the finished episodes (``explore.K_w`` set to their number)."""
+    if len(done) != config.explore.K_w:
+        config = config.override({"explore": {"K_w": len(done)}})
+
+    def cat(key: str) -> NDArray[Any]:
+        return np.concatenate([getattr(d.result, key) for d in done])
+
+    state = done[-1].belief
+    return WarmStartBuffer(
+        obs=cat("obs"), actions=cat("actions"), rewards=cat("rewards"), next_obs=cat("next_obs"),
+        dones=cat("dones"), belief={k: state[k] for k in ("u", "var", "counts", "exposure")},
+        episode_rewards=np.array([d.result.metrics["reward"] for d in done]), config=config,
     )
-    steps = len(rows) * config.env.T
-    return ExploreResult(buf, rows, steps / wall if wall > 0 else 0.0, interrupted)
