@@ -87,5 +87,5 @@ def test_interrupt_before_any_episode_propagates(cfg: Config,
 
 
 def test_episodes_argument_must_agree_with_the_config(cfg: Config) -> None:
-    with pytest.raises(ValueError, match="explore.K_w"):
+    with pytest.raises(ValueError, match=r"explore\.K_w"):
         explore_mod.explore(cfg, K + 1, seed=5)
