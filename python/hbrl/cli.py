@@ -71,7 +71,7 @@ def _errors() -> Iterator[None]:
             raise
         err.print(f"[bold red]error:[/] {escape(str(exc))}", highlight=False, soft_wrap=True)
         raise typer.Exit(2) from None
-    except (KeyboardInterrupt, Interrupted, *_interrupt_errors()) as exc:
+    except _interrupt_errors() as exc:
         msg = str(exc) or "interrupted"
         err.print(f"[yellow]{escape(msg)}[/]", highlight=False, soft_wrap=True)
         raise typer.Exit(130) from None
@@ -94,7 +94,8 @@ def _input_errors() -> tuple[type[BaseException], ...]:
 
 
 def _interrupt_errors() -> tuple[type[BaseException], ...]:
-    found: list[type[BaseException]] = []
+    """Ctrl-C and the exceptions that report one after saving progress."""
+    found: list[type[BaseException]] = [KeyboardInterrupt, Interrupted]
     if "hbrl.training" in sys.modules:
         found.append(sys.modules["hbrl.training"].TrainInterrupted)
     return tuple(found)
@@ -193,6 +194,9 @@ def explore(
             cfg = cfg.override({"explore": {"planner": planner}})
         if episodes is not None:
             cfg = cfg.override({"explore": {"K_w": episodes}})
+        from hbrl.resources import check_resources
+
+        check_resources(cfg, "explore")  # before any large allocation
         if out_path.exists() and out_path.is_dir():
             raise IsADirectoryError(f"{out_path}: --out must be a file path, not a folder")
         from hbrl.buffer import save
@@ -283,6 +287,9 @@ def train(
             warm_start=warm_start is not None, belief_transfer=not no_belief_transfer,
             buffer_seeding=not no_buffer_seeding, bc=bc, method=method,
         )
+        from hbrl.resources import check_resources
+
+        check_resources(cfg, "train", method=name)  # before any large allocation
         K = episodes or cfg.train.K
         t0 = time.perf_counter()
         with _progress("train") as bar:
@@ -318,7 +325,9 @@ def evaluate(
     """Evaluate trained runs and the pure LGCP planner on the same seeds; optionally report."""
     with _errors():
         from hbrl.report import evaluate as run_evaluate
+        from hbrl.resources import check_run_dirs
 
+        check_run_dirs(runs)  # before any large allocation
         folder = out_dir if out_dir is not None else (Path("report") if report else None)
         run_evaluate(list(runs), out=folder, episodes=episodes, seed=seed, report=report,
                      console=out)
@@ -390,6 +399,10 @@ def sweep(
         if dry_run:
             _dry_run_table(exp.name, specs, folder)
             return
+        if not no_run:
+            from hbrl.resources import check_sweep
+
+            check_sweep(((s.config, s.method) for s in specs), workers)  # before any run starts
         t0 = time.perf_counter()
         with _progress("sweep") as bar:
             task = bar.add_task(f"sweep {exp.name}", total=len(specs), reward="-", rate="")
