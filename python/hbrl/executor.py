@@ -1,0 +1,181 @@
+"""Running a sweep's runs on this machine: one process per run, claims, and faults.
+
+`run_local` keeps up to ``workers`` runs going, each in a fresh interpreter (``spawn``: no
+inherited torch or rayon thread state). It is built for faults:
+
+* **A worker killed** (SIGKILL, or the kernel's out-of-memory killer) takes only its own run down:
+  that run is marked failed (``error.txt`` says which signal) and the others go on. A process pool
+  would break as a whole here, which is why each run has its own process.
+* **Two sweeps on one folder** never run a run twice: before a run starts, its sweep process takes
+  an exclusive claim of the run folder (`claim_run`: an ``flock`` on ``<run>/.claim``). A run
+  claimed by another process is skipped with the status ``claimed``. The kernel drops the lock when
+  its holder exits, however it exits, so a claim never outlives a dead sweep.
+* **Ctrl-C** reaches the workers too (same process group); each checkpoints its run and reports
+  ``interrupted``; `run_local` waits for them, then raises `KeyboardInterrupt`.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import multiprocessing as mp
+import os
+import signal
+import traceback
+from collections.abc import Callable, Iterator, Sequence
+from multiprocessing.connection import Connection, wait
+from pathlib import Path
+from typing import Any
+
+from hbrl.rundir import RunDir
+
+__all__ = ["Claim", "claim_run", "run_local"]
+
+CLAIM_FILE = ".claim"
+INTERRUPT_GRACE_S = 120.0  #: how long Ctrl-C waits for workers to checkpoint
+
+
+class Claim:
+    """An exclusive claim of a run folder by this process; `release` (or exit) gives it up."""
+
+    def __init__(self, fd: int, path: Path) -> None:
+        self._fd: int | None = fd
+        self.path = path
+
+    def release(self) -> None:
+        if self._fd is not None:
+            with contextlib.suppress(OSError):
+                fcntl.flock(self._fd, fcntl.LOCK_UN)
+            os.close(self._fd)
+            self._fd = None
+
+    def __enter__(self) -> Claim:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.release()
+
+
+def claim_run(run_dir: Path) -> Claim | None:
+    """Claim ``run_dir`` for this process, or ``None`` when another process holds it."""
+    run_dir = Path(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    path = run_dir / CLAIM_FILE
+    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        os.close(fd)
+        return None
+    return Claim(fd, path)
+
+
+RunFn = Callable[[Any, str, int], dict[str, Any]]
+
+
+def _child(conn: Connection, fn: RunFn, spec: Any, run_dir: str, threads: int) -> None:
+    """Worker body: run one spec and send its result dict back."""
+    name = getattr(spec, "name", run_dir)
+    try:
+        result = fn(spec, run_dir, threads)
+    except KeyboardInterrupt:
+        result = {"name": name, "status": "interrupted", "error": ""}
+    except Exception as exc:  # everything else is reported to the parent and kept on disk
+        with contextlib.suppress(OSError):
+            RunDir(run_dir).write_error(traceback.format_exc())
+        result = {"name": name, "status": "failed", "error": f"{type(exc).__name__}: {exc}"}
+    with contextlib.suppress(OSError, BrokenPipeError):
+        conn.send(result)
+    conn.close()
+
+
+def _killed(name: str, exitcode: int | None, run_dir: Path) -> dict[str, Any]:
+    """The result of a worker that died without reporting (a signal or a hard exit)."""
+    if exitcode is not None and exitcode < 0:
+        sig = signal.Signals(-exitcode).name
+        why = f"worker killed by {sig}" + (" (out of memory?)" if sig == "SIGKILL" else "")
+    else:
+        why = f"worker exited with code {exitcode} without a result"
+    RunDir(run_dir).write_error(why + "\n")
+    return {"name": name, "status": "failed", "error": why}
+
+
+@contextlib.contextmanager
+def _claims() -> Iterator[dict[str, Claim]]:
+    held: dict[str, Claim] = {}
+    try:
+        yield held
+    finally:
+        for c in held.values():
+            c.release()
+
+
+def run_local(specs: Sequence[Any], root: Path, workers: int, threads: int, fn: RunFn,
+              on_done: Callable[[dict[str, Any]], None]) -> None:
+    """Run ``fn(spec, str(root / spec.name), threads)`` for every spec, ``workers`` at a time,
+    each in its own process; ``on_done(result)`` for each, also for runs skipped as ``claimed``
+    and for workers that died (``failed``)."""
+    ctx = mp.get_context("spawn")
+    queue = list(specs)
+    running: dict[Any, tuple[Any, Any, Connection, Path]] = {}  # sentinel -> (spec, proc, conn, dir)
+    with _claims() as held:
+        try:
+            while queue or running:
+                while queue and len(running) < max(workers, 1):
+                    spec = queue.pop(0)
+                    run_dir = Path(root) / spec.name
+                    claim = claim_run(run_dir)
+                    if claim is None:
+                        on_done({"name": spec.name, "status": "claimed",
+                                 "error": "another sweep process is running it"})
+                        continue
+                    held[spec.name] = claim
+                    parent, child = ctx.Pipe(duplex=False)
+                    proc = ctx.Process(target=_child, args=(child, fn, spec, str(run_dir), threads))
+                    proc.start()
+                    child.close()
+                    running[proc.sentinel] = (spec, proc, parent, run_dir)
+                _collect(running, held, on_done, block=True)
+        except KeyboardInterrupt:
+            _drain(running, held, on_done)
+            raise
+
+
+def _collect(running: dict[Any, tuple[Any, Any, Connection, Path]], held: dict[str, Claim],
+             on_done: Callable[[dict[str, Any]], None], block: bool, timeout: float | None = None
+             ) -> None:
+    """Reap the workers that have finished (waiting for one if ``block``)."""
+    if not running:
+        return
+    ready = wait(list(running), timeout=None if block and timeout is None else (timeout or 0))
+    for sentinel in ready:
+        spec, proc, conn, run_dir = running.pop(sentinel)
+        result: dict[str, Any] | None = None
+        with contextlib.suppress(EOFError, OSError):
+            if conn.poll():
+                result = conn.recv()
+        conn.close()
+        proc.join()
+        if result is None:
+            result = _killed(spec.name, proc.exitcode, run_dir)
+        claim = held.pop(spec.name, None)
+        if claim is not None:
+            claim.release()
+        on_done(result)
+
+
+def _drain(running: dict[Any, tuple[Any, Any, Connection, Path]], held: dict[str, Claim],
+           on_done: Callable[[dict[str, Any]], None]) -> None:
+    """After Ctrl-C: let the workers checkpoint and report, then stop the ones that hang."""
+    import time
+
+    deadline = time.monotonic() + INTERRUPT_GRACE_S
+    while running and time.monotonic() < deadline:
+        with contextlib.suppress(KeyboardInterrupt):
+            _collect(running, held, on_done, block=True, timeout=1.0)
+    for spec, proc, conn, _ in list(running.values()):
+        proc.kill()
+        proc.join()
+        conn.close()
+        on_done({"name": spec.name, "status": "interrupted", "error": ""})
+    running.clear()

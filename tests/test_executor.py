@@ -1,0 +1,109 @@
+"""The local sweep executor under faults: killed workers, concurrent sweeps, failures."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from hbrl.executor import claim_run, run_local
+from hbrl.rundir import RunDir
+
+
+@dataclass(frozen=True)
+class Spec:
+    name: str
+    action: str  # "ok", "kill", "raise", "exit"
+
+
+def fake_run(spec: Spec, run_dir: str, threads: int) -> dict[str, Any]:
+    """A stand-in for a training run: writes a marker, then behaves as ``spec.action`` says."""
+    d = Path(run_dir)
+    with open(d / "starts.log", "a", encoding="utf-8") as fh:  # one line per start of this run
+        fh.write(f"{os.getpid()}\n")
+    if spec.action == "kill":
+        os.kill(os.getpid(), signal.SIGKILL)
+    if spec.action == "raise":
+        raise RuntimeError("boom")
+    if spec.action == "exit":
+        os._exit(3)
+    if spec.action == "slow":
+        time.sleep(1.0)
+    RunDir(d).write_info({"threads": threads}, "complete")
+    return {"name": spec.name, "status": "complete", "error": ""}
+
+
+def _run(specs: list[Spec], root: Path, workers: int = 2) -> dict[str, dict[str, Any]]:
+    results: dict[str, dict[str, Any]] = {}
+    run_local(specs, root, workers, 1, fake_run, lambda r: results.setdefault(r["name"], r))
+    return results
+
+
+def test_a_killed_worker_fails_only_its_own_run(tmp_path: Path) -> None:
+    specs = [Spec("a", "ok"), Spec("b", "kill"), Spec("c", "ok"), Spec("d", "exit"),
+             Spec("e", "raise"), Spec("f", "ok")]
+    results = _run(specs, tmp_path)
+    assert {k: v["status"] for k, v in results.items()} == {
+        "a": "complete", "b": "failed", "c": "complete", "d": "failed", "e": "failed",
+        "f": "complete"}
+    assert "SIGKILL" in results["b"]["error"]
+    assert RunDir(tmp_path / "b").status() == "failed"
+    assert "SIGKILL" in (tmp_path / "b" / "error.txt").read_text()
+    assert "code 3" in results["d"]["error"]
+    assert "boom" in results["e"]["error"]
+    assert RunDir(tmp_path / "e").status() == "failed"
+    for name in "acf":
+        assert RunDir(tmp_path / name).status() == "complete"
+        assert json.loads((tmp_path / name / "run.json").read_text())["threads"] == 1
+
+
+def test_a_claimed_run_is_skipped(tmp_path: Path) -> None:
+    claim = claim_run(tmp_path / "a")
+    assert claim is not None
+    assert claim_run(tmp_path / "a") is None  # held: a second claim fails, even in-process
+    results = _run([Spec("a", "ok"), Spec("b", "ok")], tmp_path)
+    assert results["a"]["status"] == "claimed" and results["b"]["status"] == "complete"
+    assert not (tmp_path / "a" / "starts.log").exists()
+    claim.release()
+    again = claim_run(tmp_path / "a")
+    assert again is not None
+    again.release()
+
+
+def test_two_sweep_processes_never_run_a_run_twice(tmp_path: Path) -> None:
+    names = [f"r{k}" for k in range(6)]
+    code = ("import sys; sys.path.insert(0, sys.argv[2]);"
+            "from pathlib import Path; from test_executor import Spec, fake_run;"
+            "from hbrl.executor import run_local;"
+            "run_local([Spec(n, 'slow') for n in sys.argv[3:]], Path(sys.argv[1]), 2, 1,"
+            " fake_run, lambda r: print(r['name'], r['status'], flush=True))")
+    here = str(Path(__file__).parent)
+    procs = [subprocess.Popen([sys.executable, "-c", code, str(tmp_path), here, *names],
+                              stdout=subprocess.PIPE, text=True) for _ in range(2)]
+    outs = [p.communicate(timeout=120)[0] for p in procs]
+    assert all(p.returncode == 0 for p in procs)
+    for n in names:  # each run started exactly once, and finished
+        assert len((tmp_path / n / "starts.log").read_text().split()) == 1
+        assert RunDir(tmp_path / n).status() == "complete"
+    statuses = [line.split()[1] for out in outs for line in out.splitlines()]
+    assert statuses.count("complete") == len(names)
+
+
+def test_a_dead_sweep_leaves_no_claim(tmp_path: Path) -> None:
+    code = ("import sys, os, time; from pathlib import Path; from hbrl.executor import claim_run;"
+            "c = claim_run(Path(sys.argv[1])); print('held', flush=True); time.sleep(60)")
+    p = subprocess.Popen([sys.executable, "-c", code, str(tmp_path / "a")], stdout=subprocess.PIPE,
+                         text=True)
+    assert p.stdout is not None and p.stdout.readline().strip() == "held"
+    assert claim_run(tmp_path / "a") is None
+    p.kill()
+    p.wait(timeout=30)
+    c = claim_run(tmp_path / "a")
+    assert c is not None
+    c.release()
