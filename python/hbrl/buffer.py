@@ -5,10 +5,10 @@ A ``.npz`` archive read with ``allow_pickle=False`` (never unpickled), holding:
 ============== ============ ==========================================================
 key            shape        meaning
 ============== ============ ==========================================================
-obs            (M, 3N+4)    states s_t (float32)
+obs            (M, S)       observations s_t (float32; S = 3N+4 for env.observation = "state")
 actions        (M, 2N)      actions a_t (float32, in [-1, 1])
 rewards        (M,)         paper rewards r_t, unscaled (float64)
-next_obs       (M, 3N+4)    states s_{t+1} (float32)
+next_obs       (M, S)       observations s_{t+1} (float32)
 dones          (M,)         terminal flags d_t = 1(t = T-1) (bool)
 belief_u       (Gy, Gx)     B*: posterior mode u (float64)
 belief_var     (Gy, Gx)     B*: posterior variance (float64)
@@ -20,8 +20,14 @@ schema_version ()           int, currently 1
 hbrl_version   ()           str
 ============== ============ ==========================================================
 
-`load` checks keys, shapes, dtypes, finiteness and compatibility with a config, and raises
-`BufferError` naming the file and what is wrong.
+The observation the transitions hold is ``env.observation`` of ``config_json`` (``"state"`` for
+files written before the field existed): its width ``S`` is `hbrl.observation.flat_width`
+(``"patch"``: the state and the agents' belief windows; ``"map"``: the pooled maps flattened in C
+order, then the state). Phase 1 records the observation of the config it runs with, which is the
+one training will use.
+
+`load` checks keys, shapes, dtypes, finiteness and compatibility with a config (the observation
+mode and its width included), and raises `BufferError` naming the file and what is wrong.
 """
 
 from __future__ import annotations
@@ -38,6 +44,7 @@ from numpy.typing import NDArray
 
 from hbrl.config import Config, ConfigError
 from hbrl.io import atomic_write
+from hbrl.observation import flat_width
 
 __all__ = ["KEYS", "SCHEMA_VERSION", "BufferError", "WarmStartBuffer", "load", "save"]
 
@@ -140,7 +147,7 @@ def load(path: str | Path, config: Config | None = None) -> WarmStartBuffer:
         raise _fail(p, f"config_json: {exc}") from None
     env = file_cfg.env
     M = raw["rewards"].shape[0] if raw["rewards"].ndim == 1 else -1
-    S, A = env.obs_dim, 2 * env.N
+    S, A = flat_width(env), 2 * env.N
     expect = {
         "obs": ((M, S), "f"), "actions": ((M, A), "f"), "rewards": ((M,), "f"),
         "next_obs": ((M, S), "f"), "dones": ((M,), "b"),
@@ -181,10 +188,16 @@ def load(path: str | Path, config: Config | None = None) -> WarmStartBuffer:
 def check_compatible(path: Path, file_cfg: Config, config: Config) -> None:
     """Raise `BufferError` when the buffer's env does not match the run's env where it matters."""
     a, b = file_cfg.env, config.env
+    if a.observation != b.observation:
+        raise _fail(path, f"holds env.observation = {a.observation!r} observations, but the "
+                          f"config trains on env.observation = {b.observation!r}")
     checks = (
         ("N (fleet size)", a.N, b.N),
         ("grid (Gy, Gx)", (a.Gy, a.Gx), (b.Gy, b.Gx)),
         ("state width 3N+4", a.obs_dim, b.obs_dim),
+        ("env.patch_size", a.patch_size if a.observation == "patch" else None,
+         b.patch_size if b.observation == "patch" else None),
+        ("observation width", flat_width(a), flat_width(b)),
         ("delta", a.delta, b.delta),
         ("subregions", a.subregion_rects(), b.subregion_rects()),
         ("T", a.T, b.T),

@@ -13,6 +13,8 @@ One step (paper Algorithm 1, inner loop; SPEC sections 2 to 4):
 Observation (float32, ``3N + 4`` values): normalised positions ``2 p / [Lx, Ly] - 1`` (2N), the
 belief summary ``phi = [mean exp(u), mean var, mean n]`` over G (3), the coverage progress of each
 agent over its own cells G_i (N, eq. coverage_progress) and ``t / T`` (1). Action: ``[-1, 1]^{2N}``.
+That is the default ``env.observation = "state"``; ``"patch"`` appends each agent's window of the
+belief maps and ``"map"`` gives a Dict of the maps and the state (`hbrl.observation`).
 The episode terminates after T steps (``terminated=True`` at ``t = T - 1``; time is in the state).
 """
 
@@ -29,6 +31,7 @@ from hbrl.belief import STATE_KEYS, U_BOUND, LGCPBelief
 from hbrl.config import EnvConfig
 from hbrl.demand import Demand, make_demand
 from hbrl.grid import Grid, footprint_cells
+from hbrl.observation import ObservationBuilder
 
 __all__ = ["INFO_TERMS", "MultiUAVEnv"]
 
@@ -36,7 +39,7 @@ __all__ = ["INFO_TERMS", "MultiUAVEnv"]
 INFO_TERMS = ("service", "explore", "overlap", "travel")
 
 
-class MultiUAVEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
+class MultiUAVEnv(gym.Env[Any, NDArray[np.float32]]):
     """N agents exploring an unknown, drifting demand field with a shared LGCP belief.
 
     Args:
@@ -66,18 +69,17 @@ class MultiUAVEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         self.grid = Grid.build(cfg.Lx, cfg.Ly, cfg.delta, cfg.subregion_rects())
         if not self.grid.mask.any():
             raise ValueError("env.subregions: no grid cell centre lies inside any subregion")
-        self.belief = LGCPBelief(
-            self.grid.mask, tau=cfg.tau, beta=cfg.beta, n_newton=cfg.n_newton, n_pcg=cfg.n_pcg,
-            gamma_v=cfg.gamma_v, sigma2_min=cfg.sigma2_min, sigma2_max=cfg.sigma2_max,
-            backend=cfg.backend, likelihood=cfg.likelihood, solver=cfg.solver,  # type: ignore[arg-type]
-        )
+        self.belief = LGCPBelief(self.grid.mask, cfg.belief_params())
         N = cfg.N
         self.action_space = spaces.Box(-1.0, 1.0, shape=(2 * N,), dtype=np.float32)
         low = np.concatenate([-np.ones(2 * N), [0.0, 0.0, 0.0], np.zeros(N), [0.0]])
         high = np.concatenate([np.ones(2 * N), [np.exp(U_BOUND), cfg.sigma2_max, cfg.T],
                                np.ones(N), [1.0]])
-        self.observation_space = spaces.Box(low.astype(np.float32), high.astype(np.float32),
-                                            dtype=np.float32)
+        #: the paper's 3N+4 state of eq. (state_space), whatever ``cfg.observation`` adds to it
+        self.state_space = spaces.Box(low.astype(np.float32), high.astype(np.float32),
+                                      dtype=np.float32)
+        self._observe = ObservationBuilder(cfg, self.state_space)
+        self.observation_space = self._observe.space
         self._ncell = self.grid.gx * self.grid.gy
         self._region_flat = self.grid.region_masks.reshape(N, -1)
         self._region_size = self._region_flat.sum(axis=1).astype(np.float64)
@@ -101,7 +103,7 @@ class MultiUAVEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
 
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
-    ) -> tuple[NDArray[np.float32], dict[str, Any]]:
+    ) -> tuple[Any, dict[str, Any]]:
         super().reset(seed=seed)
         cfg = self.cfg
         if cfg.demand != "gaussian":
@@ -137,7 +139,7 @@ class MultiUAVEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
 
     def step(
         self, action: NDArray[np.float32]
-    ) -> tuple[NDArray[np.float32], float, bool, bool, dict[str, Any]]:
+    ) -> tuple[Any, float, bool, bool, dict[str, Any]]:
         cfg, grid = self.cfg, self.grid
         a = np.clip(np.asarray(action, dtype=np.float64).reshape(cfg.N, 2), -1.0, 1.0)
         if not np.isfinite(a).all():
@@ -197,13 +199,22 @@ class MultiUAVEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
             info["belief_corr"] = self.belief_correlation()
         return obs, float(reward), bool(terminated), False, info
 
-    def _obs(self) -> NDArray[np.float32]:
+    def _obs(self) -> Any:
+        """The observation in the configured mode (`hbrl.observation`), built on `state`."""
+        return self._observe(self, self._state())
+
+    def _state(self) -> NDArray[np.float32]:
+        """The paper's state, eq. (state_space): ``(3N + 4,)`` float32."""
         cfg = self.cfg
         pos = 2.0 * self.positions / self._scale - 1.0
         phi = self._phi = self.belief.summary()
         cov = self._visited_count / self._region_size if self.t > 0 else np.zeros(cfg.N)
         obs = np.concatenate([pos.ravel(), phi, cov, [self.t / cfg.T]]).astype(np.float32)
-        return np.clip(obs, self.observation_space.low, self.observation_space.high)
+        return np.clip(obs, self.state_space.low, self.state_space.high)
+
+    def state(self) -> NDArray[np.float32]:
+        """The current state vector ``(3N + 4,)`` float32 (eq. state_space), in every mode."""
+        return self._state()
 
     # -- views for planners, metrics and rendering -------------------------------------------
     @property
