@@ -138,8 +138,8 @@ class OraclePlanner(Planner):
         self._step_terms(env)
         cells = self._best_responses(gain, self._conv(gain), grid.mask)
         self._cells = cells
-        targets = np.array([self._cand_xy[i][np.searchsorted(self._cand[i], c)]
-                            for i, c in enumerate(cells)]).reshape(cfg.N, 2)
+        targets = np.array([self._cand_xy[i][np.searchsorted(self._cand[i], c)] if c >= 0
+                            else env.positions[i] for i, c in enumerate(cells)]).reshape(cfg.N, 2)
         if self.refine:
             targets = self._refine(env, gain, targets)
         self.targets = targets
@@ -182,9 +182,12 @@ class OraclePlanner(Planner):
 
     def _best_response(self, i: int, S: NDArray[np.float64], weight_pad: NDArray[np.float64],
                        others: list[int]) -> int:
+        """Agent ``i``'s best target cell given the other agents' targets ``others``."""
         cand = self._cand[i]
+        if cand.size == 0:  # no cell centre in A_i: stay (-1)
+            return -1
         s = S.ravel()[cand]
-        others = [c for c in others if self._near[i][c]]
+        others = [c for c in others if c >= 0 and self._near[i][c]]
         if others:
             s = s - self._overlap_cost(weight_pad, others).ravel()[cand]
         return int(cand[np.argmax(self._fac[i] * s - self._trav[i])])
