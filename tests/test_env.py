@@ -207,3 +207,41 @@ def test_rgb_render() -> None:
     frame = env.render()
     assert frame is not None and frame.ndim == 3 and frame.shape[2] == 3 and frame.dtype == np.uint8
     assert frame.std() > 10  # not a blank image
+
+
+def test_human_render_draws_into_a_figure_under_a_headless_backend() -> None:
+    import matplotlib
+    import matplotlib.pyplot as plt
+
+    matplotlib.use("Agg")
+    env = MultiUAVEnv(EnvConfig.preset("small", T=4), render_mode="human")
+    env.reset(seed=0)
+    fig = env._fig
+    assert fig is not None and len(fig.axes) == 3
+    for _ in range(3):
+        env.step(np.ones(4, np.float32))
+    assert env.render() is None and env._fig is fig  # one window, redrawn in place
+    assert fig._suptitle.get_text() == "t = 3 / 4"
+    assert all(len(ax.images) == 1 for ax in fig.axes)
+    env.close()
+    assert not plt.fignum_exists(fig.number)
+    with pytest.raises(ValueError, match="render_mode: expected None, 'rgb_array' or 'human'"):
+        MultiUAVEnv(EnvConfig.preset("small"), render_mode="ansi")
+
+
+def test_human_render_runs_with_mplbackend_agg_in_a_fresh_process() -> None:
+    import os
+    import subprocess
+    import sys
+
+    code = ("import gymnasium, numpy as np, hbrl\n"
+            "from hbrl.config import EnvConfig\n"
+            "env = gymnasium.make(hbrl.ENV_ID, config=EnvConfig.preset('small', T=3),"
+            " render_mode='human')\n"
+            "env.reset(seed=0)\n"
+            "for _ in range(3): env.step(np.zeros(4, np.float32))\n"
+            "import matplotlib; print(matplotlib.get_backend()); env.close()\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         env={**os.environ, "MPLBACKEND": "Agg"}, timeout=120, check=False)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip().lower() == "agg"

@@ -44,7 +44,9 @@ class MultiUAVEnv(gym.Env[Any, NDArray[np.float32]]):
 
     Args:
         config: the system model (`EnvConfig`); default the paper's Table.
-        render_mode: ``None`` or ``"rgb_array"``.
+        render_mode: ``None``, ``"rgb_array"`` (`render` returns an ``(H, W, 3)`` uint8 frame) or
+            ``"human"`` (a matplotlib window redrawn at every reset and step; `render` returns
+            None; under a non-interactive backend such as Agg the figure is drawn, not shown).
 
     ``reset(seed=..., options={"belief": state})`` starts the episode from a belief state of
     `LGCPBelief.get_state` (the warm start's channel 1): ``u``, ``var`` and the likelihood sums are
@@ -55,7 +57,7 @@ class MultiUAVEnv(gym.Env[Any, NDArray[np.float32]]):
     the last step, ``belief_corr`` (Pearson of exp(u) and rho_bar over G).
     """
 
-    metadata = {"render_modes": ["rgb_array"], "render_fps": 8}  # noqa: RUF012 (gymnasium API)
+    metadata = {"render_modes": ["rgb_array", "human"], "render_fps": 8}  # noqa: RUF012 (gymnasium)
 
     def __init__(self, config: EnvConfig | None = None, render_mode: str | None = None) -> None:
         super().__init__()
@@ -63,7 +65,7 @@ class MultiUAVEnv(gym.Env[Any, NDArray[np.float32]]):
         if not isinstance(cfg, EnvConfig):
             raise TypeError(f"config: expected an EnvConfig, got {type(cfg).__name__}")
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(f"render_mode: expected None or 'rgb_array', got {render_mode!r}")
+            raise ValueError(f"render_mode: expected None, 'rgb_array' or 'human', got {render_mode!r}")
         self.cfg = cfg
         self.render_mode = render_mode
         self.grid = Grid.build(cfg.Lx, cfg.Ly, cfg.delta, cfg.subregion_rects())
@@ -135,7 +137,10 @@ class MultiUAVEnv(gym.Env[Any, NDArray[np.float32]]):
         self._seen_count = 0
         self._footprints: list[NDArray[np.int64]] = [np.zeros(0, np.int64)] * cfg.N
         self._last_y = np.zeros(self.grid.shape)
-        return self._obs(), {"coverage": 0.0}
+        obs = self._obs()
+        if self.render_mode == "human":
+            self._render_human()
+        return obs, {"coverage": 0.0}
 
     def step(
         self, action: NDArray[np.float32]
@@ -175,6 +180,7 @@ class MultiUAVEnv(gym.Env[Any, NDArray[np.float32]]):
             overlap = 0.0
         travel = cfg.delta_t * float(np.linalg.norm(self.positions - old, axis=1).sum())
         reward = cfg.w1 * service + cfg.w2 * explore - cfg.w3 * (overlap + travel)  # eq. (reward)
+        self._last_step = (old, vp, vq, m)  # for agent_reward_terms
         # coverage progress, eq. (coverage_progress): cells of G_i seen by agent i
         for i, fp in enumerate(fps):
             own = fp[self._region_flat[i, fp]]
@@ -197,6 +203,8 @@ class MultiUAVEnv(gym.Env[Any, NDArray[np.float32]]):
         }
         if terminated:  # measured before any auto-reset of a vector env
             info["belief_corr"] = self.belief_correlation()
+        if self.render_mode == "human":
+            self._render_human()
         return obs, float(reward), bool(terminated), False, info
 
     def _obs(self) -> Any:
@@ -228,6 +236,35 @@ class MultiUAVEnv(gym.Env[Any, NDArray[np.float32]]):
         """The agents' footprint cells (flat indices) at the last step."""
         return self._footprints
 
+    def agent_reward_terms(self) -> dict[str, NDArray[np.float64]]:
+        """The last step's reward terms split over the agents, each ``(N,)`` float64.
+
+        For agent i's footprint cells c, with ``m_c`` agents covering c: ``service`` =
+        ``sum y_c / m_c``, ``explore`` = ``sum (var~_c - var+_c) / m_c``, ``overlap`` = the
+        penalty of each cell with ``m_c >= 2`` (``env.overlap_penalty``) divided by ``m_c``,
+        ``travel`` = ``delta_t`` times the agent's own distance. Each term sums over the agents
+        to the step's ``info`` value (to rounding). All zeros before the first step.
+        """
+        cfg, N = self.cfg, self.cfg.N
+        out = {k: np.zeros(N) for k in INFO_TERMS}
+        if self.t == 0 or not hasattr(self, "_last_step"):
+            return out
+        old, vp, vq, m = self._last_step
+        y = self._last_y.ravel()
+        if cfg.overlap_penalty == "variance":  # eq. (overlap_penalty), per cell
+            pen = np.where(m >= 2, 1.0 - vp / cfg.sigma2_max, 0.0)
+        elif cfg.overlap_penalty == "fixed":
+            pen = (m >= 2).astype(np.float64)
+        else:
+            pen = np.zeros(m.size)
+        for i, fp in enumerate(self._footprints):
+            share = 1.0 / m[fp]
+            out["service"][i] = float((y[fp] * share).sum())
+            out["explore"][i] = float(((vp[fp] - vq[fp]) * share).sum())
+            out["overlap"][i] = float((pen[fp] * share).sum())
+        out["travel"] = cfg.delta_t * np.linalg.norm(self.positions - old, axis=1)
+        return out
+
     def belief_correlation(self) -> float:
         """Pearson correlation of exp(u) and rho_bar over G (SPEC 7 ``belief_corr``)."""
         mask = self.grid.mask
@@ -238,11 +275,39 @@ class MultiUAVEnv(gym.Env[Any, NDArray[np.float32]]):
         return float(np.corrcoef(lam, rho)[0, 1])
 
     def render(self) -> NDArray[np.uint8] | None:  # type: ignore[override]
-        if self.render_mode != "rgb_array":
-            return None
-        from hbrl.render import render_frame
+        """The current frame (``"rgb_array"``), or None (``"human"`` redraws its window)."""
+        if self.render_mode == "rgb_array":
+            from hbrl.render import render_frame
 
-        return render_frame(self)
+            return render_frame(self)
+        if self.render_mode == "human":
+            self._render_human()
+        return None
+
+    def _render_human(self) -> None:
+        """Draw the state into the env's matplotlib window (opened on first use)."""
+        import matplotlib.pyplot as plt
+
+        from hbrl.render import draw_state
+
+        if self._fig is None or not plt.fignum_exists(self._fig.number):
+            self._fig, self._axes = plt.subplots(1, 3, figsize=(10.5, 3.6))
+            self._shown = False
+        draw_state(self._axes, self)
+        self._fig.suptitle(f"t = {self.t} / {self.cfg.T}", fontsize=9)
+        canvas = self._fig.canvas
+        if type(canvas).required_interactive_framework is None:  # Agg, pdf ...: nothing to show
+            canvas.draw()
+            return
+        if not self._shown:
+            plt.show(block=False)
+            self._shown = True
+        canvas.draw_idle()
+        canvas.start_event_loop(1.0 / self.metadata["render_fps"])
 
     def close(self) -> None:
+        if self._fig is not None:
+            import matplotlib.pyplot as plt
+
+            plt.close(self._fig)
         self._fig = None
