@@ -173,7 +173,15 @@ pub fn log_posterior(q: &Precision, u: &[f64], a: &[f64], b: &[f64]) -> Result<f
     let c = q.c_self();
     let lik = reduce_owned(&exec, n, |i| a[i] * u[i] - b[i] * clamp_u(u[i]).exp());
     let quad = reduce_owned(&exec, n, |i| u[i] * q.row_dot(c, i, u));
-    Ok(lik - 0.5 * quad)
+    let value = lik - 0.5 * quad;
+    if value.is_finite() {
+        Ok(value)
+    } else {
+        Err(Error::NonFinite {
+            name: "log_posterior".into(),
+            what: format!("{value}; the counts or exposure sums overflow"),
+        })
+    }
 }
 
 /// Gradient of [`log_posterior`]: `out_i = a_i - b_i exp(clamp(u_i)) - (Q u)_i`.

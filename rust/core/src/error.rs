@@ -7,8 +7,9 @@ pub type Result<T> = std::result::Result<T, Error>;
 
 /// Everything that can go wrong in the core: bad input, or a failed factorisation.
 ///
-/// The `Display` text is the user-facing message (the Python binding forwards it unchanged as a
-/// `ValueError`); it always starts with the name of the argument at fault.
+/// The `Display` text is the user-facing message (the Python binding forwards it unchanged, as a
+/// `ValueError` for bad input and a `RuntimeError` for a numerical failure, see
+/// [`Error::is_numerical`]); it always starts with the name of the argument at fault.
 #[derive(Debug, Clone, PartialEq, Error)]
 pub enum Error {
     /// A grid-shaped array has the wrong number of values.
@@ -47,9 +48,18 @@ pub enum Error {
     /// The numerical solver failed (e.g. the sparse Cholesky factorisation).
     #[error("solver: {0}")]
     Solver(String),
+    /// A computed result is not finite (NaN or infinite) although the input was valid.
+    #[error("{name}: the computed result is not finite ({what})")]
+    NonFinite { name: String, what: String },
 }
 
 impl Error {
+    /// `true` for a numerical failure (solver breakdown, non-finite result), `false` for bad
+    /// input.
+    pub fn is_numerical(&self) -> bool {
+        matches!(self, Error::Solver(_) | Error::NonFinite { .. })
+    }
+
     pub(crate) fn param(name: &str, what: &str, value: f64) -> Self {
         Error::Param {
             name: name.to_owned(),

@@ -1,6 +1,6 @@
 //! `hbrl._core`: the thin PyO3 binding of `hbrl-core`. No numerics here: arrays are checked
-//! (shape, C order) and handed to the core with the GIL released; errors become `ValueError`s in
-//! one place (`errors.rs`).
+//! (shape, C order) and handed to the core with the GIL released; errors become Python exceptions
+//! in one place (`errors.rs`: `ValueError` for bad input, `RuntimeError` for numerical failures).
 
 mod errors;
 
@@ -12,7 +12,7 @@ use numpy::ndarray::Array2;
 use numpy::{Element, IntoPyArray, PyArray1, PyArray2, PyReadonlyArray2, PyUntypedArrayMethods};
 use pyo3::prelude::*;
 
-use errors::{arg_err, core_err, count};
+use errors::{arg_err, count, BindResult};
 
 /// The values of a `(gy, gx)` C-contiguous array.
 fn grid_slice<'a, T: Element>(
@@ -20,7 +20,7 @@ fn grid_slice<'a, T: Element>(
     a: &'a PyReadonlyArray2<'_, T>,
     gy: usize,
     gx: usize,
-) -> PyResult<&'a [T]> {
+) -> BindResult<&'a [T]> {
     let shape = a.shape();
     if shape != [gy, gx] {
         return Err(arg_err(
@@ -34,7 +34,7 @@ fn grid_slice<'a, T: Element>(
     contiguous(name, a)
 }
 
-fn contiguous<'a, T: Element>(name: &str, a: &'a PyReadonlyArray2<'_, T>) -> PyResult<&'a [T]> {
+fn contiguous<'a, T: Element>(name: &str, a: &'a PyReadonlyArray2<'_, T>) -> BindResult<&'a [T]> {
     a.as_slice().map_err(|_| {
         arg_err(
             name,
@@ -48,7 +48,7 @@ fn rows<const C: usize>(
     name: &str,
     a: &PyReadonlyArray2<'_, f64>,
     n: Option<usize>,
-) -> PyResult<Vec<[f64; C]>> {
+) -> BindResult<Vec<[f64; C]>> {
     let shape = a.shape();
     let ok = shape[1] == C && n.is_none_or(|n| shape[0] == n);
     if !ok {
@@ -80,7 +80,7 @@ fn to_grid_array<'py>(
     v: Vec<f64>,
     gy: usize,
     gx: usize,
-) -> PyResult<Bound<'py, PyArray2<f64>>> {
+) -> BindResult<Bound<'py, PyArray2<f64>>> {
     Array2::from_shape_vec((gy, gx), v)
         .map(|a| a.into_pyarray(py))
         .map_err(|e| arg_err("output", e))
@@ -92,44 +92,63 @@ struct Belief {
     inner: CoreBelief,
 }
 
+/// The belief's parameters, read by name from a `hbrl.belief.BeliefParams` (or any object with
+/// these attributes); validated by the core's `BeliefParams::validate`.
+#[derive(FromPyObject)]
+struct ParamsArg {
+    #[pyo3(attribute)]
+    tau: f64,
+    #[pyo3(attribute)]
+    beta: f64,
+    #[pyo3(attribute)]
+    n_newton: i64,
+    #[pyo3(attribute)]
+    n_pcg: i64,
+    #[pyo3(attribute)]
+    gamma_v: f64,
+    #[pyo3(attribute)]
+    sigma2_min: f64,
+    #[pyo3(attribute)]
+    sigma2_max: f64,
+    #[pyo3(attribute)]
+    likelihood: String,
+    #[pyo3(attribute)]
+    solver: String,
+    #[pyo3(attribute)]
+    pcg_tol: f64,
+    #[pyo3(attribute)]
+    pcg_max_iter: i64,
+}
+
+impl ParamsArg {
+    fn to_core(&self) -> BindResult<BeliefParams> {
+        Ok(BeliefParams {
+            tau: self.tau,
+            beta: self.beta,
+            n_newton: count("n_newton", self.n_newton)?,
+            n_pcg: count("n_pcg", self.n_pcg)?,
+            gamma_v: self.gamma_v,
+            sigma2_min: self.sigma2_min,
+            sigma2_max: self.sigma2_max,
+            likelihood: self.likelihood.parse::<Likelihood>()?,
+            solver: Solver::from_name(
+                &self.solver,
+                self.pcg_tol,
+                count("pcg_max_iter", self.pcg_max_iter)?,
+            )?,
+        })
+    }
+}
+
 #[pymethods]
 impl Belief {
     #[new]
-    #[pyo3(signature = (mask, tau, beta, n_newton, n_pcg, gamma_v, sigma2_min, sigma2_max,
-                        likelihood = "cumulative", solver = "pcg", pcg_tol = 1e-10,
-                        pcg_max_iter = 1000))]
-    #[allow(clippy::too_many_arguments)]
-    fn new(
-        mask: PyReadonlyArray2<'_, bool>,
-        tau: f64,
-        beta: f64,
-        n_newton: i64,
-        n_pcg: i64,
-        gamma_v: f64,
-        sigma2_min: f64,
-        sigma2_max: f64,
-        likelihood: &str,
-        solver: &str,
-        pcg_tol: f64,
-        pcg_max_iter: i64,
-    ) -> PyResult<Self> {
+    fn new(mask: PyReadonlyArray2<'_, bool>, params: ParamsArg) -> BindResult<Self> {
         let shape = mask.shape();
         let (gy, gx) = (shape[0], shape[1]);
         let m = contiguous("mask", &mask)?;
-        let params = BeliefParams {
-            tau,
-            beta,
-            n_newton: count("n_newton", n_newton)?,
-            n_pcg: count("n_pcg", n_pcg)?,
-            gamma_v,
-            sigma2_min,
-            sigma2_max,
-            likelihood: likelihood.parse::<Likelihood>().map_err(core_err)?,
-            solver: Solver::from_name(solver, pcg_tol, count("pcg_max_iter", pcg_max_iter)?)
-                .map_err(core_err)?,
-        };
-        let grid = Grid::from_mask(gy, gx, m).map_err(core_err)?;
-        let inner = CoreBelief::new(grid, params).map_err(core_err)?;
+        let grid = Grid::from_mask(gy, gx, m)?;
+        let inner = CoreBelief::new(grid, params.to_core()?)?;
         Ok(Self { inner })
     }
 
@@ -139,20 +158,18 @@ impl Belief {
         py: Python<'py>,
         y: PyReadonlyArray2<'py, f64>,
         exposure: PyReadonlyArray2<'py, bool>,
-    ) -> PyResult<(GridArray<'py>, GridArray<'py>)> {
+    ) -> BindResult<(GridArray<'py>, GridArray<'py>)> {
         let (gy, gx) = self.inner.shape();
         let ys = grid_slice("y", &y, gy, gx)?;
         let es = grid_slice("exposure", &exposure, gy, gx)?;
         let inner = &mut self.inner;
-        let (var_pred, var_post) = py
-            .detach(|| {
-                let mut var_pred = vec![0.0; gy * gx];
-                let mut var_post = vec![0.0; gy * gx];
-                inner
-                    .step(ys, es, &mut var_pred, &mut var_post)
-                    .map(|()| (var_pred, var_post))
-            })
-            .map_err(core_err)?;
+        let (var_pred, var_post) = py.detach(|| {
+            let mut var_pred = vec![0.0; gy * gx];
+            let mut var_post = vec![0.0; gy * gx];
+            inner
+                .step(ys, es, &mut var_pred, &mut var_post)
+                .map(|()| (var_pred, var_post))
+        })?;
         Ok((
             to_grid_array(py, var_pred, gy, gx)?,
             to_grid_array(py, var_post, gy, gx)?,
@@ -174,18 +191,16 @@ impl Belief {
         staleness: PyReadonlyArray2<'_, f64>,
         counts: PyReadonlyArray2<'_, f64>,
         exposure: PyReadonlyArray2<'_, f64>,
-    ) -> PyResult<()> {
+    ) -> BindResult<()> {
         let (gy, gx) = self.inner.shape();
-        self.inner
-            .set_state(
-                grid_slice("u", &u, gy, gx)?,
-                grid_slice("var", &var, gy, gx)?,
-                grid_slice("visits", &visits, gy, gx)?,
-                grid_slice("staleness", &staleness, gy, gx)?,
-                grid_slice("counts", &counts, gy, gx)?,
-                grid_slice("exposure", &exposure, gy, gx)?,
-            )
-            .map_err(core_err)
+        Ok(self.inner.set_state(
+            grid_slice("u", &u, gy, gx)?,
+            grid_slice("var", &var, gy, gx)?,
+            grid_slice("visits", &visits, gy, gx)?,
+            grid_slice("staleness", &staleness, gy, gx)?,
+            grid_slice("counts", &counts, gy, gx)?,
+            grid_slice("exposure", &exposure, gy, gx)?,
+        )?)
     }
 
     /// `(mean exp(u), mean var, mean visits)` over G.
@@ -198,45 +213,45 @@ impl Belief {
         &self,
         y: PyReadonlyArray2<'_, f64>,
         exposure: PyReadonlyArray2<'_, bool>,
-    ) -> PyResult<f64> {
+    ) -> BindResult<f64> {
         let (gy, gx) = self.inner.shape();
         let ys = grid_slice("y", &y, gy, gx)?;
         let es = grid_slice("exposure", &exposure, gy, gx)?;
-        self.inner.log_posterior(ys, es).map_err(core_err)
+        Ok(self.inner.log_posterior(ys, es)?)
     }
 
     #[getter]
-    fn u<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyArray2<f64>>> {
+    fn u<'py>(&self, py: Python<'py>) -> BindResult<Bound<'py, PyArray2<f64>>> {
         let (gy, gx) = self.inner.shape();
         to_grid_array(py, self.inner.u(), gy, gx)
     }
 
     #[getter]
-    fn var<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyArray2<f64>>> {
+    fn var<'py>(&self, py: Python<'py>) -> BindResult<Bound<'py, PyArray2<f64>>> {
         let (gy, gx) = self.inner.shape();
         to_grid_array(py, self.inner.var(), gy, gx)
     }
 
     #[getter]
-    fn visits<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyArray2<f64>>> {
+    fn visits<'py>(&self, py: Python<'py>) -> BindResult<Bound<'py, PyArray2<f64>>> {
         let (gy, gx) = self.inner.shape();
         to_grid_array(py, self.inner.visits(), gy, gx)
     }
 
     #[getter]
-    fn staleness<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyArray2<f64>>> {
+    fn staleness<'py>(&self, py: Python<'py>) -> BindResult<Bound<'py, PyArray2<f64>>> {
         let (gy, gx) = self.inner.shape();
         to_grid_array(py, self.inner.staleness(), gy, gx)
     }
 
     #[getter]
-    fn counts<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyArray2<f64>>> {
+    fn counts<'py>(&self, py: Python<'py>) -> BindResult<Bound<'py, PyArray2<f64>>> {
         let (gy, gx) = self.inner.shape();
         to_grid_array(py, self.inner.counts(), gy, gx)
     }
 
     #[getter]
-    fn exposure<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyArray2<f64>>> {
+    fn exposure<'py>(&self, py: Python<'py>) -> BindResult<Bound<'py, PyArray2<f64>>> {
         let (gy, gx) = self.inner.shape();
         to_grid_array(py, self.inner.exposure(), gy, gx)
     }
@@ -290,7 +305,7 @@ impl<'a> PathMiArgs<'a> {
         bounds: &PyReadonlyArray2<'_, f64>,
         delta: f64,
         params: PathMiParams,
-    ) -> PyResult<Self> {
+    ) -> BindResult<Self> {
         let shape = mask.shape();
         let (gy, gx) = (shape[0], shape[1]);
         let positions = rows::<2>("positions", positions, None)?;
@@ -322,6 +337,51 @@ impl<'a> PathMiArgs<'a> {
     }
 }
 
+/// What a PathMI call returns.
+#[derive(Clone, Copy)]
+enum PathMiOut {
+    /// The scores, `(N, 8)`.
+    Scores,
+    /// The actions, `(N, 2)`.
+    Actions,
+}
+
+/// The one body of `pathmi_scores` and `pathmi_actions`: checks the arguments, runs the core with
+/// the GIL released and shapes the result.
+#[allow(clippy::too_many_arguments)]
+fn pathmi_call<'py>(
+    py: Python<'py>,
+    out: PathMiOut,
+    var: PyReadonlyArray2<'py, f64>,
+    visits: PyReadonlyArray2<'py, f64>,
+    staleness: PyReadonlyArray2<'py, f64>,
+    mask: PyReadonlyArray2<'py, bool>,
+    positions: PyReadonlyArray2<'py, f64>,
+    bounds: PyReadonlyArray2<'py, f64>,
+    delta: f64,
+    params: PathMiParams,
+) -> BindResult<Bound<'py, PyArray2<f64>>> {
+    let a = PathMiArgs::new(
+        &var, &visits, &staleness, &mask, &positions, &bounds, delta, params,
+    )?;
+    let n = a.positions.len();
+    let (flat, cols) = py.detach(|| {
+        let (grid, fields) = (a.grid()?, a.fields());
+        hbrl_core::Result::Ok(match out {
+            PathMiOut::Scores => (
+                hbrl_core::pathmi_scores(&grid, &fields, &a.positions, &a.bounds, &a.params)?,
+                hbrl_core::pathmi::N_DIRECTIONS,
+            ),
+            PathMiOut::Actions => {
+                let acts =
+                    hbrl_core::pathmi_actions(&grid, &fields, &a.positions, &a.bounds, &a.params)?;
+                (acts.into_iter().flatten().collect(), 2)
+            }
+        })
+    })?;
+    to_grid_array(py, flat, n, cols)
+}
+
 /// PathMI scores of the 8 directions per agent, `(N, 8)`.
 #[pyfunction]
 #[pyo3(signature = (var, visits, staleness, mask, positions, bounds, delta, r_c, d_max, L,
@@ -341,7 +401,7 @@ fn pathmi_scores<'py>(
     L: i64,
     omega_s: f64,
     s_max: f64,
-) -> PyResult<Bound<'py, PyArray2<f64>>> {
+) -> BindResult<Bound<'py, PyArray2<f64>>> {
     let params = PathMiParams {
         r_c,
         d_max,
@@ -349,16 +409,18 @@ fn pathmi_scores<'py>(
         omega_s,
         s_max,
     };
-    let a = PathMiArgs::new(
-        &var, &visits, &staleness, &mask, &positions, &bounds, delta, params,
-    )?;
-    let n = a.positions.len();
-    let scores = py
-        .detach(|| {
-            hbrl_core::pathmi_scores(&a.grid()?, &a.fields(), &a.positions, &a.bounds, &a.params)
-        })
-        .map_err(core_err)?;
-    to_grid_array(py, scores, n, hbrl_core::pathmi::N_DIRECTIONS)
+    pathmi_call(
+        py,
+        PathMiOut::Scores,
+        var,
+        visits,
+        staleness,
+        mask,
+        positions,
+        bounds,
+        delta,
+        params,
+    )
 }
 
 /// PathMI actions in `[-1, 1]^2` per agent, `(N, 2)`.
@@ -380,7 +442,7 @@ fn pathmi_actions<'py>(
     L: i64,
     omega_s: f64,
     s_max: f64,
-) -> PyResult<Bound<'py, PyArray2<f64>>> {
+) -> BindResult<Bound<'py, PyArray2<f64>>> {
     let params = PathMiParams {
         r_c,
         d_max,
@@ -388,17 +450,18 @@ fn pathmi_actions<'py>(
         omega_s,
         s_max,
     };
-    let a = PathMiArgs::new(
-        &var, &visits, &staleness, &mask, &positions, &bounds, delta, params,
-    )?;
-    let n = a.positions.len();
-    let actions = py
-        .detach(|| {
-            hbrl_core::pathmi_actions(&a.grid()?, &a.fields(), &a.positions, &a.bounds, &a.params)
-        })
-        .map_err(core_err)?;
-    let flat: Vec<f64> = actions.into_iter().flatten().collect();
-    to_grid_array(py, flat, n, 2)
+    pathmi_call(
+        py,
+        PathMiOut::Actions,
+        var,
+        visits,
+        staleness,
+        mask,
+        positions,
+        bounds,
+        delta,
+        params,
+    )
 }
 
 /// Per agent, the flat indices (ascending, int64) of the cells of G within `r_c` of it.
@@ -410,17 +473,15 @@ fn footprint_cells<'py>(
     positions: PyReadonlyArray2<'py, f64>,
     delta: f64,
     r_c: f64,
-) -> PyResult<Vec<Bound<'py, PyArray1<i64>>>> {
+) -> BindResult<Vec<Bound<'py, PyArray1<i64>>>> {
     let shape = mask.shape();
     let (gy, gx) = (shape[0], shape[1]);
     let m = contiguous("mask", &mask)?;
     let pos = rows::<2>("positions", &positions, None)?;
-    let cells = py
-        .detach(|| {
-            let grid = GridRef::new(gy, gx, delta, m)?;
-            hbrl_core::footprint_cells(&grid, &pos, r_c)
-        })
-        .map_err(core_err)?;
+    let cells = py.detach(|| {
+        let grid = GridRef::new(gy, gx, delta, m)?;
+        hbrl_core::footprint_cells(&grid, &pos, r_c)
+    })?;
     Ok(cells
         .into_iter()
         .map(|c| {
@@ -432,9 +493,9 @@ fn footprint_cells<'py>(
 
 /// Sets the number of threads of the core's pool (`n >= 1`; results do not depend on it).
 #[pyfunction]
-fn set_num_threads(n: i64) -> PyResult<()> {
+fn set_num_threads(n: i64) -> BindResult<()> {
     let n = count("n", n)?;
-    hbrl_core::set_num_threads(n).map_err(core_err)
+    Ok(hbrl_core::set_num_threads(n)?)
 }
 
 /// The number of threads of the core's pool.
