@@ -7,7 +7,8 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from hbrl.belief import U_BOUND, LGCPBelief, precision_matrix
+from hbrl.belief import U_BOUND, BeliefParams, LGCPBelief, precision_matrix
+from hbrl.config import ConfigError, EnvConfig
 
 PAPER = dict(tau=1.0, beta=0.2, n_newton=3, n_pcg=8, gamma_v=0.002, sigma2_min=0.01,
              sigma2_max=1.0)
@@ -182,6 +183,55 @@ def test_invalid_arguments_raise_value_error(backend: str) -> None:
         b.step(np.zeros((4, 4)), np.ones((4, 5), bool))
     with pytest.raises(ValueError, match="var"):
         b.set_state({**b.get_state(), "var": np.full((4, 4), 5.0)})
+
+
+def test_params_object_and_keywords_build_the_same_belief() -> None:
+    rng = np.random.default_rng(11)
+    mask = random_mask(rng, (9, 13))
+    cfg = EnvConfig.preset("small", tau=2.0, beta=0.3, n_pcg=5, likelihood="instant")
+    params = cfg.belief_params()
+    assert params == BeliefParams(tau=2.0, beta=0.3, n_pcg=5, likelihood="instant")
+    assert isinstance(params.tau, float) and isinstance(params.n_pcg, int)
+    by_kw = LGCPBelief(mask, tau=2.0, beta=0.3, n_pcg=5, likelihood="instant")
+    by_params = LGCPBelief(mask, params)
+    ref = LGCPBelief(mask, params, backend="numpy")  # a keyword overrides the object's field
+    assert ref.params == params.replace(backend="numpy") and ref.backend == "numpy"
+    for _ in range(20):
+        y, e = random_step(rng, mask)
+        for b in (by_kw, by_params, ref):
+            b.step(y, e)
+    np.testing.assert_array_equal(by_kw.u, by_params.u)
+    np.testing.assert_allclose(by_params.u, ref.u, rtol=1e-10, atol=1e-10)
+    with pytest.raises(ValueError, match="params"):
+        LGCPBelief(mask, {"tau": 1.0})  # type: ignore[arg-type]
+
+
+def test_params_validation_names_the_field_in_python_and_in_the_core() -> None:
+    with pytest.raises(ValueError, match=r"^n_pcg"):
+        BeliefParams(n_pcg=0)
+    with pytest.raises(ValueError, match=r"^solver"):
+        BeliefParams(solver="lu")  # type: ignore[arg-type]
+    with pytest.raises(ConfigError, match=r"^env\.sigma2_min"):
+        EnvConfig(sigma2_min=2.0)
+    from hbrl import _core
+
+    class Raw:  # bypasses the dataclass: the core's BeliefParams::validate still refuses
+        tau, beta, n_newton, n_pcg, gamma_v = -1.0, 0.2, 3, 8, 0.0
+        sigma2_min, sigma2_max, likelihood, solver, pcg_tol, pcg_max_iter = (
+            0.01, 1.0, "cumulative", "pcg", 1e-10, 1000)
+
+    with pytest.raises(ValueError, match=r"^tau"):
+        _core.Belief(np.ones((3, 3), bool), Raw())
+
+
+@pytest.mark.parametrize("backend", ["rust", "numpy"])
+def test_numerical_failure_raises_runtime_error(backend: str) -> None:
+    mask = np.ones((4, 4), bool)
+    b = LGCPBelief(mask, backend=backend)
+    state = {**b.get_state(), "u": np.full((4, 4), U_BOUND), "counts": np.full((4, 4), 1e308)}
+    b.set_state(state)
+    with pytest.raises(RuntimeError, match="log_posterior"):
+        b.log_posterior(np.zeros((4, 4)), np.zeros((4, 4), bool))
 
 
 def test_non_contiguous_inputs_are_copied() -> None:

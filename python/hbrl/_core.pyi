@@ -6,12 +6,13 @@ at ``((ix + 0.5) * delta, (iy + 0.5) * delta)`` metres; positions are ``(x, y)``
 operational grid G is the set of cells where the mask is true; cells outside G never take part.
 
 Every invalid argument raises ``ValueError`` whose message starts with the argument's name
-(a wrong dtype or a non-array raises ``TypeError`` from the conversion). Non-C-contiguous arrays
+(a wrong dtype or a non-array raises ``TypeError`` from the conversion); a numerical failure (a
+solver breakdown, a non-finite result) raises ``RuntimeError``. Non-C-contiguous arrays
 are rejected (use ``numpy.ascontiguousarray``). ``step``, ``pathmi_*`` and ``footprint_cells``
 release the GIL. Results are bit-identical for every thread count.
 """
 
-from typing import Final
+from typing import Final, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
@@ -19,6 +20,21 @@ from numpy.typing import NDArray
 __version__: Final[str]
 #: Bound on the log-intensity ``u`` (clamped to ``[-U_BOUND, U_BOUND]``; ``exp`` uses the clamp).
 U_BOUND: Final[float]
+
+class BeliefParamsLike(Protocol):
+    """What ``Belief`` reads from its ``params`` (see `hbrl.belief.BeliefParams`)."""
+
+    tau: float
+    beta: float
+    n_newton: int
+    n_pcg: int
+    gamma_v: float
+    sigma2_min: float
+    sigma2_max: float
+    likelihood: str
+    solver: str
+    pcg_tol: float
+    pcg_max_iter: int
 
 class Belief:
     """LGCP belief (Laplace approximation, GMRF prior ``Q = tau*I + beta*L_G``) over a grid.
@@ -28,39 +44,28 @@ class Belief:
     ``visits = staleness = counts = exposure = 0``, forever.
     """
 
-    def __init__(
-        self,
-        mask: NDArray[np.bool_],
-        tau: float,
-        beta: float,
-        n_newton: int,
-        n_pcg: int,
-        gamma_v: float,
-        sigma2_min: float,
-        sigma2_max: float,
-        likelihood: str = "cumulative",
-        solver: str = "pcg",
-        pcg_tol: float = 1e-10,
-        pcg_max_iter: int = 1000,
-    ) -> None:
+    def __init__(self, mask: NDArray[np.bool_], params: BeliefParamsLike) -> None:
         """Build the belief at its prior.
 
         Args:
             mask: ``(Gy, Gx)`` bool, the operational grid G (at least one true cell).
-            tau: prior precision per cell, ``> 0``.
-            beta: Laplacian (smoothness) weight, ``>= 0``.
-            n_newton: Newton iterations per step, ``>= 1``.
-            n_pcg: Jacobi-PCG iterations per Newton iteration (solver ``"pcg"``), ``>= 1``.
-            gamma_v: variance inflation per step, ``>= 0`` (0 = no temporal decay).
-            sigma2_min: lower variance bound, ``0 < sigma2_min <= sigma2_max``.
-            sigma2_max: upper variance bound and prior variance.
-            likelihood: ``"cumulative"`` (counts and exposure summed over the episode) or
-                ``"instant"`` (the current step's counts only).
-            solver: ``"pcg"`` (exactly ``n_pcg`` iterations from ``d = 0``), ``"pcg_tol"``
-                (until ``||r|| <= pcg_tol * ||g||`` or ``pcg_max_iter`` iterations) or
-                ``"cholesky"`` (exact sparse Cholesky; symbolic factorisation once per mask).
-            pcg_tol: relative residual tolerance of ``"pcg_tol"``, ``>= 0``.
-            pcg_max_iter: iteration cap of ``"pcg_tol"``, ``>= 1``.
+            params: a `hbrl.belief.BeliefParams` (or any object with its attributes), read by
+                name and checked by the core (``BeliefParams::validate``):
+
+                - ``tau``: prior precision per cell, ``> 0``;
+                - ``beta``: Laplacian (smoothness) weight, ``>= 0``;
+                - ``n_newton``: Newton iterations per step, ``>= 1``;
+                - ``n_pcg``: Jacobi-PCG iterations per Newton iteration (solver ``"pcg"``), ``>= 1``;
+                - ``gamma_v``: variance inflation per step, ``>= 0`` (0 = no temporal decay);
+                - ``sigma2_min``, ``sigma2_max``: variance bounds, ``0 < sigma2_min <= sigma2_max``
+                  (``sigma2_max`` is also the prior variance);
+                - ``likelihood``: ``"cumulative"`` (counts and exposure summed over the episode)
+                  or ``"instant"`` (the current step's counts only);
+                - ``solver``: ``"pcg"`` (exactly ``n_pcg`` iterations from ``d = 0``),
+                  ``"pcg_tol"`` (until ``||r|| <= pcg_tol * ||g||`` or ``pcg_max_iter``
+                  iterations) or ``"cholesky"`` (exact sparse Cholesky; symbolic factorisation
+                  once per mask);
+                - ``pcg_tol`` (``>= 0``) and ``pcg_max_iter`` (``>= 1``): used by ``"pcg_tol"``.
         """
 
     def step(

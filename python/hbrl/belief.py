@@ -23,6 +23,8 @@ part and keep their prior values.
 
 from __future__ import annotations
 
+import dataclasses
+from dataclasses import dataclass
 from typing import Any, Literal
 
 import numpy as np
@@ -30,7 +32,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 from numpy.typing import NDArray
 
-__all__ = ["U_BOUND", "LGCPBelief", "NumpyBelief", "precision_matrix"]
+__all__ = ["U_BOUND", "BeliefParams", "LGCPBelief", "NumpyBelief", "precision_matrix"]
 
 #: Bound on the log-intensity: exponent arguments and ``u`` itself are clamped to
 #: ``[-U_BOUND, U_BOUND]`` so that ``exp(u)`` stays finite for any count (documented deviation; it
@@ -42,6 +44,52 @@ Solver = Literal["pcg", "pcg_tol", "cholesky"]
 Backend = Literal["rust", "numpy"]
 
 STATE_KEYS = ("u", "var", "visits", "staleness", "counts", "exposure")
+
+
+@dataclass(frozen=True)
+class BeliefParams:
+    """The belief's 12 parameters (SPEC section 2; defaults are the paper's Table), validated once
+    here on construction (and once more in the core, ``BeliefParams::validate``).
+
+    Every invalid value raises ``ValueError`` whose message starts with the field's name.
+    `hbrl.config.EnvConfig.belief_params` builds one from a config; `LGCPBelief` and `NumpyBelief`
+    take one (the core's ``Belief`` reads its attributes by name).
+    """
+
+    tau: float = 1.0  #: prior precision per cell, > 0
+    beta: float = 0.2  #: spatial smoothness (Laplacian weight), >= 0
+    n_newton: int = 3  #: Newton iterations per step, >= 1
+    n_pcg: int = 8  #: Jacobi-PCG iterations per Newton iteration (solver "pcg"), >= 1
+    gamma_v: float = 0.002  #: variance growth per step, >= 0 (0: temporal decay off)
+    sigma2_min: float = 0.01  #: variance floor, 0 < sigma2_min <= sigma2_max
+    sigma2_max: float = 1.0  #: variance ceiling and prior variance
+    likelihood: Likelihood = "cumulative"  #: "cumulative" (default) or "instant"
+    solver: Solver = "pcg"  #: "pcg" (paper), "pcg_tol" or "cholesky"
+    pcg_tol: float = 1e-10  #: relative residual tolerance of "pcg_tol", > 0
+    pcg_max_iter: int = 1000  #: iteration cap of "pcg_tol", >= 1
+    backend: Backend = "rust"  #: "rust" (the compiled core) or "numpy" (the reference)
+
+    def __post_init__(self) -> None:
+        for name in ("tau", "sigma2_min", "sigma2_max", "pcg_tol"):
+            _positive(name, getattr(self, name))
+        for name in ("beta", "gamma_v"):
+            _nonnegative(name, getattr(self, name))
+        for name in ("n_newton", "n_pcg", "pcg_max_iter"):
+            _positive_int(name, getattr(self, name))
+        if self.sigma2_min > self.sigma2_max:
+            raise ValueError(f"sigma2_min: must be <= sigma2_max ({self.sigma2_min} > "
+                             f"{self.sigma2_max})")
+        _one_of("likelihood", self.likelihood, ("cumulative", "instant"))
+        _one_of("solver", self.solver, ("pcg", "pcg_tol", "cholesky"))
+        _one_of("backend", self.backend, ("rust", "numpy"))
+        for f in dataclasses.fields(self):  # plain Python numbers from here on
+            v = getattr(self, f.name)
+            if not isinstance(v, str):
+                object.__setattr__(self, f.name, int(v) if f.type == "int" else float(v))
+
+    def replace(self, **changes: Any) -> BeliefParams:
+        """A copy with ``changes`` (validated again)."""
+        return dataclasses.replace(self, **changes)
 
 
 def precision_matrix(mask: NDArray[np.bool_], tau: float, beta: float) -> sp.csr_matrix:
@@ -75,35 +123,24 @@ def precision_matrix(mask: NDArray[np.bool_], tau: float, beta: float) -> sp.csr
 class NumpyBelief:
     """NumPy/SciPy reference implementation of one LGCP belief (same interface as the Rust core).
 
+    ``params`` are validated already (`BeliefParams`); ``mask`` is a non-empty ``(Gy, Gx)`` bool.
+
     State is stored over the cells of G only (vectors of length ``n_active``); the properties
     scatter it to ``(Gy, Gx)`` arrays with the prior values outside G.
     """
 
-    def __init__(
-        self,
-        mask: NDArray[np.bool_],
-        tau: float,
-        beta: float,
-        n_newton: int,
-        n_pcg: int,
-        gamma_v: float,
-        sigma2_min: float,
-        sigma2_max: float,
-        likelihood: str = "cumulative",
-        solver: str = "pcg",
-        pcg_tol: float = 1e-10,
-        pcg_max_iter: int = 1000,
-    ) -> None:
+    def __init__(self, mask: NDArray[np.bool_], params: BeliefParams) -> None:
         self._mask = np.ascontiguousarray(mask, dtype=bool)
         self.shape: tuple[int, int] = (int(mask.shape[0]), int(mask.shape[1]))
         self._active = np.flatnonzero(self._mask.ravel())
         self.n_active = int(self._active.size)
-        self.tau, self.beta = float(tau), float(beta)
-        self.n_newton, self.n_pcg = int(n_newton), int(n_pcg)
-        self.gamma_v = float(gamma_v)
-        self.sigma2_min, self.sigma2_max = float(sigma2_min), float(sigma2_max)
-        self.likelihood, self.solver = likelihood, solver
-        self.pcg_tol, self.pcg_max_iter = float(pcg_tol), int(pcg_max_iter)
+        self.params = params
+        self.tau, self.beta = params.tau, params.beta
+        self.n_newton, self.n_pcg = params.n_newton, params.n_pcg
+        self.gamma_v = params.gamma_v
+        self.sigma2_min, self.sigma2_max = params.sigma2_min, params.sigma2_max
+        self.likelihood, self.solver = params.likelihood, params.solver
+        self.pcg_tol, self.pcg_max_iter = params.pcg_tol, params.pcg_max_iter
         self._Q = precision_matrix(self._mask, self.tau, self.beta)
         self._Qdiag = self._Q.diagonal()
         self.reset()
@@ -182,11 +219,16 @@ class NumpyBelief:
         ev = np.asarray(exposure, bool).ravel()[a].astype(float)
         u = self._u
         lam = np.exp(np.clip(u, -U_BOUND, U_BOUND))
-        if self.likelihood == "cumulative":
-            ll = float(np.sum(self._Y * u - self._E * lam))
-        else:
-            ll = float(np.sum(ev * (yv * u - lam)))
-        return ll - 0.5 * float(u @ (self._Q @ u))
+        with np.errstate(over="ignore", invalid="ignore"):  # checked below
+            if self.likelihood == "cumulative":
+                ll = float(np.sum(self._Y * u - self._E * lam))
+            else:
+                ll = float(np.sum(ev * (yv * u - lam)))
+            value = ll - 0.5 * float(u @ (self._Q @ u))
+        if not np.isfinite(value):  # as the core: a numerical failure, not bad input
+            raise RuntimeError(f"log_posterior: the computed result is not finite ({value}; the "
+                               "counts or exposure sums overflow)")
+        return value
 
     def _solve(self, w: NDArray[np.float64], g: NDArray[np.float64]) -> NDArray[np.float64]:
         """Solve ``(diag(w) + Q) d = g``."""
@@ -268,8 +310,13 @@ def _check_grid(name: str, arr: Any, shape: tuple[int, int], kind: str) -> NDArr
 class LGCPBelief:
     """Online LGCP belief over the operational grid G (SPEC section 2, paper Algorithm 1).
 
+    Built from a `BeliefParams` (``LGCPBelief(mask, cfg.belief_params())``) or by keyword
+    (``LGCPBelief(mask, tau=1.0, beta=0.2, backend="numpy")``); keywords given with ``params``
+    override its fields. Omitted keywords take the `BeliefParams` defaults (the paper's Table).
+
     Args:
         mask: ``(Gy, Gx)`` bool, the operational grid G (union of the agents' subregions).
+        params: all of the parameters below at once.
         tau: prior precision (> 0). beta: spatial smoothness (>= 0).
         n_newton: Newton iterations per step (>= 1). n_pcg: PCG iterations per Newton step (>= 1).
         gamma_v: variance growth rate per step (>= 0; 0 switches temporal decay off).
@@ -288,57 +335,50 @@ class LGCPBelief:
     def __init__(
         self,
         mask: NDArray[np.bool_],
-        tau: float = 1.0,
-        beta: float = 0.2,
-        n_newton: int = 3,
-        n_pcg: int = 8,
-        gamma_v: float = 0.002,
-        sigma2_min: float = 0.01,
-        sigma2_max: float = 1.0,
-        backend: Backend = "rust",
-        likelihood: Likelihood = "cumulative",
+        params: BeliefParams | None = None,
         *,
-        solver: Solver = "pcg",
-        pcg_tol: float = 1e-10,
-        pcg_max_iter: int = 1000,
+        tau: float | None = None,
+        beta: float | None = None,
+        n_newton: int | None = None,
+        n_pcg: int | None = None,
+        gamma_v: float | None = None,
+        sigma2_min: float | None = None,
+        sigma2_max: float | None = None,
+        backend: Backend | None = None,
+        likelihood: Likelihood | None = None,
+        solver: Solver | None = None,
+        pcg_tol: float | None = None,
+        pcg_max_iter: int | None = None,
     ) -> None:
+        given = {k: v for k, v in (
+            ("tau", tau), ("beta", beta), ("n_newton", n_newton), ("n_pcg", n_pcg),
+            ("gamma_v", gamma_v), ("sigma2_min", sigma2_min), ("sigma2_max", sigma2_max),
+            ("backend", backend), ("likelihood", likelihood), ("solver", solver),
+            ("pcg_tol", pcg_tol), ("pcg_max_iter", pcg_max_iter)) if v is not None}
+        if params is None:
+            params = BeliefParams(**given)
+        elif not isinstance(params, BeliefParams):
+            raise ValueError(f"params: expected a BeliefParams, got {type(params).__name__}")
+        elif given:
+            params = params.replace(**given)
         m = np.asarray(mask)
         if m.ndim != 2 or m.shape[0] < 1 or m.shape[1] < 1:
             raise ValueError(f"mask: expected a 2-D (Gy, Gx) array, got shape {m.shape}")
         m = _check_grid("mask", m, (int(m.shape[0]), int(m.shape[1])), "bool")
         if not m.any():
             raise ValueError("mask: the operational grid is empty (no True cell)")
-        _positive("tau", tau)
-        _nonnegative("beta", beta)
-        _positive_int("n_newton", n_newton)
-        _positive_int("n_pcg", n_pcg)
-        _nonnegative("gamma_v", gamma_v)
-        _positive("sigma2_min", sigma2_min)
-        _positive("sigma2_max", sigma2_max)
-        if sigma2_min > sigma2_max:
-            raise ValueError(f"sigma2_min: must be <= sigma2_max ({sigma2_min} > {sigma2_max})")
-        _positive("pcg_tol", pcg_tol)
-        _positive_int("pcg_max_iter", pcg_max_iter)
-        if likelihood not in ("cumulative", "instant"):
-            raise ValueError(f"likelihood: expected 'cumulative' or 'instant', got {likelihood!r}")
-        if solver not in ("pcg", "pcg_tol", "cholesky"):
-            raise ValueError(f"solver: expected 'pcg', 'pcg_tol' or 'cholesky', got {solver!r}")
-        args = (m, float(tau), float(beta), int(n_newton), int(n_pcg), float(gamma_v),
-                float(sigma2_min), float(sigma2_max), likelihood, solver, float(pcg_tol),
-                int(pcg_max_iter))
-        if backend == "rust":
+        if params.backend == "rust":
             from hbrl import _core
 
-            self._impl: Any = _core.Belief(*args)
-        elif backend == "numpy":
-            self._impl = NumpyBelief(*args)
+            self._impl: Any = _core.Belief(m, params)
         else:
-            raise ValueError(f"backend: expected 'rust' or 'numpy', got {backend!r}")
+            self._impl = NumpyBelief(m, params)
+        self.params = params
         self.mask = m
         self.shape: tuple[int, int] = (int(m.shape[0]), int(m.shape[1]))
-        self.backend = backend
-        self.likelihood = likelihood
-        self.sigma2_min, self.sigma2_max = float(sigma2_min), float(sigma2_max)
+        self.backend = params.backend
+        self.likelihood = params.likelihood
+        self.sigma2_min, self.sigma2_max = params.sigma2_min, params.sigma2_max
 
     def step(
         self, y: NDArray[np.float64], exposure: NDArray[np.bool_]
@@ -445,3 +485,8 @@ def _nonnegative(name: str, v: float) -> None:
 def _positive_int(name: str, v: int) -> None:
     if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
         raise ValueError(f"{name}: must be an integer >= 1, got {v!r}")
+
+
+def _one_of(name: str, v: str, allowed: tuple[str, ...]) -> None:
+    if v not in allowed:
+        raise ValueError(f"{name}: expected one of {', '.join(map(repr, allowed))}, got {v!r}")
