@@ -2,8 +2,9 @@
 
 Modules, in the order data flows: `config` (the paper's parameters), `grid` (cells, subregions,
 footprints), `demand` (ground truth), `belief` (LGCP belief; Rust core in `_core`), `env`
-(Gymnasium environment), `planners` (PathMI and Appendix A baselines), `buffer` (the warm-start
-file), `explore` (Phase 1), `training` (Phase 2, SAC), `report` (metrics and figures), `cli`.
+(Gymnasium environment; `observation` its observation modes, `vector` its native vector
+env, `pettingzoo` its multi-agent API), `planners` (PathMI and Appendix A baselines), `buffer`
+(the warm-start file), `explore` (Phase 1), `training` (Phase 2, SAC), `report` (metrics and figures), `cli`.
 """
 
 from __future__ import annotations
@@ -20,6 +21,8 @@ except PackageNotFoundError:  # pragma: no cover - running from a source tree
 ENV_ID = "hbrl/MultiUAV-v0"
 
 if ENV_ID not in gymnasium.registry:
-    gymnasium.register(id=ENV_ID, entry_point="hbrl.env:MultiUAVEnv")
+    # make_vec(ENV_ID, num_envs=E, vectorization_mode="vector_entry_point") -> hbrl.vector
+    gymnasium.register(id=ENV_ID, entry_point="hbrl.env:MultiUAVEnv",
+                       vector_entry_point="hbrl.vector:MultiUAVVectorEnv")
 
 __all__ = ["ENV_ID", "__version__"]
