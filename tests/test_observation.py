@@ -15,7 +15,7 @@ import hbrl
 from hbrl.buffer import BufferError, WarmStartBuffer, load, save
 from hbrl.config import Config, ConfigError, EnvConfig
 from hbrl.env import MultiUAVEnv
-from hbrl.observation import flat_width, flatten_observation
+from hbrl.observation import flat_width, flatten_observation, unflatten_observations
 
 # two agents on a 400 m map whose subregions leave a gap: cells outside G exist
 GAPPED = {"layout": "rects", "subregions": [[0.0, 150.0, 0.0, 400.0], [250.0, 400.0, 0.0, 300.0]]}
@@ -110,6 +110,11 @@ def test_map_is_pooled_to_at_most_64_cells_by_block_means_over_G() -> None:
     assert (maps[:, :, 18] == 0).all()  # x in [720, 760) m: the gap between the subregions
     flat = gymnasium.spaces.flatten(env.observation_space, obs)
     np.testing.assert_array_equal(flat, flatten_observation(obs))
+    back = unflatten_observations(cfg, np.stack([flat, 2 * flat]))
+    np.testing.assert_array_equal(back["maps"][1], 2 * maps)
+    np.testing.assert_array_equal(back["state"][0], obs["state"])
+    with pytest.raises(ValueError, match=r"expected shape \(M, 3277\)"):
+        unflatten_observations(cfg, flat[None, :-1])
 
 
 def test_small_map_is_not_pooled() -> None:
@@ -191,3 +196,22 @@ def test_phase1_records_the_patch_observation_training_uses(tmp_path: Path) -> N
     assert load(path, cfg).config.env.observation == "patch"
     ref = _walk(MultiUAVEnv(cfg.env), 0, 0)[0]  # the first observation of the same seed
     np.testing.assert_array_equal(res.buffer.obs[0], ref)
+
+
+@pytest.mark.parametrize(("toml", "field"), [
+    ('[env]\nobservation = "pixels"\n', "env.observation"),
+    ('[env]\nobservation = "patch"\npatch_size = 4\n', "env.patch_size"),
+])
+def test_cli_rejects_bad_observation_options_with_exit_2(tmp_path: Path, toml: str,
+                                                         field: str) -> None:
+    import subprocess
+    import sys
+
+    (tmp_path / "bad.toml").write_text(toml)
+    out = subprocess.run([sys.executable, "-m", "hbrl.cli", "explore", "--preset", "small",
+                          "--config", str(tmp_path / "bad.toml"), "--out", str(tmp_path / "b.npz")],
+                         capture_output=True, text=True, timeout=120, check=False)
+    assert out.returncode == 2
+    lines = out.stderr.strip().splitlines()
+    assert len(lines) == 1 and field in lines[0] and "Traceback" not in out.stderr
+    assert not (tmp_path / "b.npz").exists()

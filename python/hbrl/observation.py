@@ -44,7 +44,7 @@ if TYPE_CHECKING:
     from hbrl.env import MultiUAVEnv
 
 __all__ = ["MAP_MAX", "MODES", "PAD", "ObservationBuilder", "belief_channels", "flat_width",
-           "flatten_observation", "map_shape", "pool_factor"]
+           "flatten_observation", "map_shape", "pool_factor", "unflatten_observations"]
 
 MODES = ("state", "patch", "map")
 #: Largest side of the ``"map"`` channels after pooling.
@@ -98,6 +98,20 @@ def flatten_observation(obs: Any) -> NDArray[np.float32]:
     if isinstance(obs, dict):
         return np.concatenate([np.ravel(obs["maps"]), np.ravel(obs["state"])]).astype(np.float32)
     return np.asarray(obs, dtype=np.float32)
+
+
+def unflatten_observations(cfg: EnvConfig, flat: NDArray[np.float32]) -> Any:
+    """Rows of `flatten_observation` ``(M, flat_width)`` back to the mode's batch: for ``"map"``
+    a dict ``{"maps": (M, 3, H, W), "state": (M, 3N + 4)}``, otherwise ``flat`` itself."""
+    flat = np.asarray(flat, dtype=np.float32)
+    if flat.ndim != 2 or flat.shape[1] != flat_width(cfg):
+        raise ValueError(f"observations: expected shape (M, {flat_width(cfg)}) for "
+                         f"env.observation = {cfg.observation!r}, got {flat.shape}")
+    if cfg.observation != "map":
+        return flat
+    shape = map_shape(cfg)
+    n = math.prod(shape)
+    return {"maps": flat[:, :n].reshape(-1, *shape), "state": flat[:, n:]}
 
 
 class ObservationBuilder:
