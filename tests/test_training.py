@@ -19,8 +19,8 @@ from hbrl.config import Config, ConfigError
 from hbrl.env import MultiUAVEnv
 from hbrl.explore import explore
 from hbrl.io import METRIC_COLUMNS, read_metrics, write_metrics
+from hbrl.methods import method_names
 from hbrl.training import (
-    METHODS,
     ThinnedReplayBuffer,
     TrainEnv,
     TrainInterrupted,
@@ -79,7 +79,7 @@ def test_resolve_method() -> None:
 
 # -- every method end to end ----------------------------------------------------------------------
 
-@pytest.mark.parametrize("method", METHODS)
+@pytest.mark.parametrize("method", method_names())
 def test_method_end_to_end(method: str, tmp_path: Path) -> None:
     out = tmp_path / "run"
     seen: list[int] = []

@@ -2,7 +2,8 @@
 
 A method says which of Phase 1's outputs Phase 2 uses (the paper's two transfer channels), whether
 SAC learns at all, and how the report names and colours it. Adding a method is one `Method` record
-in `METHODS` and, if it trains differently, its branch in `hbrl.training`.
+in `METHODS` and, if it trains differently, its branch in `hbrl.training` (``learns``, ``bc``,
+``seeds_replay``, ``transfers_belief`` and ``plus`` are what the runner reads).
 
 | name | Phase 1 | channel 1: belief B* | channel 2: replay seeding | other |
 | --- | --- | --- | --- | --- |
@@ -19,7 +20,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-__all__ = ["METHODS", "METHOD_ORDER", "PLANNER_LABEL", "Method", "get_method", "method_names"]
+__all__ = [
+    "METHODS", "METHOD_ORDER", "PLANNER_LABEL", "Method", "get_method", "method_names",
+    "resolve_method",
+]
 
 
 @dataclass(frozen=True)
@@ -34,6 +38,10 @@ class Method:
     transfers_belief: bool  #: channel 1: the Phase-1 belief B* starts the first SAC episode
     learns: bool = True  #: SAC trains (False: the planner flies every episode)
     bc: bool = False  #: behaviour-cloning pre-training of the actor on the buffer
+    #: the improved warm start: demonstrations in a never-evicted buffer of their own mixed into
+    #: each minibatch, offline updates, the planner in the loop (the ``train.*`` options of
+    #: docs/training.md "hbrl_plus"; its BC pre-training is ``train.bc_pretrain``)
+    plus: bool = False
     ablation: str = ""  #: label in the transfer-channel ablation figure ("" : not in it)
 
 
@@ -41,7 +49,7 @@ METHODS: dict[str, Method] = {m.name: m for m in (
     Method("hbrl", "HBRL", "#d62728", needs_buffer=True, seeds_replay=True,
            transfers_belief=True, ablation="HBRL\n(both)"),
     Method("hbrl_plus", "HBRL+", "#e377c2", needs_buffer=True, seeds_replay=True,
-           transfers_belief=True, bc=True),
+           transfers_belief=True, bc=True, plus=True),
     Method("buffer_only", "SAC + buffer seeding", "#2ca02c", needs_buffer=True, seeds_replay=True,
            transfers_belief=False, ablation="buffer\nonly"),
     Method("belief_only", "SAC + belief transfer", "#9467bd", needs_buffer=True,
@@ -75,3 +83,33 @@ def get_method(name: str, field: str = "train.method") -> Method:
         from hbrl.config import ConfigError
 
         raise ConfigError(f"{field}: must be one of {', '.join(METHODS)}, got {name!r}") from None
+
+
+def resolve_method(
+    *, warm_start: bool, belief_transfer: bool = True, buffer_seeding: bool = True,
+    bc: bool = False, method: str | None = None,
+) -> str:
+    """The method for the CLI flags: ``--method`` wins, then ``--bc``; with a warm-start buffer
+    both channels give "hbrl", ``--no-belief-transfer`` "buffer_only", ``--no-buffer-seeding``
+    "belief_only" (both off is an error); without a buffer "sac" (``--method hbrl`` runs
+    Phase 1 inline)."""
+    if method is not None:
+        return get_method(method).name
+    if bc:
+        return "bc"
+    if not warm_start:
+        return "sac"
+    if not belief_transfer and not buffer_seeding:
+        raise _config_error("train.method: --no-belief-transfer and --no-buffer-seeding "
+                            "together switch both channels off; use --method sac for a cold start")
+    if not belief_transfer:
+        return "buffer_only"
+    if not buffer_seeding:
+        return "belief_only"
+    return "hbrl"
+
+
+def _config_error(message: str) -> ValueError:
+    from hbrl.config import ConfigError
+
+    return ConfigError(message)
