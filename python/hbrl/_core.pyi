@@ -200,6 +200,66 @@ def pathmi_actions(
     Arguments as in :func:`pathmi_scores`.
     """
 
+def pathmi_service_scores(
+    var: NDArray[np.float64],
+    visits: NDArray[np.float64],
+    staleness: NDArray[np.float64],
+    u: NDArray[np.float64],
+    mask: NDArray[np.bool_],
+    positions: NDArray[np.float64],
+    bounds: NDArray[np.float64],
+    delta: float,
+    r_c: float,
+    d_max: float,
+    L: int,
+    omega_s: float,
+    s_max: float,
+    service_weight: float,
+    w1: float,
+    n_s: float,
+    pi_req: float,
+    hover: bool,
+) -> NDArray[np.float64]:
+    """Service-aware PathMI scores, ``(N, 8)``, or ``(N, 9)`` with ``hover`` (hover last).
+
+    PathMI's score (see :func:`pathmi_scores`) plus ``service_weight * w1 * n_s * pi_req *
+    sum_{l=1..L} sum_{c in footprint(waypoint l)} E[rho_c]`` with
+    ``E[rho_c] = exp(clamp(u_c + var_c / 2, -U_BOUND, U_BOUND))`` over the cells of G; each
+    waypoint's footprint is summed on its own (the service reward is earned at every step). The
+    hover candidate's waypoints all sit at ``clip(p_i, bounds[i])``. ``service_weight = 0``
+    skips the service term: without ``hover`` the result equals :func:`pathmi_scores` bit for bit.
+
+    Args:
+        u: ``(Gy, Gx)`` float64 posterior mean log-intensity, finite on the cells of G read.
+        service_weight, w1, n_s, pi_req: finite and ``>= 0``.
+        hover: add the ninth, hovering candidate.
+        Others as in :func:`pathmi_scores`.
+    """
+
+def pathmi_service_actions(
+    var: NDArray[np.float64],
+    visits: NDArray[np.float64],
+    staleness: NDArray[np.float64],
+    u: NDArray[np.float64],
+    mask: NDArray[np.bool_],
+    positions: NDArray[np.float64],
+    bounds: NDArray[np.float64],
+    delta: float,
+    r_c: float,
+    d_max: float,
+    L: int,
+    omega_s: float,
+    s_max: float,
+    service_weight: float,
+    w1: float,
+    n_s: float,
+    pi_req: float,
+    hover: bool,
+) -> NDArray[np.float64]:
+    """Service-aware PathMI actions, ``(N, 2)`` float64 in ``[-1, 1]``: as
+    :func:`pathmi_actions` over the candidates of :func:`pathmi_service_scores` (hover: the zero
+    vector for an agent inside its bounds)."""
+
 def footprint_cells(
     mask: NDArray[np.bool_], positions: NDArray[np.float64], delta: float, r_c: float
 ) -> list[NDArray[np.int64]]:

@@ -25,8 +25,9 @@ use crate::parallel::{
 /// update, and every `exp(u)` uses the clamped value, so `u` and `exp(u)` stay finite.
 pub const U_BOUND: f64 = 30.0;
 
+/// `u` clamped to `[-U_BOUND, U_BOUND]`: every exponent argument goes through it.
 #[inline(always)]
-fn clamp_u(u: f64) -> f64 {
+pub(crate) fn clamp_u(u: f64) -> f64 {
     u.clamp(-U_BOUND, U_BOUND)
 }
 

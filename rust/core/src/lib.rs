@@ -25,5 +25,6 @@ pub use gmrf::Precision;
 pub use grid::{Grid, GridRef, NOT_ACTIVE};
 pub use parallel::{num_threads, set_num_threads};
 pub use pathmi::{
-    best_direction, pathmi_actions, pathmi_scores, PathMiFields, PathMiParams, DIRECTIONS,
+    best_direction, pathmi_actions, pathmi_scores, pathmi_service_actions, pathmi_service_scores,
+    PathMiFields, PathMiParams, ServiceParams, DIRECTIONS, SERVICE_DIRECTIONS,
 };

@@ -12,6 +12,7 @@
 
 use nalgebra::{Point2, Vector2};
 
+use crate::belief::clamp_u;
 use crate::error::{check_nonneg, check_positive, check_shape, Error, Result};
 use crate::footprint::{check_point, disc_is_sane, disc_rows, span_at_with};
 use crate::grid::GridRef;
@@ -185,10 +186,13 @@ fn set_bits(bits: &mut [u64], a: usize, b: usize) {
 /// (the bounding box of all spans), and the weights of its set bits are added in ascending
 /// column order, rows ascending: exactly the cells of the union, each once, in ascending flat
 /// index order (cells outside `G` weigh `+0.0`, which leaves the non-negative sum unchanged).
+#[allow(clippy::too_many_arguments)]
 fn agent_scores(
     grid: &GridRef<'_>,
     f: &PathMiFields<'_>,
     prm: &PathMiParams,
+    dirs: &[[f64; 2]],
+    service: Option<(&[f64], f64)>,
     p: &Point2<f64>,
     b: &[f64; 4],
     work: &mut Work,
@@ -198,7 +202,7 @@ fn agent_scores(
     let rr = r * r;
     let gx = grid.gx();
     work.waypoints.clear();
-    for dir in &DIRECTIONS {
+    for dir in dirs {
         work.waypoints
             .extend((1..=prm.l).map(|l| waypoint(p, dir, l, prm.d_max, b)));
     }
@@ -259,7 +263,7 @@ fn agent_scores(
         }
     }
     let Some((by0, by1, bx0, bx1)) = bb else {
-        out.extend([0.0; N_DIRECTIONS]);
+        out.extend(dirs.iter().map(|_| 0.0));
         return;
     };
     let bw = bx1 - bx0 + 1;
@@ -322,7 +326,8 @@ fn agent_scores(
         weights,
         ..
     } = work;
-    for d in 0..N_DIRECTIONS {
+    let first = out.len();
+    for d in 0..dirs.len() {
         bits.fill(0);
         let (mut ylo, mut yhi) = (usize::MAX, 0);
         for wi in d * prm.l..(d + 1) * prm.l {
@@ -401,6 +406,95 @@ fn agent_scores(
         }
         out.push(if exact { total as f64 * unscale } else { acc });
     }
+    if let Some((u, coef)) = service {
+        let window = Window { by0, by1, bx0, bw };
+        work.bad |= add_service(grid, f, u, coef, prm.l, &window, work, &mut out[first..]);
+    }
+}
+
+/// The agent's window: rows `by0..=by1`, columns `bx0..bx0 + bw`.
+struct Window {
+    by0: usize,
+    by1: usize,
+    bx0: usize,
+    bw: usize,
+}
+
+/// Adds `coef * sum_{l=1..L} sum_{c in footprint(waypoint l)} E[rho_c]` to each candidate's
+/// score (`scores`, one per candidate, waypoints direction-major in `work`), with
+/// `E[rho_c] = exp(clamp(u_c + var_c / 2))` on `G` (0 outside). Each waypoint's disc is summed
+/// on its own (rows ascending, columns ascending), the waypoints in order `l = 1..L`. Returns
+/// `true` if a value read is invalid (`u` not finite, `var` not finite and `>= 0`).
+#[allow(clippy::too_many_arguments)]
+fn add_service(
+    grid: &GridRef<'_>,
+    f: &PathMiFields<'_>,
+    u: &[f64],
+    coef: f64,
+    l: usize,
+    win: &Window,
+    work: &mut Work,
+    scores: &mut [f64],
+) -> bool {
+    let gx = grid.gx();
+    let (bw, bx0) = (win.bw, win.bx0);
+    let mut bad = false;
+    let erho = &mut work.weights; // reused: the PathMI weights are not needed any more
+    erho.clear();
+    erho.resize(bw * (win.by1 - win.by0 + 1), 0.0);
+    for (iy, row) in (win.by0..=win.by1).zip(erho.chunks_exact_mut(bw)) {
+        let k0 = iy * gx + bx0;
+        let (Some(ur), Some(vr), Some(mr)) = (
+            u.get(k0..k0 + bw),
+            f.var.get(k0..k0 + bw),
+            grid.mask().get(k0..k0 + bw),
+        ) else {
+            bad = true;
+            continue;
+        };
+        for (((e, &uk), &vk), &m) in row.iter_mut().zip(ur).zip(vr).zip(mr) {
+            let ok = uk.is_finite() & (0.0..f64::INFINITY).contains(&vk);
+            *e = if m & ok {
+                clamp_u(uk + vk / 2.0).exp()
+            } else {
+                0.0
+            };
+            bad |= m & !ok;
+        }
+    }
+    let Work {
+        yrows,
+        ykey,
+        wspans,
+        wspan_off,
+        weights: erho,
+        ..
+    } = work;
+    for (d, score) in scores.iter_mut().enumerate() {
+        let mut total = 0.0;
+        for wi in d * l..(d + 1) * l {
+            let Some((a, b)) = ykey.get(wi).and_then(|&k| yrows.get(k).copied().flatten()) else {
+                continue;
+            };
+            let Some(spans) = wspan_off
+                .get(wi)
+                .and_then(|&o| wspans.get(o..o + (b - a + 1)))
+            else {
+                continue;
+            };
+            let mut disc = 0.0;
+            for (iy, &(x0, x1)) in (a..=b).zip(spans) {
+                if x0 <= x1 {
+                    let at = (iy - win.by0) * bw;
+                    let cells = erho.get(at + x0 - bx0..=at + x1 - bx0).unwrap_or(&[]);
+                    disc = cells.iter().fold(disc, |acc, &v| acc + v);
+                }
+            }
+            total += disc;
+        }
+        *score += coef * total;
+    }
+    bad
 }
 
 /// Exponent `e` of the fixed-point scale `2^e` for weights up to `w_max`: the largest weight
@@ -443,13 +537,107 @@ pub fn pathmi_scores(
     bounds: &[[f64; 4]],
     params: &PathMiParams,
 ) -> Result<Vec<f64>> {
+    scores_with(grid, fields, positions, bounds, params, &DIRECTIONS, None)
+}
+
+/// Parameters of the service-aware PathMI (`pathmi_service`): the expected service along a path
+/// is weighted by `service_weight * w1 * n_s * pi_req` (in that order).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ServiceParams {
+    /// Weight of the expected service, `>= 0` (0: PathMI's scores, plus the hover column).
+    pub service_weight: f64,
+    /// Service weight of the reward (eq. reward), `>= 0`.
+    pub w1: f64,
+    /// Sampling trials per cell and step, `>= 0`.
+    pub n_s: f64,
+    /// Request probability, `>= 0`.
+    pub pi_req: f64,
+    /// Adds a ninth candidate that hovers: all its waypoints at `clip(p, bounds)`.
+    pub hover: bool,
+}
+
+impl ServiceParams {
+    /// Checks every range; the error names the parameter.
+    pub fn validate(&self) -> Result<()> {
+        check_nonneg("service_weight", self.service_weight)?;
+        check_nonneg("w1", self.w1)?;
+        check_nonneg("n_s", self.n_s)?;
+        check_nonneg("pi_req", self.pi_req)
+    }
+
+    /// The candidate directions: [`DIRECTIONS`], then `[0, 0]` with `hover`.
+    pub fn directions(&self) -> &'static [[f64; 2]] {
+        if self.hover {
+            &SERVICE_DIRECTIONS
+        } else {
+            &DIRECTIONS
+        }
+    }
+}
+
+/// [`DIRECTIONS`] and the hover candidate (zero motion), last.
+pub const SERVICE_DIRECTIONS: [[f64; 2]; N_DIRECTIONS + 1] = [
+    [1.0, 0.0],
+    [-1.0, 0.0],
+    [0.0, 1.0],
+    [0.0, -1.0],
+    [1.0, 1.0],
+    [1.0, -1.0],
+    [-1.0, 1.0],
+    [-1.0, -1.0],
+    [0.0, 0.0],
+];
+
+/// Service-aware PathMI scores, `N * K` values row-major, `K = 8` (or 9 with `hover`, the hover
+/// candidate last): PathMI's score plus
+/// `service_weight * w1 * n_s * pi_req * sum_{l=1..L} sum_{c in footprint(waypoint l)} E[rho_c]`
+/// with `E[rho_c] = exp(clamp(u_c + var_c / 2, -U_BOUND, U_BOUND))` over the cells of `G` (the
+/// per-waypoint sum: the service reward is earned at every step). `service_weight = 0` skips
+/// the service term, so without `hover` the result is [`pathmi_scores`] bit for bit. `u` must be
+/// finite on the cells of `G` the paths read.
+pub fn pathmi_service_scores(
+    grid: &GridRef<'_>,
+    fields: &PathMiFields<'_>,
+    u: &[f64],
+    positions: &[[f64; 2]],
+    bounds: &[[f64; 4]],
+    params: &PathMiParams,
+    service: &ServiceParams,
+) -> Result<Vec<f64>> {
+    service.validate()?;
+    check_shape("u", u.len(), grid.gy(), grid.gx())?;
+    let coef = service.service_weight * service.w1 * service.n_s * service.pi_req;
+    let svc = (service.service_weight > 0.0).then_some((u, coef));
+    let dirs = service.directions();
+    scores_with(grid, fields, positions, bounds, params, dirs, svc)
+}
+
+fn check_u(grid: &GridRef<'_>, u: &[f64]) -> Result<()> {
+    for (k, (&v, &m)) in u.iter().zip(grid.mask()).enumerate() {
+        if m && !v.is_finite() {
+            return Err(Error::bad_value("u", "must be finite", k, v));
+        }
+    }
+    Ok(())
+}
+
+/// Scores of the candidates `dirs` for every agent (with the service term if `service`).
+fn scores_with(
+    grid: &GridRef<'_>,
+    fields: &PathMiFields<'_>,
+    positions: &[[f64; 2]],
+    bounds: &[[f64; 4]],
+    params: &PathMiParams,
+    dirs: &[[f64; 2]],
+    service: Option<(&[f64], f64)>,
+) -> Result<Vec<f64>> {
     params.validate()?;
     let (gy, gx) = (grid.gy(), grid.gx());
     check_shape("var", fields.var.len(), gy, gx)?;
     check_shape("visits", fields.visits.len(), gy, gx)?;
     check_shape("staleness", fields.staleness.len(), gy, gx)?;
     let points = check_agents(positions, bounds)?;
-    let n_wp = N_DIRECTIONS * params.l;
+    let n_wp = dirs.len() * params.l;
     let mut work = Work {
         waypoints: Vec::with_capacity(n_wp),
         ys: Vec::with_capacity(n_wp),
@@ -464,12 +652,25 @@ pub fn pathmi_scores(
         prefix: Vec::new(),
         bad: false,
     };
-    let mut scores = Vec::with_capacity(points.len() * N_DIRECTIONS);
+    let mut scores = Vec::with_capacity(points.len() * dirs.len());
     for (p, b) in points.iter().zip(bounds) {
-        agent_scores(grid, fields, params, p, b, &mut work, &mut scores);
+        agent_scores(
+            grid,
+            fields,
+            params,
+            dirs,
+            service,
+            p,
+            b,
+            &mut work,
+            &mut scores,
+        );
     }
     if work.bad {
         check_fields(grid, fields)?;
+        if let Some((u, _)) = service {
+            check_u(grid, u)?;
+        }
     }
     Ok(scores)
 }
@@ -497,15 +698,49 @@ pub fn pathmi_actions(
     params: &PathMiParams,
 ) -> Result<Vec<[f64; 2]>> {
     let scores = pathmi_scores(grid, fields, positions, bounds, params)?;
-    Ok(scores
-        .chunks_exact(N_DIRECTIONS)
+    Ok(actions_of(
+        &scores,
+        &DIRECTIONS,
+        positions,
+        bounds,
+        params.d_max,
+    ))
+}
+
+/// Service-aware PathMI actions (see [`pathmi_service_scores`]): as [`pathmi_actions`] over the
+/// 8 or 9 candidates; the hover candidate's action is the zero vector (for an agent inside its
+/// bounds).
+pub fn pathmi_service_actions(
+    grid: &GridRef<'_>,
+    fields: &PathMiFields<'_>,
+    u: &[f64],
+    positions: &[[f64; 2]],
+    bounds: &[[f64; 4]],
+    params: &PathMiParams,
+    service: &ServiceParams,
+) -> Result<Vec<[f64; 2]>> {
+    let scores = pathmi_service_scores(grid, fields, u, positions, bounds, params, service)?;
+    let dirs = service.directions();
+    Ok(actions_of(&scores, dirs, positions, bounds, params.d_max))
+}
+
+/// Eq. (pathmi_action) for each agent's best candidate of `dirs` (argmax, ties to the first).
+fn actions_of(
+    scores: &[f64],
+    dirs: &[[f64; 2]],
+    positions: &[[f64; 2]],
+    bounds: &[[f64; 4]],
+    d_max: f64,
+) -> Vec<[f64; 2]> {
+    scores
+        .chunks_exact(dirs.len())
         .zip(positions.iter().zip(bounds))
         .map(|(row, (p, b))| {
             let p = Point2::new(p[0], p[1]);
-            let dir = &DIRECTIONS[best_direction(row)];
-            let dp: Vector2<f64> = waypoint(&p, dir, 1, params.d_max, b) - p;
+            let dir = dirs.get(best_direction(row)).copied().unwrap_or([0.0, 0.0]);
+            let dp: Vector2<f64> = waypoint(&p, &dir, 1, d_max, b) - p;
             let a = dp / dp.norm().max(ACTION_EPS);
             [a.x.clamp(-1.0, 1.0), a.y.clamp(-1.0, 1.0)]
         })
-        .collect())
+        .collect()
 }

@@ -6,7 +6,7 @@ mod errors;
 
 use hbrl_core::{
     Belief as CoreBelief, BeliefParams, Grid, GridRef, Likelihood, PathMiFields, PathMiParams,
-    Solver,
+    ServiceParams, Solver,
 };
 use numpy::ndarray::Array2;
 use numpy::{Element, IntoPyArray, PyArray1, PyArray2, PyReadonlyArray2, PyUntypedArrayMethods};
@@ -346,8 +346,14 @@ enum PathMiOut {
     Actions,
 }
 
-/// The one body of `pathmi_scores` and `pathmi_actions`: checks the arguments, runs the core with
-/// the GIL released and shapes the result.
+/// The service-aware part of a PathMI call: `u` and the service parameters.
+struct ServiceArg<'py> {
+    u: PyReadonlyArray2<'py, f64>,
+    params: ServiceParams,
+}
+
+/// The one body of `pathmi_scores`, `pathmi_actions` and their service-aware forms: checks the
+/// arguments, runs the core with the GIL released and shapes the result.
 #[allow(clippy::too_many_arguments)]
 fn pathmi_call<'py>(
     py: Python<'py>,
@@ -360,21 +366,35 @@ fn pathmi_call<'py>(
     bounds: PyReadonlyArray2<'py, f64>,
     delta: f64,
     params: PathMiParams,
+    service: Option<ServiceArg<'py>>,
 ) -> BindResult<Bound<'py, PyArray2<f64>>> {
     let a = PathMiArgs::new(
         &var, &visits, &staleness, &mask, &positions, &bounds, delta, params,
     )?;
     let n = a.positions.len();
+    let svc = match &service {
+        Some(s) => Some((grid_slice("u", &s.u, a.gy, a.gx)?, s.params)),
+        None => None,
+    };
     let (flat, cols) = py.detach(|| {
         let (grid, fields) = (a.grid()?, a.fields());
-        hbrl_core::Result::Ok(match out {
-            PathMiOut::Scores => (
-                hbrl_core::pathmi_scores(&grid, &fields, &a.positions, &a.bounds, &a.params)?,
+        let (pos, bnd, prm) = (&a.positions, &a.bounds, &a.params);
+        hbrl_core::Result::Ok(match (out, svc) {
+            (PathMiOut::Scores, None) => (
+                hbrl_core::pathmi_scores(&grid, &fields, pos, bnd, prm)?,
                 hbrl_core::pathmi::N_DIRECTIONS,
             ),
-            PathMiOut::Actions => {
+            (PathMiOut::Actions, None) => {
+                let acts = hbrl_core::pathmi_actions(&grid, &fields, pos, bnd, prm)?;
+                (acts.into_iter().flatten().collect(), 2)
+            }
+            (PathMiOut::Scores, Some((u, sp))) => (
+                hbrl_core::pathmi_service_scores(&grid, &fields, u, pos, bnd, prm, &sp)?,
+                sp.directions().len(),
+            ),
+            (PathMiOut::Actions, Some((u, sp))) => {
                 let acts =
-                    hbrl_core::pathmi_actions(&grid, &fields, &a.positions, &a.bounds, &a.params)?;
+                    hbrl_core::pathmi_service_actions(&grid, &fields, u, pos, bnd, prm, &sp)?;
                 (acts.into_iter().flatten().collect(), 2)
             }
         })
@@ -420,6 +440,7 @@ fn pathmi_scores<'py>(
         bounds,
         delta,
         params,
+        None,
     )
 }
 
@@ -461,6 +482,123 @@ fn pathmi_actions<'py>(
         bounds,
         delta,
         params,
+        None,
+    )
+}
+
+/// Service-aware PathMI scores, `(N, 8)` or `(N, 9)` with `hover` (the hover candidate last).
+#[pyfunction]
+#[pyo3(signature = (var, visits, staleness, u, mask, positions, bounds, delta, r_c, d_max, L,
+                    omega_s, s_max, service_weight, w1, n_s, pi_req, hover))]
+#[allow(non_snake_case, clippy::too_many_arguments)]
+fn pathmi_service_scores<'py>(
+    py: Python<'py>,
+    var: PyReadonlyArray2<'py, f64>,
+    visits: PyReadonlyArray2<'py, f64>,
+    staleness: PyReadonlyArray2<'py, f64>,
+    u: PyReadonlyArray2<'py, f64>,
+    mask: PyReadonlyArray2<'py, bool>,
+    positions: PyReadonlyArray2<'py, f64>,
+    bounds: PyReadonlyArray2<'py, f64>,
+    delta: f64,
+    r_c: f64,
+    d_max: f64,
+    L: i64,
+    omega_s: f64,
+    s_max: f64,
+    service_weight: f64,
+    w1: f64,
+    n_s: f64,
+    pi_req: f64,
+    hover: bool,
+) -> BindResult<Bound<'py, PyArray2<f64>>> {
+    let params = PathMiParams {
+        r_c,
+        d_max,
+        l: count("L", L)?,
+        omega_s,
+        s_max,
+    };
+    let service = ServiceArg {
+        u,
+        params: ServiceParams {
+            service_weight,
+            w1,
+            n_s,
+            pi_req,
+            hover,
+        },
+    };
+    pathmi_call(
+        py,
+        PathMiOut::Scores,
+        var,
+        visits,
+        staleness,
+        mask,
+        positions,
+        bounds,
+        delta,
+        params,
+        Some(service),
+    )
+}
+
+/// Service-aware PathMI actions in `[-1, 1]^2` per agent, `(N, 2)` (hover: the zero vector).
+#[pyfunction]
+#[pyo3(signature = (var, visits, staleness, u, mask, positions, bounds, delta, r_c, d_max, L,
+                    omega_s, s_max, service_weight, w1, n_s, pi_req, hover))]
+#[allow(non_snake_case, clippy::too_many_arguments)]
+fn pathmi_service_actions<'py>(
+    py: Python<'py>,
+    var: PyReadonlyArray2<'py, f64>,
+    visits: PyReadonlyArray2<'py, f64>,
+    staleness: PyReadonlyArray2<'py, f64>,
+    u: PyReadonlyArray2<'py, f64>,
+    mask: PyReadonlyArray2<'py, bool>,
+    positions: PyReadonlyArray2<'py, f64>,
+    bounds: PyReadonlyArray2<'py, f64>,
+    delta: f64,
+    r_c: f64,
+    d_max: f64,
+    L: i64,
+    omega_s: f64,
+    s_max: f64,
+    service_weight: f64,
+    w1: f64,
+    n_s: f64,
+    pi_req: f64,
+    hover: bool,
+) -> BindResult<Bound<'py, PyArray2<f64>>> {
+    let params = PathMiParams {
+        r_c,
+        d_max,
+        l: count("L", L)?,
+        omega_s,
+        s_max,
+    };
+    let service = ServiceArg {
+        u,
+        params: ServiceParams {
+            service_weight,
+            w1,
+            n_s,
+            pi_req,
+            hover,
+        },
+    };
+    pathmi_call(
+        py,
+        PathMiOut::Actions,
+        var,
+        visits,
+        staleness,
+        mask,
+        positions,
+        bounds,
+        delta,
+        params,
+        Some(service),
     )
 }
 
@@ -511,6 +649,8 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<Belief>()?;
     m.add_function(wrap_pyfunction!(pathmi_scores, m)?)?;
     m.add_function(wrap_pyfunction!(pathmi_actions, m)?)?;
+    m.add_function(wrap_pyfunction!(pathmi_service_scores, m)?)?;
+    m.add_function(wrap_pyfunction!(pathmi_service_actions, m)?)?;
     m.add_function(wrap_pyfunction!(footprint_cells, m)?)?;
     m.add_function(wrap_pyfunction!(set_num_threads, m)?)?;
     m.add_function(wrap_pyfunction!(num_threads, m)?)?;
