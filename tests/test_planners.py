@@ -121,7 +121,7 @@ def test_pathmi_rejects_bad_arguments() -> None:
                       **{**kw, "L": 0})
 
 
-@pytest.mark.parametrize("name", ["pathmi", "ucb", "lawnmower", "random"])
+@pytest.mark.parametrize("name", ["pathmi", "pathmi_service", "ucb", "lawnmower", "random"])
 @pytest.mark.parametrize("N", [2, 3])
 def test_planners_keep_agents_in_their_subregions(name: str, N: int) -> None:
     cfg = EnvConfig.preset("small", N=N, overlap="none")
@@ -150,3 +150,50 @@ def test_pathmi_beats_random_on_belief_correlation() -> None:
                               seed=seed, on_reset=planner.reset)
             corr[name].append(res.metrics["belief_corr"])
     assert np.mean(corr["pathmi"]) > np.mean(corr["random"])
+
+
+def test_every_registered_planner_builds_through_the_registry() -> None:
+    from hbrl.config import ExploreConfig
+    from hbrl.planners import PLANNERS, Planner, planner_class, planner_names
+
+    names = planner_names()
+    assert {"pathmi", "pathmi_service", "ucb", "lawnmower", "random"} <= set(names)
+    for name in names:
+        plan = make_planner(name, seed=0, kappa=3.0)
+        assert isinstance(plan, Planner) and plan.name == name
+        assert planner_class(name) is PLANNERS[name] is type(plan)
+        assert type(planner_class(name).from_config(ExploreConfig(planner=name), 0)) is type(plan)
+    assert make_planner("ucb", kappa=3.0).kappa == 3.0  # type: ignore[attr-defined]
+    with pytest.raises(ValueError, match="planner"):
+        make_planner("astar")
+    with pytest.raises(ValueError, match=r"explore\.planner"):
+        ExploreConfig(planner="astar")
+
+
+def test_lawnmower_covers_its_subregion_within_T_where_the_geometry_allows() -> None:
+    from hbrl.planners import Lawnmower
+
+    # 400 x 400 m, two 200 m strips, r_c = 40 m, 10 m per step: 3 lanes of 80 m cover a strip
+    # in about 3 * 37 + 2 * 7 + 13 steps; T = 200 leaves room for denser lanes
+    cfg = EnvConfig.preset("small", overlap="none", r_c=40.0, d_max=10.0, T=200)
+    env = MultiUAVEnv(cfg)
+    planner = make_planner("lawnmower")
+    env.reset(seed=0)
+    planner.reset(env)
+    for rect, route, start in zip(env.grid.subregions, planner._routes, env.positions,
+                                  strict=True):
+        lanes = np.unique(route[:, 0])
+        assert len(lanes) >= math.ceil((rect[1] - rect[0]) / (2 * cfg.r_c))
+        assert np.diff(lanes).max() <= 2 * cfg.r_c + 1e-9  # footprints meet
+        assert Lawnmower.sweep_steps(route, start, cfg.d_max) <= cfg.T
+    res = run_episode(env, planner_policy(planner), episode=1, phase="explore", seed=0,
+                      on_reset=planner.reset)
+    assert res.metrics["coverage"] == 1.0
+    # the old fixed spacing (an option) did not finish the sweep at the small preset's T
+    small = EnvConfig.preset("small")
+    cov = {}
+    for name, plan in (("rule", Lawnmower()), ("fixed", Lawnmower(lane_factor=1.5))):
+        env = MultiUAVEnv(small)
+        cov[name] = run_episode(env, planner_policy(plan), episode=1, phase="explore", seed=0,
+                                on_reset=plan.reset).metrics["coverage"]
+    assert cov["rule"] > cov["fixed"]
