@@ -99,7 +99,7 @@ class MultiUAVVectorEnv(VectorEnv):
 
     def _batch(self, obs: list[Any]) -> Any:
         out = create_empty_array(self.single_observation_space, self.num_envs, fn=np.zeros)
-        return concatenate(self.single_observation_space, obs, out)
+        return concatenate(self.single_observation_space, obs, out)  # type: ignore[arg-type]
 
     def _seeds(self, seed: int | Sequence[int | None] | None) -> list[int | None]:
         if seed is None:
@@ -125,7 +125,7 @@ class MultiUAVVectorEnv(VectorEnv):
                   and mask.shape == (self.num_envs,) and mask.any()):
             raise ValueError(f"options['reset_mask']: must be a bool array of shape "
                              f"({self.num_envs},) with at least one True")
-        idx = list(np.flatnonzero(mask))
+        idx = [int(i) for i in np.flatnonzero(mask)]
         done = self._map(lambda i: self.envs[i].reset(seed=seeds[i], options=opts or None), idx)
         infos: dict[str, Any] = {}
         for i, (obs, info) in zip(idx, done, strict=True):
