@@ -159,7 +159,7 @@ def test_run_metrics_on_a_hand_made_csv(tmp_path: Path) -> None:
 
 def test_missing_directory(tmp_path: Path) -> None:
     with pytest.raises(ReportError, match="nope: run directory not found"):
-        evaluate([tmp_path / "nope"], episodes=0)
+        evaluate([tmp_path / "nope"], episodes=0, reference_episodes=0)
 
 
 def test_foreign_and_incomplete_directories(tmp_path: Path) -> None:
@@ -167,7 +167,7 @@ def test_foreign_and_incomplete_directories(tmp_path: Path) -> None:
     foreign.mkdir()
     (foreign / "img.jpg").write_bytes(b"\xff\xd8")
     with pytest.raises(ReportError, match="holiday_photos: not an hbrl run directory"):
-        evaluate([foreign], episodes=0)
+        evaluate([foreign], episodes=0, reference_episodes=0)
     half = make_run(tmp_path / "half", "lgcp", 0)
     (half / "metrics.csv").unlink()
     with pytest.raises(ReportError, match=r"half: incomplete run directory \(metrics.csv"):
@@ -191,7 +191,7 @@ def test_bad_options_and_duplicate_seeds(tmp_path: Path) -> None:
     a = make_run(tmp_path / "a", "lgcp", 0)
     b = make_run(tmp_path / "b", "lgcp", 0)
     with pytest.raises(ReportError, match="same method and seed"):
-        evaluate([a, b], episodes=0)
+        evaluate([a, b], episodes=0, reference_episodes=0)
     with pytest.raises(ReportError, match="out"):
         evaluate([a], episodes=0, report=True)
     with pytest.raises(ReportError, match="episodes"):
@@ -201,7 +201,7 @@ def test_bad_options_and_duplicate_seeds(tmp_path: Path) -> None:
 def test_no_evaluation_writes_summary_only(tmp_path: Path) -> None:
     a = make_run(tmp_path / "a", "lgcp", 0)
     out = tmp_path / "out"
-    s = evaluate([a, a], out=out, episodes=0)  # the same directory twice counts once
+    s = evaluate([a, a], out=out, episodes=0, reference_episodes=0)  # the same folder counts once
     assert sorted(p.name for p in out.iterdir()) == ["summary.json"]
     assert json.loads((out / "summary.json").read_text(encoding="utf-8")) == s
     assert len(s["runs"]) == 1 and s["groups"][0]["metrics"]["final_reward"]["ci95"] is None
@@ -220,7 +220,7 @@ def test_variant_labels_are_printed_verbatim(tmp_path: Path) -> None:
                                        encoding="utf-8")
         runs.append(r)
     console = Console(record=True, width=200)
-    s = evaluate(runs, episodes=0, console=console)
+    s = evaluate(runs, episodes=0, console=console, reference_episodes=0)
     assert {g["label"] for g in s["groups"]} == {"hbrl [gamma_v=0.0]", "hbrl [gamma_v=0.002]"}
     text = console.export_text()
     assert "hbrl [gamma_v=0.0]" in text and "hbrl [gamma_v=0.002]" in text
@@ -238,8 +238,8 @@ def test_interrupted_run_without_model_is_listed_not_evaluated(tmp_path: Path) -
     with pytest.MonkeyPatch.context() as mp:
         mp.setitem(sys.modules, "hbrl.training", mod)
         with pytest.raises(ReportError, match="done: cannot load the trained policy"):
-            evaluate([done], episodes=1)
-        s = evaluate([cut], episodes=1)
+            evaluate([done], episodes=1, reference_episodes=0)
+        s = evaluate([cut], episodes=1, reference_episodes=0)
     assert "eval_reward" not in s["runs"][0]["metrics"]
     assert any("cut" in n and "not evaluated" in n for n in s["notes"])
     assert any("interrupted" in n for n in s["notes"])
@@ -269,7 +269,7 @@ def report(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[str, An
     out = tmp_path_factory.mktemp("report")
     with pytest.MonkeyPatch.context() as mp:
         mp.setitem(sys.modules, "hbrl.training", _fake_training())
-        summary = evaluate(runs, out=out, episodes=2, seed=500, report=True)
+        summary = evaluate(runs, out=out, episodes=2, seed=500, report=True, reference_episodes=2)
     return out, summary
 
 
@@ -291,6 +291,7 @@ def test_report_files_and_figure_sizes(report: tuple[Path, dict[str, Any]]) -> N
         "ablation.png": (px(8.0), px(3.6)),  # hbrl and sac present
         "belief_maps.png": (px(3 * 2.8), px(0.5 + 2.4 * 3)),  # 3 methods, 3 panels each
         "trajectories.png": (px(3 * 3.2), px(0.2 + 3.0)),  # 3 methods in one row
+        "performance_profile.png": (px(6.0), px(4.0)),  # normalised scores of every run
     }
     files = {Path(f["file"]).name for f in summary["figures"]}
     assert files == {*expected, "episode.gif"}
@@ -363,7 +364,7 @@ def test_real_small_sac_run(tmp_path: Path) -> None:
         {"env": {"backend": BACKEND}, "explore": {"K_w": 2}, "train": {"K": 3}})
     run = tmp_path / "hbrl_1"
     training.train(cfg, run, method="hbrl", seed=1)
-    kw = {"episodes": 1, "seed": 7}
+    kw = {"episodes": 1, "seed": 7, "reference_episodes": 0}
     a = evaluate([run], out=tmp_path / "out", **kw)
     b = evaluate([run], **kw)
     r = a["runs"][0]

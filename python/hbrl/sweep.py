@@ -24,180 +24,35 @@ is retried only with ``--retry-failed``; an interrupted one is resumed from its 
 from __future__ import annotations
 
 import concurrent.futures as cf
-import hashlib
-import itertools
 import json
 import math
 import multiprocessing as mp
 import os
 import shutil
 import tempfile
-import time
 import traceback
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import tomllib
-
-from hbrl.config import Config, ConfigError
+from hbrl.config import ConfigError
+from hbrl.experiment import Experiment, RunSpec, check_baseline, load_experiment, parse_override
 from hbrl.io import atomic_write
+from hbrl.metrics import fmt_stat
+from hbrl.rundir import RunDir
+from hbrl.tables import paired_table, summary_table
 
-__all__ = ["Experiment", "RunSpec", "aggregate", "export", "load_experiment", "paired", "run_sweep"]
-
-METHOD_NAMES = ("hbrl", "buffer_only", "belief_only", "sac", "bc", "lgcp")
-
-
-@dataclass(frozen=True)
-class RunSpec:
-    """One run of a sweep: a resolved config, a method and a seed."""
-
-    name: str
-    method: str
-    seed: int
-    overrides: dict[str, Any]  #: the grid point, e.g. {"env.L": 5}
-    config_toml: str
-
-    @property
-    def config(self) -> Config:
-        return Config.from_toml(self.config_toml)
-
-
-@dataclass
-class Experiment:
-    """A parsed experiment file."""
-
-    name: str
-    base: Config
-    methods: list[str]
-    seeds: list[int]
-    grid: dict[str, list[Any]] = field(default_factory=dict)
-    episodes: int | None = None
-    eval_episodes: int = 5
-    path: Path | None = None
-
-    def runs(self) -> list[RunSpec]:
-        """Every (grid point, method, seed), in a stable order."""
-        keys = list(self.grid)
-        points = [dict(zip(keys, vals, strict=True))
-                  for vals in itertools.product(*(self.grid[k] for k in keys))] or [{}]
-        specs = []
-        for point in points:
-            nested: dict[str, dict[str, Any]] = {}
-            for dotted, value in point.items():
-                section, fname = dotted.split(".", 1)
-                nested.setdefault(section, {})[fname] = value
-            for method in self.methods:
-                for seed in self.seeds:
-                    values = {k: dict(v) for k, v in nested.items()}
-                    values.setdefault("train", {})["method"] = method
-                    if self.episodes is not None:
-                        values["train"]["K"] = self.episodes
-                    cfg = self.base.override(values, f" in {self.path or 'experiment'} grid")
-                    if cfg.env.scenario_seed < 0:  # paired seeds: one scenario per seed
-                        cfg = cfg.override({"env": {"scenario_seed": seed}})
-                    text = cfg.to_toml()
-                    digest = hashlib.sha256(f"{text}\nmethod={method}\nseed={seed}".encode())
-                    specs.append(RunSpec(f"{method}-{digest.hexdigest()[:10]}", method, seed,
-                                         point, text))
-        return specs
-
-
-def parse_override(text: str, option: str = "--set") -> tuple[str, str, Any]:
-    """``"env.T=100"`` -> ``("env", "T", 100)``; the value is read as TOML (strings may be bare)."""
-    if "=" not in text or "." not in text.split("=", 1)[0]:
-        raise ConfigError(f"{option} {text}: expected section.field=value, e.g. env.T=100")
-    key, raw = text.split("=", 1)
-    section, name = key.strip().split(".", 1)
-    try:
-        value = tomllib.loads(f"v = {raw.strip()}")["v"]
-    except tomllib.TOMLDecodeError:
-        value = raw.strip()
-    return section, name, value
-
-
-def load_experiment(path: str | Path, *, seeds: int | None = None, episodes: int | None = None,
-                    overrides: list[str] | None = None, grid: list[str] | None = None,
-                    methods: list[str] | None = None) -> Experiment:
-    """Read and check an experiment TOML file (errors name the file and field). ``seeds``,
-    ``episodes`` and ``overrides`` (``section.field=value``) replace the file's for a run at
-    another scale; the runs' hashes change with them, so scales never mix. ``grid``
-    (``section.field=[v1, v2]``) replaces or adds one axis of the grid and ``methods`` replaces
-    the file's methods: a subset of a grid gives the same run names as the full grid, so its
-    runs are reused when the full grid runs later into the same folder."""
-    p = Path(path)
-    try:
-        data = tomllib.loads(p.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise ConfigError(f"{p}: experiment file not found") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{p}: not valid TOML ({exc})") from None
-    known = {"name", "preset", "config", "methods", "seeds", "episodes", "base", "grid",
-             "evaluate", "description"}
-    for key in data:
-        if key not in known:
-            raise ConfigError(f"{p}: {key}: unknown experiment field (fields: {sorted(known)})")
-    base_file = data.get("config")
-    base = Config.load(p.parent / base_file if base_file else None, data.get("preset"))
-    base = base.override(data.get("base", {}), f" in {p} [base]")
-    extra: dict[str, dict[str, Any]] = {}
-    for text in overrides or []:
-        section, name, value = parse_override(text)
-        extra.setdefault(section, {})[name] = value
-    base = base.override(extra, " (--set)")
-    for text in grid or []:
-        section, name, value = parse_override(text, "--grid")
-        data.setdefault("grid", {})[f"{section}.{name}"] = value if isinstance(value, list) \
-            else [value]
-    if methods:
-        data["methods"] = list(methods)
-    if seeds is not None:
-        data["seeds"] = seeds
-    if episodes is not None:
-        data["episodes"] = episodes
-    methods = data.get("methods", ["hbrl"])
-    if not isinstance(methods, list) or not methods:
-        raise ConfigError(f"{p}: methods: expected a non-empty list")
-    for m in methods:
-        if m not in METHOD_NAMES:
-            raise ConfigError(f"{p}: methods: unknown method {m!r} (choose from {METHOD_NAMES})")
-    seeds = data.get("seeds", [0])
-    if isinstance(seeds, int) and not isinstance(seeds, bool):
-        seeds = list(range(seeds))
-    if not isinstance(seeds, list) or not seeds or not all(
-            isinstance(s, int) and s >= 0 for s in seeds):
-        raise ConfigError(f"{p}: seeds: expected a count or a list of integers >= 0")
-    grid = data.get("grid", {})
-    for key, values in grid.items():
-        if "." not in key or key.split(".", 1)[0] not in Config.SECTIONS:
-            raise ConfigError(f"{p}: grid.{key}: expected 'section.field' (env, explore, train)")
-        if not isinstance(values, list) or not values:
-            raise ConfigError(f"{p}: grid.{key}: expected a non-empty list of values")
-    episodes = data.get("episodes")
-    if episodes is not None and (not isinstance(episodes, int) or episodes < 1):
-        raise ConfigError(f"{p}: episodes: expected an integer >= 1")
-    ev = data.get("evaluate", {})
-    exp = Experiment(data.get("name", p.stem), base, list(methods), list(seeds), dict(grid),
-                     episodes, int(ev.get("episodes", 5)), p)
-    exp.runs()  # validate every grid point now, before anything runs
-    return exp
+__all__ = ["AGG_METRICS", "Experiment", "RunSpec", "aggregate", "check_baseline", "export",
+           "finished_runs", "fmt_stat", "load_experiment", "paired", "paired_table",
+           "parse_override", "run_sweep", "summary_table"]
 
 
 # -- one run ------------------------------------------------------------------------------------
 
 def run_status(run_dir: Path) -> str:
-    """``complete``, ``failed``, ``partial`` (has a config: resumable) or ``new``."""
-    info = run_dir / "run.json"
-    if info.is_file():
-        try:
-            if json.loads(info.read_text(encoding="utf-8")).get("status") == "complete":
-                return "complete"
-        except (OSError, json.JSONDecodeError):
-            pass
-    if (run_dir / "error.txt").is_file():
-        return "failed"
-    return "partial" if (run_dir / "config.toml").is_file() else "new"
+    """``RunDir(run_dir).status()``: ``complete``, ``failed``, ``partial`` or ``new``."""
+    return RunDir(run_dir).status()
 
 
 def _set_threads(rust_threads: int, torch_threads: int) -> None:
@@ -222,14 +77,14 @@ def execute_run(spec: RunSpec, run_dir: str, rust_threads: int = 1, pack: bool =
     result: dict[str, Any] = {"name": spec.name, "status": "complete", "error": "", "files": {}}
     try:
         cfg = spec.config.override({"train": {"torch_threads": rust_threads}})
-        resume = (target / "config.toml").is_file() and (target / "run.json").is_file()
-        training.train(cfg, target, method=spec.method, seed=spec.seed, resume=resume)
+        training.train(cfg, target, method=spec.method, seed=spec.seed,
+                       resume=RunDir(target).resumable())
     except (KeyboardInterrupt, training.TrainInterrupted):  # Ctrl-C: checkpointed, resumable
         result["status"] = "interrupted"
     except Exception as exc:  # a failed run is reported, the sweep goes on
         result["status"] = "failed"
         result["error"] = f"{type(exc).__name__}: {exc}"
-        atomic_write(target / "error.txt", traceback.format_exc())
+        RunDir(target).write_error(traceback.format_exc())
     if pack:
         for f in sorted(target.rglob("*")):
             if f.is_file() and f.stat().st_size < 64 * 2**20:
@@ -306,11 +161,10 @@ def run_sweep(
     specs = exp.runs()
     todo, counts = [], {"skipped": 0, "complete": 0, "failed": 0, "interrupted": 0}
     for s in specs:
-        d = root / s.name
-        status = run_status(d)
-        atomic_write(d / "spec.json", json.dumps(
-            {"name": s.name, "method": s.method, "seed": s.seed, "overrides": s.overrides,
-             "experiment": exp.name}, indent=1, sort_keys=True))
+        rd = RunDir(root / s.name)
+        status = rd.status()
+        rd.write_spec({"name": s.name, "method": s.method, "seed": s.seed,
+                       "overrides": s.overrides, "experiment": exp.name})
         if status == "complete":
             counts["skipped"] += 1
             continue
@@ -318,10 +172,7 @@ def run_sweep(
             if not retry_failed:
                 counts["failed"] += 1
                 continue
-            (d / "error.txt").unlink()
-            for f in ("run.json", "config.toml", "metrics.csv"):
-                (d / f).unlink(missing_ok=True)
-            shutil.rmtree(d / "checkpoints", ignore_errors=True)
+            rd.clear_failure()
         todo.append(s)
 
     def done(result: dict[str, Any]) -> None:
@@ -340,145 +191,200 @@ def run_sweep(
 
 # -- aggregation --------------------------------------------------------------------------------
 
-AGG_METRICS = ("final_reward", "final_service", "final_overlap", "convergence_episode",
-               "episodes_to_sac_final", "mean_var", "belief_corr_final", "wall_s_per_episode")
+AGG_METRICS = ("final_reward", "normalized_final_reward", "final_service", "final_overlap",
+               "convergence_episode", "episodes_to_sac_final", "mean_var", "belief_corr_final",
+               "wall_s_per_episode")
+#: The file in the sweep folder that caches the random and oracle planners' references.
+REFERENCES = "references.json"
 
 
-def aggregate(exp: Experiment, out: Path) -> list[dict[str, Any]]:
-    """Per (method, grid point): mean and 95% CI over seeds of the paper's metrics, from the
-    finished runs' metrics. Also writes ``out/summary.csv`` atomically."""
-    from hbrl.io import read_metrics
-    from hbrl.report import mean_ci, run_metrics
+@dataclass
+class Finished:
+    """A finished run of a sweep: its spec, grid-point key and metrics rows."""
 
+    spec: RunSpec
+    key: str
+    rows: list[dict[str, Any]]
+    reference: dict[str, float] | None = None  #: ``{"random", "oracle"}`` mean returns
+
+
+def _key(point: dict[str, Any]) -> str:
+    return json.dumps(point, sort_keys=True)
+
+
+def finished_runs(exp: Experiment, out: Path, reference_episodes: int = 0
+                  ) -> list[Finished]:
+    """The complete runs of ``exp`` in ``out/runs``, with their metrics rows; with
+    ``reference_episodes`` also each run's random and oracle references for the normalised score
+    (`hbrl.evaluation.reference_rewards`: once per env config and seed, cached in
+    ``out/references.json``)."""
     root = out / "runs"
-    groups: dict[tuple[str, str], list[list[dict[str, Any]]]] = {}
-    points: dict[str, dict[str, Any]] = {}
-    for s in exp.runs():
-        d = root / s.name
-        if run_status(d) != "complete":
-            continue
-        key = json.dumps(s.overrides, sort_keys=True)
-        points[key] = s.overrides
-        groups.setdefault((key, s.method), []).append(read_metrics(d / "metrics.csv"))
+    done = [Finished(s, _key(s.overrides), RunDir(root / s.name).read_metrics())
+            for s in exp.runs() if RunDir(root / s.name).status() == "complete"]
+    if reference_episodes and done:
+        from hbrl.evaluation import Run, reference_rewards
+
+        runs = [Run(root / f.spec.name, f.spec.method, f.spec.seed, "complete", 0, 0,
+                    f.spec.config, []) for f in done]
+        refs = reference_rewards(runs, out / REFERENCES, reference_episodes)
+        for f, r in zip(done, runs, strict=True):
+            f.reference = refs.get(r.path)
+    return done
+
+
+def _metrics(rows: list[dict[str, Any]], target: float | None,
+             reference: dict[str, float] | None) -> dict[str, Any]:
+    from hbrl.metrics import normalized_score, run_metrics
+
+    m: dict[str, Any] = dict(run_metrics(rows, target))
+    if reference is not None:
+        m["normalized_final_reward"] = normalized_score(m["final_reward"], reference["random"],
+                                                        reference["oracle"])
+    return m
+
+
+def _sac_finals(done: list[Finished]) -> dict[str, dict[int, float]]:
+    """Pure SAC's final reward per grid point and seed."""
+    from hbrl.metrics import final_reward, learning_rows
+
+    out: dict[str, dict[int, float]] = {}
+    for f in done:
+        if f.spec.method == "sac":
+            use = learning_rows([r["phase"] for r in f.rows])
+            out.setdefault(f.key, {})[f.spec.seed] = final_reward(
+                [r["reward"] for r, u in zip(f.rows, use, strict=True) if u])
+    return out
+
+
+def aggregate(exp: Experiment, out: Path, *, reference_episodes: int = 0
+              ) -> list[dict[str, Any]]:
+    """Per (method, grid point): mean and 95% CI over seeds of the paper's metrics, from the
+    finished runs' metrics. ``episodes_to_sac_final`` is paired: each run's target is the pure-SAC
+    final reward of the same grid point and seed (the mean over SAC's seeds where that seed is
+    missing). With ``reference_episodes``, ``normalized_final_reward`` too, with its rliable IQM
+    and stratified-bootstrap interval (``normalized_final_reward_iqm``, ``..._iqm_low``,
+    ``..._iqm_high``). Also writes ``out/summary.csv`` atomically."""
+    from hbrl.metrics import mean_ci, sac_target, score_aggregates
+
+    done = finished_runs(exp, out, reference_episodes)
+    finals = _sac_finals(done)
+    points = {f.key: f.spec.overrides for f in done}
     table = []
     for key in points:
-        sac_runs = groups.get((key, "sac"), [])
-        sac_final = None
-        if sac_runs:
-            sac_final = mean_ci([run_metrics(r)["final_reward"] for r in sac_runs]).mean
+        per_method: dict[str, list[dict[str, Any]]] = {}
+        for f in done:
+            if f.key == key:
+                target, _kind = sac_target(finals.get(key, {}), f.spec.seed)
+                per_method.setdefault(f.spec.method, []).append(
+                    _metrics(f.rows, target, f.reference))
+        scores = {m: [p.get("normalized_final_reward") for p in per]
+                  for m, per in per_method.items()}
+        iqm = score_aggregates(scores) if any(v is not None for vs in scores.values()
+                                              for v in vs) else {}
         for method in exp.methods:
-            runs = groups.get((key, method), [])
-            if not runs:
+            per = per_method.get(method)
+            if not per:
                 continue
-            per = [run_metrics(r, sac_final) for r in runs]
-            row: dict[str, Any] = {"method": method, **points[key], "seeds": len(runs)}
+            row: dict[str, Any] = {"method": method, **points[key], "seeds": len(per)}
             for m in AGG_METRICS:
-                stat = mean_ci([p.get(m) for p in per])  # type: ignore[misc]
+                stat = mean_ci([p.get(m) for p in per])
                 row[m] = stat.mean
                 row[f"{m}_ci95"] = stat.ci
+            if method in iqm:
+                row.update({f"normalized_final_reward_{k}": iqm[method][k]
+                            for k in ("iqm", "iqm_low", "iqm_high")})
             table.append(row)
     if table:
         write_rows(out / "summary.csv", table)
     return table
 
 
-def fmt_stat(mean: float | None, ci: float | None) -> str:
-    if mean is None or (isinstance(mean, float) and math.isnan(mean)):
-        return "–"
-    if ci is None:
-        return f"{mean:.4g} (n=1)"
-    return f"{mean:.4g} ± {ci:.2g}"
+def _pairs(exp: Experiment, points: dict[str, dict[str, Any]], baseline: str,
+           axis: str | None, axis_value: Any) -> list[tuple[str, str, str, str]]:
+    """``(point key, method, baseline point key, baseline method)`` of every comparison."""
+    out = []
+    for key, point in points.items():
+        if axis is None:
+            out += [(key, m, key, baseline) for m in exp.methods if m != baseline]
+        elif point[axis] != axis_value:
+            base_key = _key({**point, axis: axis_value})
+            out += [(key, m, base_key, m) for m in exp.methods]
+    return out
 
 
-def elapsed(t0: float) -> str:
-    return f"{time.perf_counter() - t0:.0f} s"
-
-
-def _paired_stats(diffs: list[float], base: list[float]) -> dict[str, Any]:
-    """`report.mean_ci` of the paired differences, the 80%-power MDE
-    ``(t_0.975 + t_0.8) * sd / sqrt(n)``, and all three in % of the baseline mean."""
-    from hbrl.report import _t_quantile, mean_ci
-
-    stat = mean_ci(diffs)
-    n = stat.n
-    ci = math.nan if stat.ci is None else stat.ci
-    mde = ci * (1.0 + _t_quantile(0.8, n - 1) / _t_quantile(0.975, n - 1)) if n > 1 else math.nan
-    bmean = sum(base) / n
-    pct = (lambda x: 100.0 * x / abs(bmean)) if bmean else (lambda x: math.nan)
-    return {"n": n, "baseline_mean": bmean, "diff": stat.mean, "diff_ci95": ci,
-            "rel_pct": pct(stat.mean), "rel_ci95_pct": pct(ci), "mde_pct": pct(mde)}
-
-
-def check_baseline(exp: Experiment, baseline: str) -> tuple[str | None, Any]:
-    """Check a ``paired`` baseline: a method of ``exp`` -> ``(None, None)``; a grid value
-    ``section.field=value`` -> ``("section.field", value)``. Errors name the option."""
-    if "=" in baseline:
-        section, fname, value = parse_override(baseline, "--baseline")
-        axis = f"{section}.{fname}"
-        if axis not in exp.grid:
-            raise ConfigError(f"--baseline {baseline}: {axis} is not a grid axis of {exp.name} "
-                              f"(axes: {sorted(exp.grid)})")
-        if value not in exp.grid[axis]:
-            raise ConfigError(f"--baseline {baseline}: {value!r} is not a value of {axis} "
-                              f"(values: {exp.grid[axis]})")
-        return axis, value
-    if baseline not in exp.methods:
-        raise ConfigError(f"--baseline {baseline}: not a method of {exp.name} "
-                          f"(methods: {exp.methods}) nor section.field=value")
-    return None, None
-
-
-def paired(exp: Experiment, out: Path, baseline: str, metric: str = "final_reward"
-           ) -> list[dict[str, Any]]:
+def paired(exp: Experiment, out: Path, baseline: str, metric: str = "final_reward", *,
+           align: str = "total", reference_episodes: int = 0) -> list[dict[str, Any]]:
     """Paired comparisons on ``metric`` (same seed = same scenario, hotspot draws and noise).
 
     ``baseline`` is either a method (``"sac"``): every other method against it at each grid
     point; or a grid value (``"env.overlap_penalty=none"``): every other value of that axis
-    against it, for the same method and the same values of the other axes. Each row has the
-    per-seed differences' mean, 95% CI, the difference in % of the baseline mean and the minimum
-    detectable effect at 80% power, ``(t_0.975 + t_0.8) * sd / sqrt(n)``."""
-    from hbrl.io import read_metrics
-    from hbrl.report import run_metrics
+    against it, for the same method and the same values of the other axes. Before the metric is
+    computed, both runs of a pair are cut to equal total (``align="total"``) or equal SAC
+    (``"sac"``) episodes (`hbrl.metrics.align_rows`; the pure-SAC target of
+    ``episodes_to_sac_final`` is cut the same way). Each row has the per-seed differences' mean,
+    95% CI, the difference in % of the baseline mean and the minimum detectable effect at 80%
+    power, ``(t_0.975 + t_0.8) * sd / sqrt(n)`` (`hbrl.metrics.paired_stats`), the per-seed log
+    ratio's back-transformed mean and interval with the wins and the sign test
+    (`hbrl.metrics.ratio_stats`), and for ``normalized_final_reward`` rliable's probability of
+    improvement over the baseline (``poi``, ``poi_low``, ``poi_high``)."""
+    from hbrl.metrics import ALIGNMENTS, paired_stats, ratio_stats
 
+    if align not in ALIGNMENTS:
+        raise ConfigError(f"--align {align}: expected one of {', '.join(ALIGNMENTS)}")
     axis, axis_value = check_baseline(exp, baseline)
-    root = out / "runs"
-    values: dict[tuple[str, str, int], float] = {}
-    points: dict[str, dict[str, Any]] = {}
-    sac: dict[tuple[str, int], float] = {}
-    specs = [s for s in exp.runs() if run_status(root / s.name) == "complete"]
-    for s in specs:  # the SAC final reward per (point, seed), for episodes_to_sac_final
-        if s.method == "sac":
-            key = json.dumps(s.overrides, sort_keys=True)
-            sac[(key, s.seed)] = run_metrics(read_metrics(root / s.name / "metrics.csv"))[
-                "final_reward"]  # type: ignore[assignment]
-    for s in specs:
-        key = json.dumps(s.overrides, sort_keys=True)
-        points[key] = s.overrides
-        m = run_metrics(read_metrics(root / s.name / "metrics.csv"), sac.get((key, s.seed)))
-        v = m.get(metric)
-        if v is not None and math.isfinite(float(v)):
-            values[(key, s.method, s.seed)] = float(v)
+    done = finished_runs(exp, out, reference_episodes if metric == "normalized_final_reward"
+                         else 0)
+    by = {(f.key, f.spec.method, f.spec.seed): f for f in done}
+    points = {f.key: f.spec.overrides for f in done}
     rows = []
-    for key, point in points.items():
-        if axis is None:
-            pairs = [(method, key, baseline) for method in exp.methods if method != baseline]
-        elif point[axis] == axis_value:
-            continue
-        else:
-            base_key = json.dumps({**point, axis: axis_value}, sort_keys=True)
-            pairs = [(method, base_key, method) for method in exp.methods]
-        for method, base_key, base_method in pairs:
-            diffs, base = [], []
-            for seed in exp.seeds:
-                a = values.get((key, method, seed))
-                b = values.get((base_key, base_method, seed))
-                if a is not None and b is not None:
-                    diffs.append(a - b)
-                    base.append(b)
-            if diffs:
-                rows.append({"method": method, "baseline": baseline, "metric": metric, **point,
-                             **_paired_stats(diffs, base)})
+    for key, method, base_key, base_method in _pairs(exp, points, baseline, axis, axis_value):
+        a, b = [], []
+        for seed in exp.seeds:
+            fa, fb = by.get((key, method, seed)), by.get((base_key, base_method, seed))
+            if fa is None or fb is None:
+                continue
+            va, vb = _aligned_values(fa, fb, by, metric, align, done)
+            if va is not None and vb is not None:
+                a.append(va)
+                b.append(vb)
+        if a:
+            row = {"method": method, "baseline": baseline, "metric": metric, "align": align,
+                   **points[key], **paired_stats([x - y for x, y in zip(a, b, strict=True)], b),
+                   **ratio_stats(a, b)}
+            if metric == "normalized_final_reward":
+                row.update(_poi(a, b))
+            rows.append(row)
     return rows
+
+
+def _aligned_values(fa: Finished, fb: Finished, by: dict[tuple[str, str, int], Finished],
+                    metric: str, align: str, done: list[Finished]
+                    ) -> tuple[float | None, float | None]:
+    """``metric`` of two runs cut to a common length; each run's pure-SAC target is the SAC run
+    of its own grid point and seed cut the same way (else SAC's mean at that point)."""
+    from hbrl.metrics import align_rows, final_reward, learning_rows, sac_target
+
+    ra, rb = align_rows(fa.rows, fb.rows, align)  # type: ignore[arg-type]
+    values = []
+    for f, rows in ((fa, ra), (fb, rb)):
+        sac = by.get((f.key, "sac", f.spec.seed))
+        if sac is not None:
+            srows = align_rows(rows, sac.rows, align)[1]  # type: ignore[arg-type]
+            use = learning_rows([r["phase"] for r in srows])
+            target: float | None = final_reward([r["reward"] for r, u in zip(srows, use,
+                                                                             strict=True) if u])
+        else:
+            target = sac_target(_sac_finals(done).get(f.key, {}), f.spec.seed)[0]
+        v = _metrics(rows, target, f.reference).get(metric)
+        values.append(None if v is None or not math.isfinite(float(v)) else float(v))
+    return values[0], values[1]
+
+
+def _poi(a: list[float], b: list[float]) -> dict[str, float]:
+    from hbrl.metrics import score_aggregates
+
+    agg = score_aggregates({"method": a, "baseline": b}, "baseline")["method"]
+    return {k: agg[k] for k in ("poi", "poi_low", "poi_high") if k in agg}
 
 
 def write_rows(path: Path, rows: list[dict[str, Any]]) -> None:
@@ -504,10 +410,11 @@ def export(exp: Experiment, out: Path, dest: Path, *, paired: bool = False,
     root = out / "runs"
     copies = []
     for s in exp.runs():
-        if run_status(root / s.name) != "complete":
+        rd = RunDir(root / s.name)
+        if rd.status() != "complete":
             continue
         parts = [f"{k.split('.', 1)[1]}={v}" for k, v in sorted(s.overrides.items())]
-        copies.append((root / s.name / "metrics.csv",
+        copies.append((rd.metrics_path,
                        "-".join([s.method, *parts, f"seed{s.seed}"]) + ".csv"))
     extra = ["summary.csv"] + (["paired.csv"] if paired else [])
     if report and (out / "report" / "report.md").is_file():

@@ -1,0 +1,174 @@
+"""An experiment file and the runs it expands into (methods x override grid x seeds).
+
+See `hbrl.sweep` for the file's format and docs/sweep.md for every field. A run's name is
+``<method>-<hash>``, the hash a stable digest of its resolved config, method and seed.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import itertools
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from hbrl.config import Config, ConfigError
+from hbrl.methods import METHODS
+
+__all__ = ["Experiment", "RunSpec", "check_baseline", "load_experiment", "parse_override"]
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """One run of a sweep: a resolved config, a method and a seed."""
+
+    name: str
+    method: str
+    seed: int
+    overrides: dict[str, Any]  #: the grid point, e.g. {"env.L": 5}
+    config_toml: str
+
+    @property
+    def config(self) -> Config:
+        return Config.from_toml(self.config_toml)
+
+
+@dataclass
+class Experiment:
+    """A parsed experiment file."""
+
+    name: str
+    base: Config
+    methods: list[str]
+    seeds: list[int]
+    grid: dict[str, list[Any]] = field(default_factory=dict)
+    episodes: int | None = None
+    eval_episodes: int = 5
+    path: Path | None = None
+
+    def runs(self) -> list[RunSpec]:
+        """Every (grid point, method, seed), in a stable order."""
+        keys = list(self.grid)
+        points = [dict(zip(keys, vals, strict=True))
+                  for vals in itertools.product(*(self.grid[k] for k in keys))] or [{}]
+        specs = []
+        for point in points:
+            nested: dict[str, dict[str, Any]] = {}
+            for dotted, value in point.items():
+                section, fname = dotted.split(".", 1)
+                nested.setdefault(section, {})[fname] = value
+            for method in self.methods:
+                for seed in self.seeds:
+                    values = {k: dict(v) for k, v in nested.items()}
+                    values.setdefault("train", {})["method"] = method
+                    if self.episodes is not None:
+                        values["train"]["K"] = self.episodes
+                    cfg = self.base.override(values, f" in {self.path or 'experiment'} grid")
+                    if cfg.env.scenario_seed < 0:  # paired seeds: one scenario per seed
+                        cfg = cfg.override({"env": {"scenario_seed": seed}})
+                    text = cfg.to_toml()
+                    digest = hashlib.sha256(f"{text}\nmethod={method}\nseed={seed}".encode())
+                    specs.append(RunSpec(f"{method}-{digest.hexdigest()[:10]}", method, seed,
+                                         point, text))
+        return specs
+
+
+def parse_override(text: str, option: str = "--set") -> tuple[str, str, Any]:
+    """``"env.T=100"`` -> ``("env", "T", 100)``; the value is read as TOML (strings may be bare)."""
+    if "=" not in text or "." not in text.split("=", 1)[0]:
+        raise ConfigError(f"{option} {text}: expected section.field=value, e.g. env.T=100")
+    key, raw = text.split("=", 1)
+    section, name = key.strip().split(".", 1)
+    try:
+        value = tomllib.loads(f"v = {raw.strip()}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw.strip()
+    return section, name, value
+
+
+def load_experiment(path: str | Path, *, seeds: int | None = None, episodes: int | None = None,
+                    overrides: list[str] | None = None, grid: list[str] | None = None,
+                    methods: list[str] | None = None) -> Experiment:
+    """Read and check an experiment TOML file (errors name the file and field). ``seeds``,
+    ``episodes`` and ``overrides`` (``section.field=value``) replace the file's for a run at
+    another scale; the runs' hashes change with them, so scales never mix. ``grid``
+    (``section.field=[v1, v2]``) replaces or adds one axis of the grid and ``methods`` replaces
+    the file's methods: a subset of a grid gives the same run names as the full grid, so its
+    runs are reused when the full grid runs later into the same folder."""
+    p = Path(path)
+    try:
+        data = tomllib.loads(p.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise ConfigError(f"{p}: experiment file not found") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{p}: not valid TOML ({exc})") from None
+    known = {"name", "preset", "config", "methods", "seeds", "episodes", "base", "grid",
+             "evaluate", "description"}
+    for key in data:
+        if key not in known:
+            raise ConfigError(f"{p}: {key}: unknown experiment field (fields: {sorted(known)})")
+    base_file = data.get("config")
+    base = Config.load(p.parent / base_file if base_file else None, data.get("preset"))
+    base = base.override(data.get("base", {}), f" in {p} [base]")
+    extra: dict[str, dict[str, Any]] = {}
+    for text in overrides or []:
+        section, name, value = parse_override(text)
+        extra.setdefault(section, {})[name] = value
+    base = base.override(extra, " (--set)")
+    for text in grid or []:
+        section, name, value = parse_override(text, "--grid")
+        data.setdefault("grid", {})[f"{section}.{name}"] = value if isinstance(value, list) \
+            else [value]
+    if methods:
+        data["methods"] = list(methods)
+    if seeds is not None:
+        data["seeds"] = seeds
+    if episodes is not None:
+        data["episodes"] = episodes
+    methods = data.get("methods", ["hbrl"])
+    if not isinstance(methods, list) or not methods:
+        raise ConfigError(f"{p}: methods: expected a non-empty list")
+    for m in methods:
+        if m not in METHODS:
+            raise ConfigError(f"{p}: methods: unknown method {m!r} (choose from "
+                              f"{', '.join(METHODS)})")
+    seeds = data.get("seeds", [0])
+    if isinstance(seeds, int) and not isinstance(seeds, bool):
+        seeds = list(range(seeds))
+    if not isinstance(seeds, list) or not seeds or not all(
+            isinstance(s, int) and s >= 0 for s in seeds):
+        raise ConfigError(f"{p}: seeds: expected a count or a list of integers >= 0")
+    grid = data.get("grid", {})
+    for key, values in grid.items():
+        if "." not in key or key.split(".", 1)[0] not in Config.SECTIONS:
+            raise ConfigError(f"{p}: grid.{key}: expected 'section.field' (env, explore, train)")
+        if not isinstance(values, list) or not values:
+            raise ConfigError(f"{p}: grid.{key}: expected a non-empty list of values")
+    episodes = data.get("episodes")
+    if episodes is not None and (not isinstance(episodes, int) or episodes < 1):
+        raise ConfigError(f"{p}: episodes: expected an integer >= 1")
+    ev = data.get("evaluate", {})
+    exp = Experiment(data.get("name", p.stem), base, list(methods), list(seeds), dict(grid),
+                     episodes, int(ev.get("episodes", 5)), p)
+    exp.runs()  # validate every grid point now, before anything runs
+    return exp
+
+
+def check_baseline(exp: Experiment, baseline: str) -> tuple[str | None, Any]:
+    """Check a ``paired`` baseline: a method of ``exp`` -> ``(None, None)``; a grid value
+    ``section.field=value`` -> ``("section.field", value)``. Errors name the option."""
+    if "=" in baseline:
+        section, fname, value = parse_override(baseline, "--baseline")
+        axis = f"{section}.{fname}"
+        if axis not in exp.grid:
+            raise ConfigError(f"--baseline {baseline}: {axis} is not a grid axis of {exp.name} "
+                              f"(axes: {sorted(exp.grid)})")
+        if value not in exp.grid[axis]:
+            raise ConfigError(f"--baseline {baseline}: {value!r} is not a value of {axis} "
+                              f"(values: {exp.grid[axis]})")
+        return axis, value
+    if baseline not in exp.methods:
+        raise ConfigError(f"--baseline {baseline}: not a method of {exp.name} "
+                          f"(methods: {exp.methods}) nor section.field=value")
+    return None, None
