@@ -181,13 +181,14 @@ def test_oracle_never_reads_the_belief() -> None:
         env.step(a)
 
 
-def test_oracle_is_deterministic() -> None:
+@pytest.mark.parametrize("restart_every", [0, 5])
+def test_oracle_is_deterministic(restart_every: int) -> None:
     """Same seed, same actions and returns; a reused planner equals a fresh one."""
-    cfg = EnvConfig.preset("small", backend=BACKEND)
+    cfg = EnvConfig.preset("small", N=3, backend=BACKEND)
     env = MultiUAVEnv(cfg)
-    reused = OraclePlanner()
+    reused = OraclePlanner(restart_every=restart_every)
     runs = []
-    for planner in (reused, OraclePlanner(), reused):
+    for planner in (reused, OraclePlanner(restart_every=restart_every), reused):
         res = run_episode(env, planner_policy(planner), episode=1, phase="explore", seed=4,
                           record=True, on_reset=planner.reset)
         runs.append((res.actions, res.metrics["reward"]))
@@ -240,5 +241,39 @@ def test_reference_rewards_match_the_explore_loop() -> None:
 def test_bad_arguments_are_named() -> None:
     with pytest.raises(ValueError, match="rounds"):
         OraclePlanner(rounds=0)
+    with pytest.raises(ValueError, match="restart_every"):
+        OraclePlanner(restart_every=-1)
     with pytest.raises(ValueError, match="episodes"):
         reference_rewards(EnvConfig.preset("small"), 0, episodes=0)
+
+
+def test_hbrl_explore_planner_oracle_end_to_end(tmp_path: Path) -> None:
+    """``hbrl explore --planner oracle`` on the small preset: its episode rewards are the oracle's
+    `planner_returns` on that seed (the same loop), and it runs on the paper preset too."""
+    import subprocess
+    import sys
+
+    from hbrl.io import read_metrics
+
+    def hbrl(*args: str) -> subprocess.CompletedProcess[str]:
+        return subprocess.run([sys.executable, "-m", "hbrl.cli", *args], capture_output=True,
+                              text=True, timeout=300)
+
+    out = tmp_path / "o.npz"
+    r = hbrl("explore", "--preset", "small", "--planner", "oracle", "--episodes", "2", "--seed",
+             "3", "--out", str(out))
+    assert r.returncode == 0, r.stderr
+    rows = read_metrics(tmp_path / "o.metrics.csv")
+    want = planner_returns(EnvConfig.preset("small"), 3, OraclePlanner(), 2)
+    np.testing.assert_allclose([row["reward"] for row in rows], want, rtol=1e-9)
+    paper = tmp_path / "p.npz"
+    r = hbrl("explore", "--preset", "paper", "--planner", "oracle", "--episodes", "1", "--seed",
+             "0", "--out", str(paper), "--config", str(_short_paper(tmp_path)))
+    assert r.returncode == 0, r.stderr
+    assert read_metrics(tmp_path / "p.metrics.csv")[0]["reward"] > 0
+
+
+def _short_paper(tmp_path: Path) -> Path:
+    p = tmp_path / "short.toml"
+    p.write_text("[env]\nT = 30\n", encoding="utf-8")
+    return p

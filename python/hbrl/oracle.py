@@ -87,9 +87,11 @@ class OraclePlanner(Planner):
     there (``d_max`` per axis and step, eq. position_update) and ``O_i(q)`` the footprint's cells
     the other agents' targets already cover, each costing its service (counted once, eq.
     total_requests) plus ``w3`` (the overlap penalty's upper bound, eq. overlap_penalty; 0 when
-    ``env.overlap_penalty = "none"``). The targets are found by best responses: agents in index
-    order, each given the targets chosen before it, then ``rounds - 1`` passes given all the others,
-    stopping early when no target moves. Near its target an agent then tries sub-cell offsets
+    ``env.overlap_penalty = "none"``). The targets are best responses, every agent given all the
+    others, for at most ``rounds`` passes or until none moves, started from the previous step's
+    targets; at the first step (and every ``restart_every`` steps, 0: never) also from the greedy
+    choices in index order and in reverse (each agent given those before it), the start of the
+    highest joint value winning. Near its target an agent then tries sub-cell offsets
     (`REFINE_OFFSETS`) with the exact footprint and keeps the best. The action is the straight line
     to the target at full speed (the larger axis moves ``d_max``, or exactly reaches the target).
 
@@ -100,10 +102,13 @@ class OraclePlanner(Planner):
 
     name = "oracle"
 
-    def __init__(self, rounds: int = 3, refine: bool = True) -> None:
+    def __init__(self, rounds: int = 3, refine: bool = True, restart_every: int = 0) -> None:
         if rounds < 1:
             raise ValueError(f"rounds: must be >= 1, got {rounds!r}")
+        if restart_every < 0:
+            raise ValueError(f"restart_every: must be >= 0, got {restart_every!r}")
         self.rounds, self.refine = int(rounds), bool(refine)
+        self.restart_every = int(restart_every)
         self._key: tuple[Any, ...] | None = None
         self.targets: NDArray[np.float64] | None = None  #: (N, 2) last targets (m)
 
@@ -117,8 +122,7 @@ class OraclePlanner(Planner):
             self._conv = _DiscSum(grid.shape, self._kernel)
             cx, cy = grid.centres
             self._cand = [np.flatnonzero(m.ravel()) for m in grid.region_masks]  # cells of A_i
-            self._cand_xy = [np.stack([cx[c % grid.gx], cy[c // grid.gx]], axis=1)
-                             for c in self._cand]
+            self._cand_xy = [(cx[c % grid.gx], cy[c // grid.gx]) for c in self._cand]
             # cells whose footprint can meet the footprint of a position in A_i: the only
             # targets of other agents that change agent i's values
             reach = 2.0 * cfg.r_c + cfg.delta
@@ -136,10 +140,13 @@ class OraclePlanner(Planner):
         cfg, grid = env.cfg, env.grid
         gain = self._gain_w * np.where(grid.mask, env.rho_bar, 0.0)  # expected service per cell
         self._step_terms(env)
-        cells = self._best_responses(gain, self._conv(gain), grid.mask)
+        cells = self._best_responses(gain, self._conv(gain), grid.mask, env.t)
         self._cells = cells
-        targets = np.array([self._cand_xy[i][np.searchsorted(self._cand[i], c)] if c >= 0
-                            else env.positions[i] for i, c in enumerate(cells)]).reshape(cfg.N, 2)
+        targets = env.positions.copy()
+        for i, c in enumerate(cells):
+            if c >= 0:
+                k = int(np.searchsorted(self._cand[i], c))
+                targets[i] = (self._cand_xy[i][0][k], self._cand_xy[i][1][k])
         if self.refine:
             targets = self._refine(env, gain, targets)
         self.targets = targets
@@ -155,11 +162,11 @@ class OraclePlanner(Planner):
         H = cfg.T - env.t
         self._fac, self._trav = [], []
         for xy, p in zip(self._cand_xy, env.positions, strict=True):
-            d = xy - p
-            cheb = np.abs(d).max(axis=1)
+            dx, dy = xy[0] - p[0], xy[1] - p[1]
+            cheb = np.maximum(np.abs(dx), np.abs(dy))
             k = np.ceil(cheb / cfg.d_max - 1e-9) if cfg.d_max > 0 else np.where(cheb > 0, H, 0)
             self._fac.append(np.maximum(H - k, 0.0))
-            self._trav.append(cfg.w3 * cfg.delta_t * np.hypot(d[:, 0], d[:, 1]))
+            self._trav.append(cfg.w3 * cfg.delta_t * np.hypot(dx, dy))
 
     def _overlap_cost(self, weight_pad: NDArray[np.float64], cells: list[int]
                       ) -> NDArray[np.float64]:
@@ -192,28 +199,64 @@ class OraclePlanner(Planner):
             s = s - self._overlap_cost(weight_pad, others).ravel()[cand]
         return int(cand[np.argmax(self._fac[i] * s - self._trav[i])])
 
-    def _best_responses(self, gain: NDArray[np.float64], S: NDArray[np.float64],
-                        mask: NDArray[np.bool_]) -> list[int]:
-        """Targets (flat cell indices): from the previous step's (or, at the first step, agents
-        in order given those before them), best responses until none moves or ``rounds``."""
-        N = len(self._cand)
-        R = self._conv.R
-        weight_pad = np.pad(gain + self._pen * mask, 2 * R)
-        if self._cells is None or len(self._cells) != N:
-            cells: list[int] = []
-            for i in range(N):
-                cells.append(self._best_response(i, S, weight_pad, cells))
-        else:
-            cells = list(self._cells)
-        for _ in range(self.rounds if N > 1 else 0):
+    def _value(self, i: int, c: int, S: NDArray[np.float64], weight_pad: NDArray[np.float64],
+               others: list[int]) -> float:
+        """``V_i`` of the target cell ``c`` given the targets ``others``."""
+        if c < 0:
+            return 0.0
+        k = int(np.searchsorted(self._cand[i], c))
+        o = [x for x in others if x >= 0 and self._near[i][x]]
+        cost = self._overlap_cost(weight_pad, o).ravel()[c] if o else 0.0
+        return float(self._fac[i][k] * (S.ravel()[c] - cost) - self._trav[i][k])
+
+    def _joint_value(self, cells: list[int], order: list[int], S: NDArray[np.float64],
+                     weight_pad: NDArray[np.float64]) -> float:
+        """Sum of the agents' values, each given the agents before it in ``order`` (the service
+        of the union counted once)."""
+        return sum(self._value(i, cells[i], S, weight_pad, [cells[j] for j in order[:n]])
+                   for n, i in enumerate(order))
+
+    def _ascend(self, cells: list[int], S: NDArray[np.float64],
+                weight_pad: NDArray[np.float64]) -> list[int]:
+        """Best responses, every agent given all the others, until none moves or ``rounds``."""
+        cells = list(cells)
+        for _ in range(self.rounds if len(cells) > 1 else 0):
             moved = False
-            for i in range(N):
+            for i in range(len(cells)):
                 best = self._best_response(i, S, weight_pad, cells[:i] + cells[i + 1:])
                 moved |= best != cells[i]
                 cells[i] = best
             if not moved:
                 break
         return cells
+
+    def _greedy(self, order: list[int], S: NDArray[np.float64],
+                weight_pad: NDArray[np.float64]) -> list[int]:
+        """Agents in ``order``, each given the targets of those before it."""
+        cells = [-1] * len(order)
+        for n, i in enumerate(order):
+            cells[i] = self._best_response(i, S, weight_pad, [cells[j] for j in order[:n]])
+        return cells
+
+    def _best_responses(self, gain: NDArray[np.float64], S: NDArray[np.float64],
+                        mask: NDArray[np.bool_], t: int) -> list[int]:
+        """Targets (flat cell indices). Starts: the previous step's targets and, at the first step
+        and every ``restart_every`` steps, the greedy choices in index order and in reverse; each
+        improved by best responses; the start of the highest joint value wins (ties: first)."""
+        N = len(self._cand)
+        R = self._conv.R
+        weight_pad = np.pad(gain + self._pen * mask, 2 * R)
+        fwd = list(range(N))
+        starts = [] if self._cells is None or len(self._cells) != N else [self._cells]
+        if not starts or (N > 1 and self.restart_every and t % self.restart_every == 0):
+            starts += [self._greedy(fwd, S, weight_pad)]
+            if N > 1:
+                starts += [self._greedy(fwd[::-1], S, weight_pad)]
+        results = [self._ascend(c, S, weight_pad) for c in starts]
+        if len(results) == 1:
+            return results[0]
+        vals = [self._joint_value(c, fwd, S, weight_pad) for c in results]
+        return results[int(np.argmax(vals))]
 
     def _refine(self, env: MultiUAVEnv, gain: NDArray[np.float64],
                 targets: NDArray[np.float64]) -> NDArray[np.float64]:
