@@ -151,7 +151,9 @@ def load_raster(path: str | Path, shape: tuple[int, int]) -> NDArray[np.float64]
         if p.suffix.lower() == ".npy":
             a = np.load(p, allow_pickle=False)
         else:
-            a = np.loadtxt(p, delimiter=",", ndmin=2)
+            a = np.loadtxt(_data_lines(p, "demand raster", 0), delimiter=",", ndmin=2)
+    except ConfigError:
+        raise
     except (ValueError, OSError) as exc:
         raise ConfigError(f"{p}: cannot read demand raster ({exc})") from None
     a = np.asarray(a)
@@ -177,11 +179,10 @@ def points_demand(path: str | Path, grid: Grid, bandwidth: float, k: int) -> NDA
     if not p.is_file():
         raise ConfigError(f"{p}: demand file not found")
     try:
-        with p.open(encoding="utf-8") as fh:
-            first = fh.readline()
-        skip = 0 if _is_numeric_row(first) else 1
-        pts = np.loadtxt(p, delimiter=",", ndmin=2, skiprows=skip)
-    except (ValueError, OSError, UnicodeDecodeError) as exc:
+        pts = np.loadtxt(_data_lines(p, "demand points", None), delimiter=",", ndmin=2)
+    except ConfigError:
+        raise
+    except (ValueError, OSError) as exc:
         raise ConfigError(f"{p}: cannot read demand points ({exc})") from None
     if pts.ndim != 2 or pts.shape[1] < 2 or pts.shape[0] < 1:
         raise ConfigError(f"{p}: demand points need at least one row with columns x, y")
@@ -198,7 +199,23 @@ def points_demand(path: str | Path, grid: Grid, bandwidth: float, k: int) -> NDA
     ax = np.exp(-((xs[None] - pts[:, 0, None, None]) ** 2) / s2).mean(axis=2)  # (P, Gx)
     ay = np.exp(-((ys[None] - pts[:, 1, None, None]) ** 2) / s2).mean(axis=2)  # (P, Gy)
     rho = ay.T @ ax
+    if not rho.max() > 0:  # every kernel underflows at every sub-sample
+        raise ConfigError(f"env.kde_bandwidth: {bandwidth:g} m is too small for the {grid.delta:g} m "
+                          f"grid: the density of {p} is zero at every sub-sample")
     return rho / rho.max()
+
+
+def _data_lines(p: Path, what: str, skip: int | None) -> list[str]:
+    """The data lines (not blank, not only a ``#`` comment) of a CSV file after ``skip`` header
+    lines (``None``: one header line if the first line is not numeric); `ConfigError` if no data
+    line is left (so that NumPy is never asked to parse an empty table)."""
+    lines = p.read_text(encoding="utf-8").splitlines()
+    if skip is None:
+        skip = 0 if lines and _is_numeric_row(lines[0]) else 1
+    data = [line for line in lines[skip:] if line.split("#", 1)[0].strip()]  # no blank, no comment
+    if not data:
+        raise ConfigError(f"{p}: {what} file holds no data rows")
+    return data
 
 
 def _is_numeric_row(line: str) -> bool:

@@ -15,7 +15,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["Grid", "footprint_cells", "footprint_cells_reference", "strip_subregions"]
+__all__ = ["Grid", "centre_counts", "empty_subregion", "footprint_cells", "footprint_cells_reference",
+           "strip_subregions"]
 
 Rect = tuple[float, float, float, float]
 
@@ -30,6 +31,51 @@ def strip_subregions(Lx: float, Ly: float, N: int, overlap: float) -> list[Rect]
         (max(0.0, i * w - overlap * w), min(Lx, (i + 1) * w + overlap * w), 0.0, float(Ly))
         for i in range(N)
     ]
+
+
+def centre_counts(lo: NDArray[np.float64], hi: NDArray[np.float64], n: int,
+                  delta: float) -> NDArray[np.int64]:
+    """How many of the cell centres ``(i + 0.5) delta``, ``0 <= i < n``, lie in each closed
+    interval ``[lo, hi]`` (arrays of the same shape, metres), with exactly the float comparisons
+    of `Grid.build`, in O(1) per interval whatever ``n``."""
+    lo, hi = np.asarray(lo, dtype=np.float64), np.asarray(hi, dtype=np.float64)
+    # first and last index guessed from the division, then moved to the exact comparison
+    a = np.clip(np.ceil(lo / delta - 0.5) - 2, 0, n)
+    while (step := (a < n) & ((a + 0.5) * delta < lo)).any():
+        a = a + step
+    b = np.clip(np.floor(hi / delta - 0.5) + 2, -1, n - 1)
+    while (step := (b >= 0) & ((b + 0.5) * delta > hi)).any():
+        b = b - step
+    return np.maximum(b - a + 1, 0).astype(np.int64)
+
+
+def empty_subregion(Lx: float, Ly: float, delta: float, N: int, overlap: float | None = None,
+                    rects: Sequence[Rect] = ()) -> int | None:
+    """The index of the first subregion that holds no cell centre (its cells ``G_i`` would be
+    empty), or ``None``: the ``N`` strips of `strip_subregions` with ``overlap``, or ``rects``
+    when ``overlap`` is ``None``. Returns ``-1`` when more strips than ``3 Gx`` are asked for:
+    a strip spans at most ``2 Lx / N``, so a centre lies in at most 3 strips and some strip is
+    empty (found without listing them)."""
+    gx, gy = math.floor(Lx / delta), math.floor(Ly / delta)
+    if overlap is None:
+        r = np.asarray(rects, dtype=np.float64).reshape(-1, 4)
+        full = (centre_counts(r[:, 0], r[:, 1], gx, delta) > 0) & (
+            centre_counts(r[:, 2], r[:, 3], gy, delta) > 0)
+        bad = np.flatnonzero(~full)
+        return int(bad[0]) if bad.size else None
+    if N > 3 * gx:
+        return -1
+    if centre_counts(np.array([0.0]), np.array([float(Ly)]), gy, delta)[0] == 0:
+        return 0
+    w = Lx / N
+    for start in range(0, N, 1 << 16):  # the same float operations as strip_subregions
+        i = np.arange(start, min(N, start + (1 << 16)))
+        lo = np.maximum(0.0, i * w - overlap * w)
+        hi = np.minimum(Lx, (i + 1) * w + overlap * w)
+        bad = np.flatnonzero(centre_counts(lo, hi, gx, delta) == 0)
+        if bad.size:
+            return start + int(bad[0])
+    return None
 
 
 @dataclass(frozen=True)
