@@ -93,6 +93,14 @@ def test_overrides_and_bad_config() -> None:
     assert parallel_env(EnvConfig.preset("small"), N=4).max_num_agents == 4
     with pytest.raises(ConfigError, match=r"env\.observation"):
         parallel_env("small", observation="pixels")
+    par = parallel_env("small")
+    par.reset(seed=0)
+    with pytest.raises(ValueError, match=r"actions\['uav_1'\]: expected 2 values"):
+        par.step({"uav_0": np.zeros(2), "uav_1": np.zeros(3)})
+    with pytest.raises(ValueError, match=r"actions: unknown agents \['uav_7'\]"):
+        par.step({"uav_7": np.zeros(2)})
+    with pytest.raises(ValueError, match="action: must be finite"):
+        par.step({"uav_0": np.array([np.nan, 0.0])})
 
 
 def test_shared_policy_example_trains_for_two_episodes() -> None:

@@ -141,7 +141,13 @@ class MultiUAVParallelEnv(ParallelEnv):  # type: ignore[misc]
         joint = np.zeros((self.cfg.N, 2), np.float32)
         for i, a in enumerate(self.possible_agents):
             if a in actions and actions[a] is not None:
-                joint[i] = np.asarray(actions[a], dtype=np.float32).reshape(2)
+                act = np.asarray(actions[a], dtype=np.float32)
+                if act.size != 2:
+                    raise ValueError(f"actions[{a!r}]: expected 2 values (x, y), got shape {act.shape}")
+                joint[i] = act.reshape(2)
+        unknown = sorted(set(actions) - set(self.possible_agents))
+        if unknown:
+            raise ValueError(f"actions: unknown agents {unknown} (agents: {self.possible_agents})")
         obs, _, terminated, truncated, info = self.env.step(joint.ravel())
         terms = self.env.agent_reward_terms()
         c = self.cfg
