@@ -10,19 +10,25 @@ from __future__ import annotations
 import contextlib
 import csv
 import io
+import math
 import os
 import tempfile
 from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
 from typing import IO, Any
 
-__all__ = ["METRIC_COLUMNS", "OutputError", "atomic_write", "read_metrics", "write_metrics"]
+__all__ = ["METRIC_COLUMNS", "OPTIONAL_COLUMNS", "OutputError", "atomic_write", "read_metrics",
+           "write_metrics"]
 
-#: Columns of every metrics CSV, in this order.
+#: Columns of every metrics CSV, in this order. The last three are SAC's per episode: its entropy
+#: coefficient (temperature) at the episode's end and the mean actor and critic losses of the
+#: episode's updates (NaN for planner episodes and episodes without an update).
 METRIC_COLUMNS = (
     "episode", "phase", "reward", "reward_mean", "service", "explore", "overlap", "travel",
-    "mean_var", "belief_corr", "coverage", "wall_s",
+    "mean_var", "belief_corr", "coverage", "wall_s", "ent_coef", "actor_loss", "critic_loss",
 )
+#: Columns that older metrics files lack: read as NaN when absent or empty.
+OPTIONAL_COLUMNS = frozenset({"ent_coef", "actor_loss", "critic_loss"})
 
 
 _UMASK = os.umask(0)
@@ -90,21 +96,26 @@ def _fmt(v: Any) -> Any:
 
 
 def read_metrics(path: str | Path) -> list[dict[str, Any]]:
-    """Read a metrics CSV back (numbers as int/float, ``phase`` as str)."""
+    """Read a metrics CSV back (numbers as int/float, ``phase`` as str). A file written before the
+    `OPTIONAL_COLUMNS` existed reads with NaN in them; so does an empty entry of one."""
     p = Path(path)
     try:
         with p.open(encoding="utf-8", newline="") as fh:
             reader = csv.DictReader(fh)
-            missing = [c for c in METRIC_COLUMNS if c not in (reader.fieldnames or [])]
+            missing = [c for c in METRIC_COLUMNS if c not in (reader.fieldnames or [])
+                       and c not in OPTIONAL_COLUMNS]
             if missing:
                 raise ValueError(f"{p}: not an hbrl metrics file (missing columns {missing})")
             rows = []
             for line, raw in enumerate(reader, start=2):
                 row: dict[str, Any] = {}
                 for k in METRIC_COLUMNS:
-                    v = raw[k]
+                    v = raw.get(k)
                     if k == "phase":
                         row[k] = v
+                        continue
+                    if k in OPTIONAL_COLUMNS and not v:
+                        row[k] = math.nan
                         continue
                     try:
                         row[k] = int(v) if k == "episode" else float(v)

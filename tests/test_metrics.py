@@ -1,0 +1,308 @@
+"""`hbrl.metrics` on hand-computed numbers (ratio statistics, sign test, alignment, rliable
+aggregates), the sweep's paired statistics on hand-made run folders, the normalised score with a
+stand-in for the reference planners, older metrics files, and console tables at 80 columns."""
+
+from __future__ import annotations
+
+import importlib.machinery
+import io
+import json
+import math
+import re
+import sys
+import types
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from rich.console import Console
+
+from hbrl.io import read_metrics, write_metrics
+from hbrl.metrics import (
+    align_rows,
+    fmt_num,
+    fmt_stat,
+    normalized_score,
+    paired_stats,
+    ratio_stats,
+    score_aggregates,
+    sign_test_p,
+)
+from hbrl.sweep import aggregate, load_experiment, paired
+from hbrl.tables import fit_table, fmt_compact, paired_table, summary_table
+
+T975_2 = 4.302652729749464  # Student t, 97.5 % quantile, 2 degrees of freedom
+
+
+# -- ratio statistics and the sign test ---------------------------------------------------------
+
+def test_ratio_stats_hand_values() -> None:
+    # log ratios ln 2, -ln 2, ln 2: mean ln2 / 3, sample sd 2 ln2 / sqrt(3)
+    r = ratio_stats([2.0, 1.0, 4.0], [1.0, 2.0, 2.0])
+    ln2 = math.log(2.0)
+    half = T975_2 * (2 * ln2 / math.sqrt(3)) / math.sqrt(3)
+    assert r["ratio_pct"] == pytest.approx(100 * (2 ** (1 / 3) - 1))
+    assert r["ratio_ci_low_pct"] == pytest.approx(100 * math.expm1(ln2 / 3 - half))
+    assert r["ratio_ci_high_pct"] == pytest.approx(100 * math.expm1(ln2 / 3 + half))
+    assert (r["n_ratio"], r["n_nonpositive"], r["wins"]) == (3, 0, 2)
+    assert r["sign_p"] == pytest.approx(1.0)  # 2 of 3: 2 * P(W <= 1) = 2 * 4/8
+
+
+def test_ratio_stats_leaves_out_non_positive_pairs_and_counts_them() -> None:
+    # (-1, 2) and (4, 0) have no log ratio; the ratios of (2, 1) and (3, 1.5) are both 2
+    r = ratio_stats([2.0, -1.0, 4.0, 3.0], [1.0, 2.0, 0.0, 1.5])
+    assert (r["n_ratio"], r["n_nonpositive"]) == (2, 2)
+    assert r["ratio_pct"] == pytest.approx(100.0)
+    assert r["ratio_ci_low_pct"] == pytest.approx(100.0)  # both ratios equal: zero width
+    assert r["wins"] == 3  # the sign test uses every pair: 3 of 4
+    assert r["sign_p"] == pytest.approx(2 * (1 + 4) / 16)
+    one = ratio_stats([5.0, -1.0], [1.0, 1.0])  # one ratio: no interval
+    assert one["ratio_pct"] == pytest.approx(400.0) and math.isnan(one["ratio_ci_low_pct"])
+    none = ratio_stats([-1.0], [1.0])
+    assert none["n_ratio"] == 0 and math.isnan(none["ratio_pct"])
+    with pytest.raises(ValueError, match="baseline values"):
+        ratio_stats([1.0], [1.0, 2.0])
+
+
+def test_sign_test_exact_values() -> None:
+    assert sign_test_p(8, 8) == pytest.approx(2 / 256)  # 8 of 8 seeds: p = 0.0078
+    assert sign_test_p(0, 8) == pytest.approx(2 / 256)
+    assert sign_test_p(4, 8) == 1.0
+    assert sign_test_p(7, 10) == pytest.approx(2 * (1 + 10 + 45 + 120) / 1024)
+    assert sign_test_p(0, 0) == 1.0
+    ties = ratio_stats([1.0, 2.0, 3.0], [1.0, 1.0, 1.0])  # a tie is left out of the test
+    assert ties["wins"] == 2 and ties["sign_p"] == pytest.approx(2 * 1 / 4)
+
+
+def test_paired_stats_hand_values() -> None:
+    p = paired_stats([1.0, 2.0, 3.0], [10.0, 10.0, 10.0])
+    half = T975_2 * 1.0 / math.sqrt(3)
+    assert (p["n"], p["baseline_mean"], p["diff"]) == (3, 10.0, 2.0)
+    assert p["diff_ci95"] == pytest.approx(half)
+    assert p["rel_pct"] == pytest.approx(20.0) and p["rel_ci95_pct"] == pytest.approx(10 * half)
+
+
+def test_normalized_score_and_formatting() -> None:
+    assert normalized_score(150.0, 100.0, 300.0) == pytest.approx(0.25)
+    assert normalized_score(50.0, 100.0, 300.0) == pytest.approx(-0.25)
+    assert normalized_score(None, 0.0, 1.0) is None and normalized_score(5.0, 2.0, 2.0) is None
+    assert fmt_stat(64052.3, 1234.5) == "64,052 ± 1,234"
+    assert fmt_stat(0.5, None) == "0.500 (n=1)" and fmt_stat(None, None) == "–"
+    assert fmt_stat(float("nan"), 1.0) == "–"
+    assert fmt_compact(64052.3) == "6.41e4" and fmt_compact(-1276000.0) == "-1.28e6"
+    assert fmt_compact(12.34) == fmt_num(12.34) == "12.3"
+
+
+def _rows(phases: str, rewards: list[float]) -> list[dict[str, Any]]:
+    return [{"episode": i + 1, "phase": {"e": "explore", "t": "train"}[p], "reward": r}
+            for i, (p, r) in enumerate(zip(phases, rewards, strict=True))]
+
+
+def test_align_rows_total_and_sac() -> None:
+    hbrl = _rows("eettt", [9, 9, 1, 2, 3])  # K = 5, K_w = 2: 3 SAC episodes
+    sac = _rows("ttttt", [1, 2, 3, 4, 5])
+    a, b = align_rows(hbrl, sac, "total")
+    assert (len(a), len(b)) == (5, 5)
+    a, b = align_rows(hbrl, sac, "sac")  # pure SAC's first 3 episodes meet HBRL's 3
+    assert [r["reward"] for r in a] == [9, 9, 1, 2, 3] and [r["reward"] for r in b] == [1, 2, 3]
+    a, b = align_rows(hbrl, sac[:4], "total")
+    assert (len(a), len(b)) == (4, 4)
+    with pytest.raises(ValueError, match="align"):
+        align_rows(hbrl, sac, "episodes")  # type: ignore[arg-type]
+
+
+# -- rliable aggregates ---------------------------------------------------------------------------
+
+def test_score_aggregates_iqm_poi_and_reproducible() -> None:
+    a = [0.1, 0.9, 0.3, 0.5, 0.2, 0.8, 0.4, 0.6]
+    b = [0.0, 0.2, 0.1, 0.3, 0.25, 0.15, 0.05, 0.35]
+    agg = score_aggregates({"m": a, "base": b}, "base", reps=300)
+    assert agg["m"]["iqm"] == pytest.approx(np.mean(sorted(a)[2:6]))  # middle 50 % of 8 seeds
+    assert agg["m"]["mean"] == pytest.approx(np.mean(a))
+    wins = sum((x > y) + 0.5 * (x == y) for x in a for y in b) / (len(a) * len(b))
+    assert agg["m"]["poi"] == pytest.approx(wins)  # P(X > Y) over all pairs of seeds
+    assert "poi" not in agg["base"]
+    for k in ("iqm", "mean", "poi"):
+        assert agg["m"][f"{k}_low"] <= agg["m"][k] <= agg["m"][f"{k}_high"]
+    state = np.random.get_state()[1].copy()  # noqa: NPY002
+    assert score_aggregates({"m": a, "base": b}, "base", reps=300) == agg  # seeded draws
+    assert (np.random.get_state()[1] == state).all()  # noqa: NPY002 (global RNG restored)
+
+
+# -- the sweep's paired statistics on hand-made run folders --------------------------------------
+
+#: final rewards: SAC 35, 100, 5; HBRL (4 SAC episodes after K_w = 2) 36.5, 77.5, 3.0
+REWARDS = {
+    ("sac", 0): [10, 20, 30, 40, 50, 60], ("sac", 1): [100] * 6, ("sac", 2): [5] * 6,
+    ("hbrl", 0): [90, 90, 20, 36, 40, 50], ("hbrl", 1): [0, 0, 50, 99, 101, 60],
+    ("hbrl", 2): [0, 0, 1, 2, 6, 3],
+}
+
+
+@pytest.fixture
+def sweep_dir(tmp_path: Path) -> tuple[Any, Path]:
+    f = tmp_path / "e.toml"
+    f.write_text('name = "e"\npreset = "small"\nmethods = ["hbrl", "sac"]\nseeds = 3\n'
+                 'episodes = 6\n[base]\nexplore = { K_w = 2 }\n')
+    exp = load_experiment(f)
+    out = tmp_path / "sweep"
+    for s in exp.runs():
+        d = out / "runs" / s.name
+        d.mkdir(parents=True)
+        (d / "config.toml").write_text(s.config_toml)
+        (d / "run.json").write_text(json.dumps({"method": s.method, "seed": s.seed,
+                                                "status": "complete"}))
+        rewards = REWARDS[(s.method, s.seed)]
+        write_metrics(d / "metrics.csv", [
+            {"episode": k + 1, "phase": "explore" if s.method == "hbrl" and k < 2 else "train",
+             "reward": float(r), "reward_mean": 0.0, "service": 1.0, "explore": 0.0,
+             "overlap": 0.0, "travel": 0.0, "mean_var": 0.5, "belief_corr": 0.5,
+             "coverage": 0.5, "wall_s": 0.1} for k, r in enumerate(rewards)])
+    return exp, out
+
+
+def test_aggregate_pairs_episodes_to_sac_final_per_seed(sweep_dir: tuple[Any, Path]) -> None:
+    exp, out = sweep_dir
+    rows = {r["method"]: r for r in aggregate(exp, out)}
+    # HBRL reaches its own seed's SAC final (35, 100, 5) at episodes 4, 5 and 5; against the
+    # unpaired SAC mean 46.7 it would be episodes 6, 3 and never
+    assert rows["hbrl"]["episodes_to_sac_final"] == pytest.approx((4 + 5 + 5) / 3)
+    assert rows["sac"]["episodes_to_sac_final"] == pytest.approx((4 + 1 + 1) / 3)
+    assert rows["hbrl"]["final_reward"] == pytest.approx((36.5 + 77.5 + 3.0) / 3)
+    pe = paired(exp, out, "sac", "episodes_to_sac_final")
+    assert pe[0]["diff"] == pytest.approx(((4 - 4) + (5 - 1) + (5 - 1)) / 3)
+
+
+def test_paired_ratio_columns_and_alignment(sweep_dir: tuple[Any, Path]) -> None:
+    exp, out = sweep_dir
+    (row,) = paired(exp, out, "sac")
+    logs = [math.log(36.5 / 35), math.log(77.5 / 100), math.log(3.0 / 5)]
+    assert row["align"] == "total" and row["n"] == 3
+    assert row["ratio_pct"] == pytest.approx(100 * math.expm1(np.mean(logs)))
+    half = T975_2 * np.std(logs, ddof=1) / math.sqrt(3)
+    assert row["ratio_ci_low_pct"] == pytest.approx(100 * math.expm1(np.mean(logs) - half))
+    assert row["ratio_ci_high_pct"] == pytest.approx(100 * math.expm1(np.mean(logs) + half))
+    assert (row["n_ratio"], row["wins"], row["sign_p"]) == (3, 1, 1.0)
+    assert row["diff"] == pytest.approx((1.5 - 22.5 - 2.0) / 3)  # today's columns stay
+    (sac_row,) = paired(exp, out, "sac", align="sac")  # SAC's first 4 episodes: 25, 100, 5
+    assert sac_row["align"] == "sac"
+    assert sac_row["diff"] == pytest.approx((11.5 - 22.5 - 2.0) / 3)
+    assert sac_row["baseline_mean"] == pytest.approx((25 + 100 + 5) / 3)
+
+
+def test_normalized_final_reward_with_reference_stand_in(sweep_dir: tuple[Any, Path],
+                                                        monkeypatch: pytest.MonkeyPatch) -> None:
+    exp, out = sweep_dir
+    calls: list[tuple[int, int]] = []
+
+    def reference_rewards(config: Any, seed: int, episodes: int = 20) -> dict[str, float]:
+        calls.append((seed, episodes))
+        return {"random": 10.0 * seed, "oracle": 200.0}
+
+    try:  # the reference planners are slow: a stand-in with known values takes their place
+        import hbrl.oracle as oracle
+    except ImportError:  # pragma: no cover - before the oracle planner existed
+        oracle = types.ModuleType("hbrl.oracle")
+        oracle.__spec__ = importlib.machinery.ModuleSpec("hbrl.oracle", None)
+        monkeypatch.setitem(sys.modules, "hbrl.oracle", oracle)
+    monkeypatch.setattr(oracle, "reference_rewards", reference_rewards, raising=False)
+    rows = {r["method"]: r for r in aggregate(exp, out, reference_episodes=3)}
+    scores = [(36.5 - 0) / 200, (77.5 - 10) / 190, (3.0 - 20) / 180]
+    assert rows["hbrl"]["normalized_final_reward"] == pytest.approx(np.mean(scores))
+    assert rows["hbrl"]["normalized_final_reward_iqm"] is not None
+    # the references depend on the env and seed only: one call per seed, then the cache
+    assert sorted(calls) == [(0, 3), (1, 3), (2, 3)]
+    assert len(json.loads((out / "references.json").read_text())) == 3
+    (row,) = paired(exp, out, "sac", "normalized_final_reward", reference_episodes=3)
+    assert len(calls) == 3  # cached in the sweep folder
+    sac = [35 / 200, 90 / 190, -15 / 180]
+    assert row["diff"] == pytest.approx(np.mean([a - b for a, b in zip(scores, sac, strict=True)]))
+    assert row["n_ratio"] == 2 and row["n_nonpositive"] == 1  # seed 2: both scores negative
+    assert 0.0 <= row["poi_low"] <= row["poi"] <= row["poi_high"] <= 1.0
+
+
+# -- metrics files --------------------------------------------------------------------------------
+
+def test_older_metrics_files_read_with_nan_losses(tmp_path: Path) -> None:
+    old = tmp_path / "old.csv"
+    old.write_text("episode,phase,reward,reward_mean,service,explore,overlap,travel,mean_var,"
+                   "belief_corr,coverage,wall_s\n1,train,5.0,0.1,1,1,0,1,0.5,0.2,0.3,0.1\n")
+    (row,) = read_metrics(old)
+    assert row["reward"] == 5.0
+    assert all(math.isnan(row[k]) for k in ("ent_coef", "actor_loss", "critic_loss"))
+    new = tmp_path / "new.csv"
+    write_metrics(new, [{**row, "ent_coef": 0.05, "actor_loss": -3.5, "critic_loss": 12.0}])
+    (back,) = read_metrics(new)
+    assert (back["ent_coef"], back["actor_loss"], back["critic_loss"]) == (0.05, -3.5, 12.0)
+
+
+# -- console tables at 80 columns -----------------------------------------------------------------
+
+def _render(table: Any, width: int = 80) -> str:
+    con = Console(width=width, record=True, file=io.StringIO())
+    con.print(table)
+    return con.export_text()
+
+
+def _numbers(text: str) -> set[str]:
+    return set(re.findall(r"[-+]?\d[\d,]*(?:\.\d+)?(?:e-?\d+)?%?", text))
+
+
+def test_sweep_tables_fit_80_columns_with_whole_numbers() -> None:
+    rows = [{"method": m, "env.overlap_penalty": "variance", "seeds": 5,
+             "final_reward": 64052.3 * k, "final_reward_ci95": 12760.4 * k,
+             "normalized_final_reward": 0.41, "normalized_final_reward_ci95": 0.12,
+             "final_service": 12774.0, "final_service_ci95": 2310.5, "final_overlap": 0.0,
+             "final_overlap_ci95": 0.0, "convergence_episode": 31.2,
+             "convergence_episode_ci95": 4.1, "episodes_to_sac_final": 22.0,
+             "episodes_to_sac_final_ci95": 9.5, "mean_var": 0.9123, "mean_var_ci95": 0.0123,
+             "belief_corr_final": 0.65, "belief_corr_final_ci95": 0.07,
+             "wall_s_per_episode": 5.47, "wall_s_per_episode_ci95": 0.66}
+            for k, m in ((1, "hbrl"), (20, "belief_only"))]
+    wide = _render(summary_table("overlap", rows, 200), 200)
+    text = _render(summary_table("overlap", rows, 80))
+    assert "…" not in text and max(len(line) for line in text.splitlines()) <= 80
+    assert "belief_only" in text and "variance" in text  # the keys are never left out
+    assert "64,052" in wide and ("64,052" in text or "6.41e4" in text)
+    assert "1.28e6" in text or "1,281,046" in text
+    assert "more columns in summary.csv" in text  # what did not fit is named
+    for n in _numbers(text) - _numbers(wide):  # a number in the narrow table is a whole one
+        assert re.fullmatch(r"[-+]?\d\.\d\de-?\d+", n), n  # ... or its compact form
+    pair = {"method": "hbrl", "baseline": "sac", "metric": "final_reward", "align": "sac",
+            "n": 8, "baseline_mean": 124_000.0, "diff": -38_558.2, "diff_ci95": 25_440.1,
+            "rel_pct": -30.9, "rel_ci95_pct": 20.4, "mde_pct": 28.0, "ratio_pct": -34.4,
+            "ratio_ci_low_pct": -48.2, "ratio_ci_high_pct": -16.8, "n_ratio": 8,
+            "n_nonpositive": 0, "wins": 0, "sign_p": 0.0078125}
+    text = _render(paired_table([pair], 80))
+    assert "…" not in text and "-34.4%" in text and "[-48.2, -16.8]" in text
+    assert "0/8" in text and "equal SAC episodes" in text
+
+
+def test_fit_table_keeps_every_number_whole_down_to_narrow_widths() -> None:
+    def build(fmt: Any) -> tuple[list[str], list[list[str]]]:
+        return (["method", "n", "final reward", "service", "overlap"],
+                [["hbrl [K_w=20]", "3", fmt_stat(640520.4, 127600.0, fmt, "\n"),
+                  fmt_stat(12774.0, 2310.0, fmt, "\n"), "0.000"]])
+
+    for width in (120, 80, 60, 40):
+        text = _render(fit_table("t", build, width), width)
+        assert "…" not in text, width
+        assert "640,520" in text or "6.41e5" in text, width
+        assert "hbrl [K_w=20]" in text
+
+
+def test_evaluate_table_fits_80_columns(tmp_path: Path) -> None:
+    from hbrl.report import evaluate
+    from test_report import make_run
+
+    runs = [make_run(tmp_path / f"{m}_{s}", m, s, [64052.3 + 1000 * s + 10 * k for k in range(8)])
+            for m in ("hbrl", "sac") for s in (0, 1)]
+    con = Console(width=80, record=True, file=io.StringIO())
+    s = evaluate(runs, episodes=0, console=con, reference_episodes=0)
+    text = con.export_text()
+    assert "…" not in text and max(len(line) for line in text.splitlines()) <= 80
+    final = s["groups"][0]["metrics"]["final_reward"]["mean"]
+    assert fmt_num(final) in text or fmt_compact(final) in text
+    assert "vs sac, paired by seed" in text and "2/2" in text  # the ratio table leads
+    assert text.index("paired by seed") < text.index("Training")
