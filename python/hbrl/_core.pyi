@@ -283,3 +283,19 @@ def set_num_threads(n: int) -> None:
 
 def num_threads() -> int:
     """Number of threads of the core's pool."""
+
+def simd_level() -> str:
+    """The instruction set the hot kernels use: ``"avx512"``, ``"avx2"``, ``"sse2"`` (baseline
+    x86-64) or ``"scalar"`` (other architectures).
+
+    Chosen on first use: the widest the CPU has, capped by the environment variable
+    ``HBRL_SIMD`` (a name of `simd_levels`; an invalid or unsupported value is ignored). Results
+    are bit-identical on every level.
+    """
+
+def simd_levels() -> list[str]:
+    """The instruction sets this CPU supports, narrowest first (e.g. ``["sse2", "avx2"]``)."""
+
+def set_simd_level(name: str) -> None:
+    """Use the instruction set ``name`` (one of `simd_levels`) from now on; ``ValueError`` if the
+    CPU does not support it or the name is unknown."""

@@ -20,6 +20,7 @@ use crate::grid::Grid;
 use crate::parallel::{
     combine, for_chunks, for_rows, n_chunks, reduce_owned, sum_partials, sum_partials2, Exec, LANES,
 };
+use crate::simd::multiversion;
 
 /// Bound on the log-intensity: `u` is clamped to `[-U_BOUND, U_BOUND]` after every Newton
 /// update, and every `exp(u)` uses the clamped value, so `u` and `exp(u)` stay finite.
@@ -339,6 +340,7 @@ impl Pad {
     }
 
     /// Copies the grid cells of the padded `x` into the full-grid `out` (`gy * gx`), row by row.
+    #[inline(always)]
     fn copy_out(&self, exec: &Exec, x: &[f64], out: &mut [f64]) {
         let (gx, w) = (self.gx, self.w);
         if gx == 0 {
@@ -599,6 +601,77 @@ fn update_chunk<const FIRST: bool, const TOL: bool>(
         }
     }
     [combine(&acc0), combine(&acc1)]
+}
+
+multiversion! {
+    /// [`init_chunk`] on the instruction set of [`crate::simd::level`].
+    #[allow(clippy::too_many_arguments)]
+    fn init_kernel(
+        tol: bool,
+        w: usize,
+        beta: f64,
+        uw: &[f64],
+        a: &[f64],
+        b: &[f64],
+        qd: &[f64],
+        hd: &mut [f64],
+        mi: &mut [f64],
+        r: &mut [f64],
+        p: &mut [f64],
+    ) -> [f64; 2] {
+        if tol {
+            init_chunk::<true>(w, beta, uw, a, b, qd, hd, mi, r, p)
+        } else {
+            init_chunk::<false>(w, beta, uw, a, b, qd, hd, mi, r, p)
+        }
+    }
+}
+
+multiversion! {
+    /// [`matvec_chunk`] on the instruction set of [`crate::simd::level`].
+    fn matvec_kernel(w: usize, beta: f64, pw: &[f64], hd: &[f64], ap: &mut [f64]) -> f64 {
+        matvec_chunk(w, beta, pw, hd, ap)
+    }
+}
+
+multiversion! {
+    /// [`update_chunk`] on the instruction set of [`crate::simd::level`].
+    #[allow(clippy::too_many_arguments)]
+    fn update_kernel(
+        first: bool,
+        tol: bool,
+        alpha: f64,
+        p: &[f64],
+        ap: &[f64],
+        mi: &[f64],
+        d: &mut [f64],
+        r: &mut [f64],
+    ) -> [f64; 2] {
+        match (first, tol) {
+            (true, true) => update_chunk::<true, true>(alpha, p, ap, mi, d, r),
+            (true, false) => update_chunk::<true, false>(alpha, p, ap, mi, d, r),
+            (false, true) => update_chunk::<false, true>(alpha, p, ap, mi, d, r),
+            (false, false) => update_chunk::<false, false>(alpha, p, ap, mi, d, r),
+        }
+    }
+}
+
+multiversion! {
+    /// `p = M^-1 r + beta_cg p` on one chunk, on the instruction set of [`crate::simd::level`].
+    fn p_update_kernel(beta_cg: f64, r: &[f64], mi: &[f64], p: &mut [f64]) -> () {
+        for ((pj, &rj), &mj) in p.iter_mut().zip(r).zip(mi) {
+            *pj = rj * mj + beta_cg * *pj;
+        }
+    }
+}
+
+multiversion! {
+    /// `u = clamp(u + d)` on one chunk, on the instruction set of [`crate::simd::level`].
+    fn u_update_kernel(d: &[f64], u: &mut [f64]) -> () {
+        for (uj, &dj) in u.iter_mut().zip(d) {
+            *uj = clamp_u(*uj + dj);
+        }
+    }
 }
 
 /// The LGCP belief over a grid. See the module docs for the step.
@@ -889,6 +962,9 @@ impl Belief {
     /// One environment step (SPEC section 2) with counts `y` and exposure `e` (both full grid,
     /// `gy * gx`; exposure outside `G` is ignored). Writes the predicted and the posterior
     /// variance on the full grid (outside `G` both are the stored `sigma2_max`).
+    ///
+    /// The PCG kernels run on the widest instruction set of the CPU ([`crate::simd`]); the
+    /// result does not depend on it.
     pub fn step(
         &mut self,
         y: &[f64],
@@ -1004,6 +1080,7 @@ impl Belief {
     }
 
     /// One Newton iteration: gradient and Hessian at `u`, solve `H d = g`, `u += d`, clamp.
+    #[inline(always)]
     fn newton_iteration(&mut self, exec: &Exec, cumulative: bool) -> Result<()> {
         let (w, len) = (self.pad.w, self.pad.len());
         let beta = self.params.beta;
@@ -1054,7 +1131,8 @@ impl Belief {
                          r: &mut [f64],
                          p: &mut [f64]| {
                             let n = hd.len();
-                            init_chunk::<{ $tol }>(
+                            init_kernel(
+                                $tol,
                                 w,
                                 beta,
                                 &u_all[lo..lo + n + 2 * w],
@@ -1120,7 +1198,7 @@ impl Belief {
                             (ap),
                             |lo: usize, ap: &mut [f64]| {
                                 let n = ap.len();
-                                matvec_chunk(
+                                matvec_kernel(
                                     w,
                                     beta,
                                     &p_all[lo..lo + n + 2 * w],
@@ -1148,7 +1226,9 @@ impl Belief {
                                     (d, r),
                                     |lo: usize, d: &mut [f64], r: &mut [f64]| {
                                         let n = d.len();
-                                        update_chunk::<{ $first }, { $tol }>(
+                                        update_kernel(
+                                            $first,
+                                            $tol,
                                             alpha,
                                             &pc[lo..lo + n],
                                             &apc[lo..lo + n],
@@ -1188,10 +1268,7 @@ impl Belief {
                             (pm),
                             |lo: usize, pm: &mut [f64]| {
                                 let n = pm.len();
-                                let (rc, mc) = (&rc[lo..lo + n], &mi[lo..lo + n]);
-                                for ((pj, &rj), &mj) in pm.iter_mut().zip(rc).zip(mc) {
-                                    *pj = rj * mj + beta_cg * *pj;
-                                }
+                                p_update_kernel(beta_cg, &rc[lo..lo + n], &mi[lo..lo + n], pm);
                                 0.0
                             }
                         );
@@ -1212,9 +1289,7 @@ impl Belief {
                 (u),
                 |lo: usize, u: &mut [f64]| {
                     let n = u.len();
-                    for (uj, &dj) in u.iter_mut().zip(&d[lo..lo + n]) {
-                        *uj = clamp_u(*uj + dj);
-                    }
+                    u_update_kernel(&d[lo..lo + n], u);
                     0.0
                 }
             );

@@ -6,6 +6,7 @@
 //! - [`footprint`]: sensing footprints and coverage counts.
 //! - [`pathmi`]: PathMI path scores and actions.
 //! - [`parallel`]: the crate-local thread pool and the fixed-chunk reduction rule.
+//! - [`simd`]: the run-time choice of the hot kernels' instruction set.
 //! - [`error`]: the error type.
 
 pub mod belief;
@@ -15,6 +16,7 @@ pub mod gmrf;
 pub mod grid;
 pub mod parallel;
 pub mod pathmi;
+pub mod simd;
 
 pub use belief::{
     log_posterior, log_posterior_gradient, Belief, BeliefParams, Likelihood, Solver, U_BOUND,

@@ -16,6 +16,7 @@ use crate::belief::clamp_u;
 use crate::error::{check_nonneg, check_positive, check_shape, Error, Result};
 use crate::footprint::{check_point, disc_is_sane, disc_rows, span_at_with};
 use crate::grid::GridRef;
+use crate::simd::multiversion;
 
 /// The candidate directions, in this order (not normalised).
 pub const DIRECTIONS: [[f64; 2]; 8] = [
@@ -187,6 +188,7 @@ fn set_bits(bits: &mut [u64], a: usize, b: usize) {
 /// column order, rows ascending: exactly the cells of the union, each once, in ascending flat
 /// index order (cells outside `G` weigh `+0.0`, which leaves the non-negative sum unchanged).
 #[allow(clippy::too_many_arguments)]
+#[inline(always)]
 fn agent_scores(
     grid: &GridRef<'_>,
     f: &PathMiFields<'_>,
@@ -426,6 +428,7 @@ struct Window {
 /// on its own (rows ascending, columns ascending), the waypoints in order `l = 1..L`. Returns
 /// `true` if a value read is invalid (`u` not finite, `var` not finite and `>= 0`).
 #[allow(clippy::too_many_arguments)]
+#[inline(always)]
 fn add_service(
     grid: &GridRef<'_>,
     f: &PathMiFields<'_>,
@@ -621,8 +624,25 @@ fn check_u(grid: &GridRef<'_>, u: &[f64]) -> Result<()> {
     Ok(())
 }
 
-/// Scores of the candidates `dirs` for every agent (with the service term if `service`).
-fn scores_with(
+multiversion! {
+    /// Scores of the candidates `dirs` for every agent (with the service term if `service`), on
+    /// the instruction set of [`crate::simd::level`].
+    fn scores_with<'a>(
+        grid: &GridRef<'a>,
+        fields: &PathMiFields<'a>,
+        positions: &[[f64; 2]],
+        bounds: &[[f64; 4]],
+        params: &PathMiParams,
+        dirs: &[[f64; 2]],
+        service: Option<(&[f64], f64)>,
+    ) -> Result<Vec<f64>> {
+        scores_body(grid, fields, positions, bounds, params, dirs, service)
+    }
+}
+
+/// The body of `scores_with`, inlined into each instruction-set copy.
+#[inline(always)]
+fn scores_body(
     grid: &GridRef<'_>,
     fields: &PathMiFields<'_>,
     positions: &[[f64; 2]],

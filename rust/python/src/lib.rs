@@ -642,6 +642,30 @@ fn num_threads() -> usize {
     hbrl_core::num_threads()
 }
 
+/// The instruction set the core's hot kernels use: `"avx512"`, `"avx2"`, `"sse2"` or `"scalar"`.
+#[pyfunction]
+fn simd_level() -> &'static str {
+    hbrl_core::simd::level().name()
+}
+
+/// The instruction sets this CPU supports, narrowest first.
+#[pyfunction]
+fn simd_levels() -> Vec<&'static str> {
+    hbrl_core::simd::available()
+        .into_iter()
+        .map(|l| l.name())
+        .collect()
+}
+
+/// Uses the instruction set `name` from now on (one of `simd_levels()`; results do not depend on
+/// it).
+#[pyfunction]
+fn set_simd_level(name: &str) -> BindResult<()> {
+    Ok(hbrl_core::simd::set_level(
+        hbrl_core::simd::Level::from_name(name)?,
+    )?)
+}
+
 #[pymodule]
 fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
@@ -654,5 +678,8 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(footprint_cells, m)?)?;
     m.add_function(wrap_pyfunction!(set_num_threads, m)?)?;
     m.add_function(wrap_pyfunction!(num_threads, m)?)?;
+    m.add_function(wrap_pyfunction!(simd_level, m)?)?;
+    m.add_function(wrap_pyfunction!(simd_levels, m)?)?;
+    m.add_function(wrap_pyfunction!(set_simd_level, m)?)?;
     Ok(())
 }
