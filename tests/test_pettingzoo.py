@@ -114,3 +114,22 @@ def test_shared_policy_example_trains_for_two_episodes() -> None:
     assert out.returncode == 0, out.stderr
     lines = [ln for ln in out.stdout.splitlines() if ln.startswith("episode")]
     assert len(lines) == 2 and "uav_0" in lines[0] and "uav_1" in lines[0]
+
+
+@pytest.mark.parametrize("penalty", ["variance", "fixed", "none"])
+def test_split_terms_sum_to_the_joint_terms_in_every_penalty_mode(penalty: str) -> None:
+    par = parallel_env("small", N=3, T=10, overlap="high", overlap_penalty=penalty)
+    par.reset(seed=4)
+    rng = np.random.default_rng(2)
+    cells = 0
+    while par.agents:
+        _, rewards, _, _, infos = par.step({a: rng.uniform(-1, 1, 2) for a in par.agents})
+        joint = next(iter(infos.values()))["joint"]
+        cells += joint["overlap_cells"]
+        for k in ("service", "explore", "overlap", "travel"):
+            assert sum(i[k] for i in infos.values()) == pytest.approx(joint[k], rel=1e-9, abs=1e-12)
+        want = 5.0 * joint["service"] + 0.5 * joint["explore"] - (joint["overlap"] + joint["travel"])
+        assert sum(rewards.values()) == pytest.approx(want, rel=1e-9, abs=1e-9)
+        if penalty == "none":
+            assert all(i["overlap"] == 0.0 for i in infos.values())
+    assert cells > 0
