@@ -373,3 +373,67 @@ def test_real_small_sac_run(tmp_path: Path) -> None:
     assert a["pathmi_baseline"]["eval_reward"]["n"] == 1
     assert a["runs"][0]["metrics"]["eval_reward"] == b["runs"][0]["metrics"]["eval_reward"]
     assert (tmp_path / "out" / "summary.json").is_file()
+
+
+def test_report_names_runs_relative_to_its_folder(report: tuple[Path, dict[str, Any]]) -> None:
+    out, summary = report
+    md = (out / "report.md").read_text(encoding="utf-8")
+    page = (out / "report.html").read_text(encoding="utf-8")
+    for r in summary["runs"]:
+        assert not Path(r["path"]).is_absolute() and r["path"].startswith("../")
+        assert (out / r["path"] / "metrics.csv").is_file()  # it names the run from the report
+        assert f"`{r['path']}`" in md
+    assert str(out.parent) not in md and str(out.parent) not in page
+
+
+def test_exported_results_folder_is_read_as_runs(tmp_path: Path) -> None:
+    """An exported folder (``<method>[-<field>=<value>...]-seed<k>.csv`` per run, as `hbrl sweep
+    --export` writes) gives the same training metrics as the run directories it came from."""
+    dirs, folder = [], tmp_path / "export"
+    folder.mkdir()
+    for g in (0.0, 0.002):
+        for s in (0, 1):
+            d = make_run(tmp_path / "runs" / f"g{g}-{s}", "hbrl", s)
+            cfg = Config.from_toml((d / "config.toml").read_text(encoding="utf-8"))
+            (d / "config.toml").write_text(cfg.override({"env": {"gamma_v": g}}).to_toml(),
+                                           encoding="utf-8")
+            dirs.append(d)
+            shutil.copy(d / "metrics.csv", folder / f"hbrl-gamma_v={g}-seed{s}.csv")
+    shutil.copy(dirs[0] / "metrics.csv", folder / "summary.csv")  # not a run: left alone
+    a = evaluate(dirs, episodes=0, reference_episodes=0)
+    out = folder / "report"
+    b = evaluate([folder], out=out, episodes=0, reference_episodes=2, report=True)
+    assert [g["label"] for g in b["groups"]] == [g["label"] for g in a["groups"]]
+    assert {g["label"] for g in b["groups"]} == {"hbrl [gamma_v=0.0]", "hbrl [gamma_v=0.002]"}
+    for ga, gb in zip(a["groups"], b["groups"], strict=True):
+        assert ga["metrics"] == gb["metrics"]
+    assert sorted(r["path"] for r in b["runs"]) == [
+        f"../hbrl-gamma_v={g}-seed{s}.csv" for g in (0.0, 0.002) for s in (0, 1)]
+    assert any("no normalised score for 4 of 4 runs" in n for n in b["notes"])
+    md = (out / "report.md").read_text(encoding="utf-8")
+    assert str(tmp_path) not in md and "hbrl [gamma_v=0.002]" in md
+    with pytest.raises(ReportError, match="not an exported run"):
+        (folder / "hbrl-seedX.csv").write_text("x", encoding="utf-8")
+        from hbrl.evaluation import load_exported
+
+        load_exported(folder / "hbrl-seedX.csv")
+
+
+def test_paired_comparison_leads_the_report(report: tuple[Path, dict[str, Any]]) -> None:
+    out, summary = report
+    assert summary["baseline"] == "sac" and summary["align"] == "total"
+    rows = {r["label"]: r for r in summary["paired"]}
+    assert set(rows) == {"hbrl", "lgcp"}
+    runs = {(r["method"], r["seed"]): r["metrics"]["final_reward"] for r in summary["runs"]}
+    logs = [math.log(runs[("hbrl", s)] / runs[("sac", s)]) for s in (0, 1)]
+    assert rows["hbrl"]["ratio_pct"] == pytest.approx(100 * math.expm1(np.mean(logs)))
+    assert rows["hbrl"]["wins"] == sum(x > 0 for x in logs)
+    md = (out / "report.md").read_text(encoding="utf-8")
+    assert md.index("paired by seed (at equal total episodes)") < md.index("## Training")
+    agg = summary["aggregates"]
+    assert set(agg) == {"hbrl", "sac", "lgcp"} and "poi" in agg["hbrl"]
+    for r in summary["runs"]:
+        m = r["metrics"]
+        assert m["normalized_final_reward"] == pytest.approx(
+            (m["final_reward"] - m["reference_random"])
+            / (m["reference_oracle"] - m["reference_random"]))

@@ -330,7 +330,7 @@ def profile_figure(profiles: dict[str, tuple[NDArray[np.float64], NDArray[np.flo
     ax.set_ylim(-0.02, 1.02)
     ax.set_xlabel("normalised final reward τ (0: random planner, 1: oracle)", fontsize=9)
     ax.set_ylabel("fraction of seeds with score > τ", fontsize=9)
-    ax.set_title("Performance profile (mean ± 95% bootstrap band)", fontsize=10)
+    ax.set_title("Performance profile (95% stratified-bootstrap bands)", fontsize=10)
     _style(ax)
     ax.legend(fontsize=7, frameon=False, loc="best")
     return _png(fig)

@@ -70,8 +70,12 @@ __all__ = [
     "mean_ci", "reach_threshold", "run_metrics",
 ]
 
-#: Thresholds of the performance profile (normalised score).
-PROFILE_TAUS = tuple(np.round(np.linspace(-0.25, 1.25, 61), 4))
+def profile_taus(scores: dict[str, list[Any]], n: int = 81) -> tuple[float, ...]:
+    """Thresholds of the performance profile: from below the lowest score (and 0) to above the
+    highest one (and 1), ``n`` of them."""
+    vals = [float(v) for vs in scores.values() for v in vs if v is not None and math.isfinite(v)]
+    lo, hi = min([0.0, *vals]) - 0.05, max([1.0, *vals]) + 0.05
+    return tuple(float(t) for t in np.round(np.linspace(lo, hi, n), 4))
 
 
 _METRIC_KEYS = [k for k, _, _ in TRAIN_COLUMNS + EVAL_COLUMNS] + ["pathmi_eval_reward"]
@@ -140,8 +144,9 @@ def evaluate(runs: Sequence[str | Path], *, out: Path | None = None, episodes: i
     summary["aggregates"] = score_aggregates(scores, baseline) if have_scores else {}
     files: dict[str, bytes] = {}
     if report:
-        profiles = performance_profiles(scores, PROFILE_TAUS) if have_scores else None
-        figs = figures(summary, groups, ev, gif_label, snap_at, eval_seeds, profiles, PROFILE_TAUS)
+        taus = profile_taus(scores)
+        profiles = performance_profiles(scores, taus) if have_scores else None
+        figs = figures(summary, groups, ev, gif_label, snap_at, eval_seeds, profiles, taus)
         for name, caption, data in figs:
             files[f"figures/{name}"] = data
             summary["figures"].append({"file": f"figures/{name}", "caption": caption})
