@@ -35,6 +35,10 @@ def test_overrides_and_small_preset() -> None:
     ({"layout": "rects", "subregions": [[0, 5000, 0, 10], [0, 10, 0, 10]]}, "subregions"),
     ({"layout": "rects"}, "subregions"), ({"demand": "raster"}, "demand_file"),
     ({"Lx": "wide"}, "Lx"), ({"NN": 2}, "NN"),
+    ({"N": 50}, "N"), ({"gamma_v": 1e308}, "gamma_v"), ({"n_s": 10**15}, "n_s"),
+    ({"scenario_seed": -2}, "scenario_seed"), ({"delta": 1e-9, "r_c": 1.0}, "delta"),
+    ({"layout": "rects", "N": 1, "subregions": "0400"}, "subregions"), ({"T": 2**63}, "T"),
+    ({"w1": 10**400}, "w1"), ({"kde_bandwidth": 1e13}, "kde_bandwidth"),
 ])
 def test_bad_values_name_the_field(overrides: dict, field: str) -> None:
     with pytest.raises(ConfigError, match=rf"^env\.{field}"):
@@ -67,3 +71,11 @@ def test_toml_round_trip_and_file_overrides(tmp_path: Path) -> None:
         Config.load(f)
     with pytest.raises(ConfigError, match="not found"):
         Config.load(tmp_path / "missing.toml")
+
+
+def test_train_cross_field_checks() -> None:
+    with pytest.raises(ConfigError, match=r"^train\.batch_size: 257 exceeds train\.buffer_size = 256"):
+        TrainConfig.preset("paper", batch_size=257, buffer_size=256)
+    assert TrainConfig.preset("paper", batch_size=256, buffer_size=256).batch_size == 256
+    with pytest.raises(ConfigError, match=r"^train\.learning_starts: .* K \* T = 50 steps"):
+        Config.preset("small").override({"train": {"method": "sac", "K": 1, "learning_starts": 50}})

@@ -62,6 +62,7 @@ def _bad_inputs(tmp: Path, buf: Path) -> list[tuple[str, list[str], str]]:
     negative = tmp / "negative.npy"
     np.save(negative, -np.ones((20, 20)))
     points = write("points.csv", "x,y\n1,2\nnot,numbers\n")
+    header_only = write("header.csv", "x,y\n")
     cfg = lambda name, body: write(name, body)  # noqa: E731
     train_out = str(tmp / "run")
     cases = [
@@ -109,6 +110,22 @@ def _bad_inputs(tmp: Path, buf: Path) -> list[tuple[str, list[str], str]]:
         ("bad grid option (brackets printed as typed)",
          ["sweep", str(tmp / "e.toml"), "--grid", "L=[abc]"], "--grid L=[abc]"),
         ("bad methods option", ["sweep", str(tmp / "e.toml"), "--methods", "hbrl,magic"], "magic"),
+        ("huge map", ["explore", "--config", cfg("hm.toml", "[env]\nLx = 1e9\nLy = 1e9\n")],
+         "env.Lx, env.Ly"),
+        ("huge T", ["explore", "--config", cfg("ht.toml", "[env]\nT = 1_000_000_000\n")], "env.T"),
+        ("strips without a cell", ["explore", "--config", cfg("s50.toml", 'preset = "small"\n'
+                                   "[env]\nN = 50\n")], "env.N"),
+        ("batch above buffer", ["train", "--preset", "small", "--config", cfg(
+            "bb.toml", "[train]\nbatch_size = 100000\nbuffer_size = 10\n")], "train.batch_size"),
+        ("points header only", ["explore", "--config", cfg("ph.toml", f'preset = "small"\n[env]\n'
+                                f'demand = "points"\ndemand_file = "{header_only}"\n')],
+         "header.csv"),
+        ("extreme rate", ["explore", "--config", cfg("gv.toml", "[env]\ngamma_v = 1e308\n")],
+         "env.gamma_v"),
+        ("counts beyond float64", ["explore", "--config", cfg("ns.toml", "[env]\nn_s = 1e15\n")],
+         "env.n_s"),
+        ("integer beyond 64 bits", ["explore", "--config", cfg(
+            "bi.toml", "[env]\nN = 100000000000000000000000\n")], "env.N"),
     ]
     return [(name, [*args, *(["--out", train_out] if args[0] in ("train",) else [])], needle)
             for name, args, needle in cases]
