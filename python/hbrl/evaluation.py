@@ -248,6 +248,7 @@ def rollouts(env_cfg: Any, policy: Callable[..., Any], on_reset: Callable[..., A
         res.metrics["wall_s"] -= drawing[0]
         out.rows.append(res.metrics)
         if gif and i == 0:
+            assert res.positions is not None  # record=True keeps them
             out.frames.append(render_frame(env, _trails(list(res.positions)), dpi=GIF_DPI))
         if i in snap_at:
             out.snapshots[i] = Snapshot.of(env, res.positions)

@@ -110,7 +110,7 @@ def read_metrics(path: str | Path) -> list[dict[str, Any]]:
             for line, raw in enumerate(reader, start=2):
                 row: dict[str, Any] = {}
                 for k in METRIC_COLUMNS:
-                    v = raw.get(k)
+                    v = raw.get(k) or ""
                     if k == "phase":
                         row[k] = v
                         continue

@@ -15,7 +15,7 @@ those of docs/report.md (per run) and docs/sweep.md (paired comparisons):
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, Literal
 
@@ -225,7 +225,7 @@ def learning_rows(phases: Sequence[str]) -> NDArray[np.bool_]:
     return train if train.any() else np.ones(len(ph), dtype=bool)
 
 
-def final_reward(rewards: Sequence[float], window: int = FINAL_WINDOW) -> float:
+def final_reward(rewards: Sequence[float] | NDArray[Any], window: int = FINAL_WINDOW) -> float:
     """Mean of the last ``window`` rewards (all of them when there are fewer)."""
     r = np.asarray(rewards, dtype=np.float64)
     if r.size == 0:
@@ -259,7 +259,8 @@ def convergence_episode(episodes: Sequence[int], rewards: Sequence[float],
     return hit
 
 
-def episodes_to_reach(episodes: Sequence[int], rewards: Sequence[float], target: float,
+def episodes_to_reach(episodes: Sequence[int] | NDArray[Any],
+                      rewards: Sequence[float] | NDArray[Any], target: float,
                       phases: Sequence[str] | None = None, *, fraction: float = 1.0) -> int | None:
     """The first learning episode (see `learning_rows`) whose reward is at least
     ``reach_threshold(target, fraction)`` (``target`` itself by default); None if none does."""
@@ -355,7 +356,7 @@ BOOTSTRAP_REPS = 2000
 BOOTSTRAP_SEED = 0
 
 
-def score_aggregates(scores: dict[str, Sequence[float]], baseline: str | None = None, *,
+def score_aggregates(scores: Mapping[str, Sequence[float | None]], baseline: str | None = None, *,
                      reps: int = BOOTSTRAP_REPS, seed: int = BOOTSTRAP_SEED,
                      confidence: float = CONFIDENCE) -> dict[str, dict[str, Any]]:
     """rliable's aggregates of normalised scores per method (``scores``: method -> per-seed
@@ -395,7 +396,7 @@ def score_aggregates(scores: dict[str, Sequence[float]], baseline: str | None = 
     return out
 
 
-def performance_profiles(scores: dict[str, Sequence[float]], taus: Sequence[float], *,
+def performance_profiles(scores: Mapping[str, Sequence[float | None]], taus: Sequence[float], *,
                          reps: int = BOOTSTRAP_REPS, seed: int = BOOTSTRAP_SEED,
                          confidence: float = CONFIDENCE
                          ) -> dict[str, tuple[NDArray[np.float64], NDArray[np.float64]]]:
