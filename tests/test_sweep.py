@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import math
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -153,20 +155,33 @@ def test_cli_sweep_paired_on_a_grid_axis_and_export(tmp_path: Path) -> None:
     r = subprocess.run([sys.executable, "-m", "hbrl.cli", "sweep", str(f), "--out",
                         str(tmp_path / "o"), "--baseline", "env.L=1", "--eval-episodes", "0",
                         "--metric", "final_reward", "--metric", "mean_var",
-                        "--export", str(dest)], capture_output=True, text=True, timeout=600)
+                        "--metric", "normalized_final_reward", "--reference-episodes", "2",
+                        "--align", "sac", "--export", str(dest)], capture_output=True, text=True,
+                       timeout=600, env={**os.environ, "COLUMNS": "80"})
     assert r.returncode == 0, r.stderr
     names = sorted(p.name for p in dest.glob("*.csv"))
     assert names == ["lgcp-L=1-seed0.csv", "lgcp-L=1-seed1.csv", "lgcp-L=3-seed0.csv",
                      "lgcp-L=3-seed1.csv", "paired.csv", "summary.csv"]
     assert (dest / "report" / "report.md").is_file()
     assert (dest / "report" / "figures" / "learning_curves.png").stat().st_size > 10_000
+    assert (dest / "report" / "figures" / "performance_profile.png").stat().st_size > 10_000
+    assert "…" not in r.stdout  # the tables fit 80 columns with every number whole
+    assert (tmp_path / "o" / "references.json").is_file()
     final = {(L, s): run_metrics(read_metrics(dest / f"lgcp-L={L}-seed{s}.csv"))["final_reward"]
              for L in (1, 3) for s in (0, 1)}
     import csv
 
     with (dest / "paired.csv").open() as fh:
         rows = list(csv.DictReader(fh))
-    assert [r["metric"] for r in rows] == ["final_reward", "mean_var"]
+    assert [r["metric"] for r in rows] == ["final_reward", "mean_var", "normalized_final_reward"]
+    assert all(r["align"] == "sac" for r in rows)  # lgcp: every episode counts, nothing is cut
+    for col in ("ratio_pct", "ratio_ci_low_pct", "ratio_ci_high_pct", "n_ratio", "wins",
+                "sign_p"):
+        assert col in rows[0], col
+    assert rows[2]["poi"] != ""  # rliable's probability of improvement
+    logs = [math.log(final[(3, s)] / final[(1, s)]) for s in (0, 1)]
+    assert float(rows[0]["ratio_pct"]) == pytest.approx(100 * math.expm1(sum(logs) / 2))
+    assert int(rows[0]["wins"]) == sum(x > 0 for x in logs)
     rows = rows[:1]
     assert rows[0]["env.L"] == "3" and rows[0]["baseline"] == "env.L=1"
     assert int(rows[0]["n"]) == 2

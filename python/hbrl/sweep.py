@@ -27,7 +27,6 @@ import concurrent.futures as cf
 import json
 import math
 import multiprocessing as mp
-import os
 import shutil
 import tempfile
 import traceback
@@ -55,24 +54,16 @@ def run_status(run_dir: Path) -> str:
     return RunDir(run_dir).status()
 
 
-def _set_threads(rust_threads: int, torch_threads: int) -> None:
-    os.environ["HBRL_NUM_THREADS"] = str(rust_threads)
-    from hbrl import _core
-
-    _core.set_num_threads(rust_threads)
-    import torch
-
-    torch.set_num_threads(torch_threads)
-
-
 def execute_run(spec: RunSpec, run_dir: str, rust_threads: int = 1, pack: bool = False
                 ) -> dict[str, Any]:
     """Run one spec into ``run_dir`` (resuming it when it holds an unfinished run). With ``pack``
     (Ray on other machines) the run happens in a temporary folder and its files come back as
     bytes. Returns ``{"name", "status", "error", "files"}``."""
     from hbrl import training
+    from hbrl.threads import set_rust_threads, set_torch_threads
 
-    _set_threads(rust_threads, rust_threads)
+    set_rust_threads(rust_threads)
+    set_torch_threads(rust_threads)
     target = Path(tempfile.mkdtemp(prefix="hbrl-run-")) if pack else Path(run_dir)
     result: dict[str, Any] = {"name": spec.name, "status": "complete", "error": "", "files": {}}
     try:
@@ -102,8 +93,9 @@ def _unpack(result: dict[str, Any], run_dir: Path) -> None:
 
 def _local(specs: list[RunSpec], root: Path, workers: int, on_done: Callable[[dict[str, Any]], None]
            ) -> None:
-    cores = os.cpu_count() or 1
-    rust_threads = max(1, cores // workers)
+    from hbrl.threads import split_for_workers
+
+    rust_threads = split_for_workers(workers)
     ctx = mp.get_context("spawn")  # fresh interpreters: no inherited torch/rayon thread state
     with cf.ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
         futures = {pool.submit(execute_run, s, str(root / s.name), rust_threads): s for s in specs}
