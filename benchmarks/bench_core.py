@@ -3,17 +3,23 @@
     python benchmarks/bench_core.py                 # the full table (takes a few minutes)
     python benchmarks/bench_core.py --quick         # 50^2 and 100^2 only
     python benchmarks/bench_core.py --markdown      # print the table as Markdown (docs/benchmarks.md)
+    python benchmarks/bench_core.py --clock thread  # CPU time of the calling thread (busy machine)
+    python benchmarks/bench_core.py --levels        # the Rust rows once per instruction set
 
 Rows: one belief step (variance predict, 3 Newton x 8 PCG, variance update; 2 agents' footprints
 covered) at 50^2 ... 1000^2 cells with the paper's parameters; PathMI scores for 2 agents at L = 5
 (r_c = 5 cells); the full environment step at paper scale (demand drift, sensing, belief, reward,
-state). The ratio column is NumPy median / Rust median, measured in the same run.
+state), alone and with PathMI's decision. The ratio column is NumPy median / Rust median,
+measured in the same run. ``--clock thread`` times with the calling thread's CPU time
+(`time.thread_time`), which a busy machine's other processes do not inflate by preemption; use it
+with one core thread (``HBRL_NUM_THREADS=1``), since other threads' time is not counted.
 """
 
 from __future__ import annotations
 
 import argparse
 import os
+import platform
 import statistics
 import time
 from collections.abc import Callable
@@ -25,21 +31,37 @@ from hbrl.belief import LGCPBelief
 from hbrl.config import EnvConfig
 from hbrl.env import MultiUAVEnv
 from hbrl.grid import footprint_cells
-from hbrl.planners import pathmi_scores
+from hbrl.planners import make_planner, pathmi_scores, pathmi_service_scores
 
 PAPER = dict(tau=1.0, beta=0.2, n_newton=3, n_pcg=8, gamma_v=0.002, sigma2_min=0.01,
              sigma2_max=1.0)
 
 
+CLOCK: Callable[[], float] = time.perf_counter
+
+
 def median_time(fn: Callable[[], object], reps: int, warmup: int = 3) -> float:
+    """Median seconds per call of ``fn`` over ``reps`` calls after ``warmup`` calls."""
     for _ in range(warmup):
         fn()
     times = []
     for _ in range(reps):
-        t0 = time.perf_counter()
+        t0 = CLOCK()
         fn()
-        times.append(time.perf_counter() - t0)
+        times.append(CLOCK() - t0)
     return statistics.median(times)
+
+
+def cpu_name() -> str:
+    """The CPU's model name (Linux), else the platform's processor string."""
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown CPU"
 
 
 def belief_case(n: int, backend: str, reps: int) -> float:
@@ -73,15 +95,38 @@ def pathmi_case(n: int, backend: str, reps: int) -> float:
                                              backend="numpy"), reps)
 
 
-def env_case(backend: str, reps: int) -> float:
+def service_case(n: int, backend: str, reps: int) -> float:
+    """Service-aware PathMI with the hover candidate (9 candidates), 2 agents, L = 5."""
+    mask = np.ones((n, n), bool)
+    rng = np.random.default_rng(1)
+    var = rng.uniform(0.01, 1, (n, n))
+    visits = rng.integers(0, 3, (n, n)).astype(float)
+    stale = rng.integers(0, 200, (n, n)).astype(float)
+    u = rng.normal(-2.0, 1.0, (n, n))
+    delta = 20.0
+    pos = np.array([[0.3 * n * delta, 0.5 * n * delta], [0.7 * n * delta, 0.5 * n * delta]])
+    bounds = np.array([[0, n * delta, 0, n * delta]] * 2, dtype=float)
+    kw = dict(delta=delta, r_c=5 * delta, d_max=15.0, L=5, omega_s=0.1, s_max=200.0,
+              service_weight=1.0, w1=5.0, n_s=100.0, pi_req=0.05, hover=True)
+    if backend == "rust":
+        return median_time(lambda: _core.pathmi_service_scores(var, visits, stale, u, mask, pos,
+                                                               bounds, *kw.values()), reps)
+    return median_time(lambda: pathmi_service_scores(var, visits, stale, u, mask, pos, bounds,
+                                                     **kw, backend="numpy"), reps)
+
+
+def env_case(backend: str, reps: int, decide: bool = False) -> float:
+    """One env step at paper scale (random actions), or with PathMI's decision before it."""
     env = MultiUAVEnv(EnvConfig.preset("paper", backend=backend))
     env.reset(seed=0)
     rng = np.random.default_rng(2)
     actions = rng.uniform(-1, 1, (10_000, 4)).astype(np.float32)
+    plan = make_planner("pathmi")
     i = [0]
 
     def one() -> None:
-        _, _, term, _, _ = env.step(actions[i[0] % len(actions)])
+        a = plan.act(env) if decide else actions[i[0] % len(actions)]
+        _, _, term, _, _ = env.step(a)
         i[0] += 1
         if term:
             env.reset()
@@ -93,33 +138,80 @@ def fmt(t: float) -> str:
     return f"{t * 1e6:.1f} us" if t < 1e-3 else f"{t * 1e3:.2f} ms"
 
 
+def rust_rows(sizes: list[int]) -> list[tuple[str, float]]:
+    """The Rust side of every row, in table order."""
+    out = []
+    for n in sizes:
+        out.append((f"belief step {n}^2", belief_case(n, "rust", 200 if n <= 200 else
+                                                      20 if n <= 500 else 7)))
+    for n in sizes[:3]:
+        out.append((f"PathMI N=2 L=5 {n}^2", pathmi_case(n, "rust", 500)))
+    out.append(("PathMI service + hover, 100^2", service_case(100, "rust", 500)))
+    out.append(("env step, paper scale", env_case("rust", 2000)))
+    out.append(("env step + PathMI decision", env_case("rust", 1000, decide=True)))
+    return out
+
+
+def numpy_rows(sizes: list[int]) -> list[float]:
+    out = [belief_case(n, "numpy", 30 if n <= 200 else 5 if n <= 500 else 3) for n in sizes]
+    out += [pathmi_case(n, "numpy", 5) for n in sizes[:3]]
+    out.append(service_case(100, "numpy", 5))
+    out.append(env_case("numpy", 300))
+    out.append(env_case("numpy", 100, decide=True))
+    return out
+
+
+def ns_per_cell_iteration(name: str, t: float) -> str:
+    """A belief step's time per cell per CG iteration (3 Newton x 8 PCG = 24), in ns."""
+    if not name.startswith("belief step "):
+        return ""
+    n = int(name.split()[2].split("^")[0])
+    return f"{t * 1e9 / (n * n * 24):.2f}"
+
+
 def main() -> None:
+    global CLOCK
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--markdown", action="store_true")
+    ap.add_argument("--clock", choices=("wall", "thread"), default="wall")
+    ap.add_argument("--levels", action="store_true", help="time the Rust rows on every level")
     args = ap.parse_args()
+    if args.clock == "thread":
+        CLOCK = time.thread_time
     sizes = [50, 100] if args.quick else [50, 100, 200, 500, 1000]
-    rows = []
-    for n in sizes:
-        reps_r = 200 if n <= 200 else 20 if n <= 500 else 7
-        reps_n = 30 if n <= 200 else 5 if n <= 500 else 3
-        r, p = belief_case(n, "rust", reps_r), belief_case(n, "numpy", reps_n)
-        rows.append((f"belief step {n}^2", r, p))
-    for n in sizes[:3]:
-        r, p = pathmi_case(n, "rust", 500), pathmi_case(n, "numpy", 5)
-        rows.append((f"PathMI N=2 L=5 {n}^2", r, p))
-    rows.append(("env step, paper scale", env_case("rust", 2000), env_case("numpy", 300)))
-    head = f"threads: {_core.num_threads()} (HBRL_NUM_THREADS={os.environ.get('HBRL_NUM_THREADS', '')})"
+    best = _core.simd_level()
+    levels = _core.simd_levels() if args.levels else [best]
+    timed = {}
+    for level in levels:
+        _core.set_simd_level(level)
+        timed[level] = rust_rows(sizes)
+    _core.set_simd_level(best)
+    ref = numpy_rows(sizes)
+    names = [name for name, _ in timed[best]]
+    head = (f"CPU: {cpu_name()}; core instruction set: {best} (levels {', '.join(levels)}); "
+            f"threads: {_core.num_threads()} (HBRL_NUM_THREADS="
+            f"{os.environ.get('HBRL_NUM_THREADS', '')}); clock: {args.clock}")
+    cols = [f"Rust {lv}" for lv in levels]
     if args.markdown:
         print(head, "\n")
-        print("| case | Rust median | NumPy median | ratio |\n| --- | ---: | ---: | ---: |")
-        for name, r, p in rows:
-            print(f"| {name} | {fmt(r)} | {fmt(p)} | {p / r:.1f}x |")
+        print("| case | " + " | ".join(cols) + " | NumPy | ratio | ns/cell/CG it |")
+        print("| --- | " + " | ".join("---:" for _ in cols) + " | ---: | ---: | ---: |")
+        for k, name in enumerate(names):
+            rs = [timed[lv][k][1] for lv in levels]
+            r = timed[best][k][1]
+            print(f"| {name} | " + " | ".join(fmt(x) for x in rs)
+                  + f" | {fmt(ref[k])} | {ref[k] / r:.1f}x | {ns_per_cell_iteration(name, r)} |")
     else:
         print(head)
-        print(f"{'case':28s} {'rust':>12s} {'numpy':>12s} {'ratio':>8s}")
-        for name, r, p in rows:
-            print(f"{name:28s} {fmt(r):>12s} {fmt(p):>12s} {p / r:>7.1f}x")
+        print(f"{'case':32s} " + " ".join(f"{c:>12s}" for c in cols)
+              + f" {'numpy':>12s} {'ratio':>8s} {'ns/cell/it':>10s}")
+        for k, name in enumerate(names):
+            rs = [timed[lv][k][1] for lv in levels]
+            r = timed[best][k][1]
+            print(f"{name:32s} " + " ".join(f"{fmt(x):>12s}" for x in rs)
+                  + f" {fmt(ref[k]):>12s} {ref[k] / r:>7.1f}x"
+                  + f" {ns_per_cell_iteration(name, r):>10s}")
 
 
 if __name__ == "__main__":

@@ -158,6 +158,8 @@ struct Work {
     /// stored as `(1, 0)`), and where each waypoint's spans start.
     wspans: Vec<(usize, usize)>,
     wspan_off: Vec<usize>,
+    /// Whether each waypoint equals the one before it on its path (then it shares its spans).
+    wsame: Vec<bool>,
     /// Bitmap of the covered columns of one row of the window.
     bits: Vec<u64>,
     /// Weights over the agent's window (0 outside `G`).
@@ -169,9 +171,16 @@ struct Work {
 }
 
 /// Sets bits `a..=b` of a multi-word bitmap.
-#[inline]
+#[inline(always)]
 fn set_bits(bits: &mut [u64], a: usize, b: usize) {
     let (wa, wb) = (a / 64, b / 64);
+    if wa == wb {
+        // The common case (windows up to 64 columns): one word.
+        if let Some(word) = bits.get_mut(wa) {
+            *word |= (u64::MAX >> (63 - b % 64)) & (u64::MAX << (a % 64));
+        }
+        return;
+    }
     for (wi, word) in bits.iter_mut().enumerate().take(wb + 1).skip(wa) {
         let lo = if wi == wa { a % 64 } else { 0 };
         let hi = if wi == wb { b % 64 } else { 63 };
@@ -238,8 +247,22 @@ fn agent_scores(
     // Spans of every waypoint's disc, and the window.
     work.wspans.clear();
     work.wspan_off.clear();
+    work.wsame.clear();
     let mut bb: Option<(usize, usize, usize, usize)> = None;
-    for (w, &key) in work.waypoints.iter().zip(&work.ykey) {
+    for (wi, (w, &key)) in work.waypoints.iter().zip(&work.ykey).enumerate() {
+        // A waypoint equal to the one before it on the same path (clipped at the bounds, or
+        // hovering) shares its spans.
+        let same = wi % prm.l != 0
+            && wi
+                .checked_sub(1)
+                .and_then(|j| work.waypoints.get(j))
+                .is_some_and(|v| v.x.to_bits() == w.x.to_bits() && v.y.to_bits() == w.y.to_bits());
+        work.wsame.push(same);
+        if same {
+            let prev = work.wspan_off.last().copied().unwrap_or(work.wspans.len());
+            work.wspan_off.push(prev);
+            continue;
+        }
         work.wspan_off.push(work.wspans.len());
         let (Some(&Some((a, b))), Some(&off)) = (work.yrows.get(key), work.yoff.get(key)) else {
             continue;
@@ -323,6 +346,7 @@ fn agent_scores(
         ykey,
         wspans,
         wspan_off,
+        wsame,
         bits,
         prefix,
         weights,
@@ -333,6 +357,9 @@ fn agent_scores(
         bits.fill(0);
         let (mut ylo, mut yhi) = (usize::MAX, 0);
         for wi in d * prm.l..(d + 1) * prm.l {
+            if wsame.get(wi).copied().unwrap_or(false) {
+                continue; // the same disc as the waypoint before: already in the bitmap
+            }
             let Some((a, b)) = ykey.get(wi).and_then(|&k| yrows.get(k).copied().flatten()) else {
                 continue;
             };
@@ -667,6 +694,7 @@ fn scores_body(
         hs: Vec::new(),
         wspans: Vec::new(),
         wspan_off: Vec::with_capacity(n_wp),
+        wsame: Vec::with_capacity(n_wp),
         bits: Vec::new(),
         weights: Vec::new(),
         prefix: Vec::new(),

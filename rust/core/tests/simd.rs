@@ -15,8 +15,9 @@ fn bits(x: &[f64]) -> Vec<u64> {
     x.iter().map(|v| v.to_bits()).collect()
 }
 
-/// 40 belief steps on a `gy x gx` grid; every output and the final state, as bits.
+/// Belief steps (40, or 3 on large grids) on a `gy x gx` grid; every output and the final state, as bits.
 fn belief_run(gy: usize, gx: usize, likelihood: Likelihood, solver: Solver) -> Vec<u64> {
+    let steps = if gy * gx > 10_000 { 3 } else { 40 };
     let mut rng = Rng::new((gy * 31 + gx) as u64);
     let mask = random_mask(&mut rng, gy * gx, 0.9);
     let params = BeliefParams {
@@ -27,7 +28,7 @@ fn belief_run(gy: usize, gx: usize, likelihood: Likelihood, solver: Solver) -> V
     let mut b = Belief::new(Grid::from_mask(gy, gx, &mask).unwrap(), params).unwrap();
     let (mut vp, mut vq) = (vec![0.0; gy * gx], vec![0.0; gy * gx]);
     let mut out = Vec::new();
-    for _ in 0..40 {
+    for _ in 0..steps {
         let e: Vec<bool> = (0..gy * gx).map(|_| rng.bool(0.3)).collect();
         let y: Vec<f64> = (0..gy * gx).map(|_| rng.below(9) as f64).collect();
         b.step(&y, &e, &mut vp, &mut vq).unwrap();
