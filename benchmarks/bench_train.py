@@ -10,6 +10,13 @@ preset (numpy or rust backend), printing the last-10-episode mean reward and the
 coefficient per run and a summary table::
 
     PYTHONPATH=python nice -n 10 python benchmarks/bench_train.py --sweep --episodes 40
+
+``--sampling``: the extra cost per SAC update of hbrl_plus's mixed sampling (RLPD: ``demo_ratio``
+of each minibatch from the demo buffer) against SB3's plain sampling, on the paper's network and
+batch (256-256, batch 256), a full 10^4 ring and 6,000 demonstrations; blocks of updates of the two
+kinds alternate and the median ratio of paired blocks is printed::
+
+    PYTHONPATH=python python benchmarks/bench_train.py --sampling [--blocks 15 --updates 40]
 """
 
 from __future__ import annotations
@@ -40,7 +47,7 @@ def bench(args: argparse.Namespace) -> None:
     })
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()
-        res = train(cfg, Path(tmp) / "run", method="hbrl", seed=args.seed,
+        res = train(cfg.override({"train": {"method": "hbrl"}}), Path(tmp) / "run", seed=args.seed,
                     on_episode=lambda r: print(f"  episode {r['episode']:4d} {r['phase']:7s} "
                                                f"reward {r['reward']:10.1f} "
                                                f"wall {r['wall_s']:6.2f} s", flush=True))
@@ -59,6 +66,67 @@ def bench(args: argparse.Namespace) -> None:
     print(f"  other (SB3 acting, buffer, metrics, checkpoints) {other:6.1f} s")
 
 
+def bench_sampling(args: argparse.Namespace) -> None:
+    import numpy as np
+    import torch as th
+    from stable_baselines3.common.logger import configure
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    from hbrl.buffer import WarmStartBuffer
+    from hbrl.env import MultiUAVEnv
+    from hbrl.training import TrainEnv, make_model, seed_replay_buffer
+
+    th.set_num_threads(args.threads)
+    cfg = Config.preset("paper").override({"env": {"backend": args.backend or backend()},
+                                           "train": {"method": "hbrl_plus", "demo_ratio": 0.5}})
+    vec = DummyVecEnv([lambda: TrainEnv(MultiUAVEnv(cfg.env))])
+    model = make_model(cfg, vec, seed=0)
+    model.set_logger(configure(None, []))
+    rb = model.replay_buffer
+    rng = np.random.default_rng(0)
+    S, A, M = cfg.env.obs_dim, 2 * cfg.env.N, 6000
+    for _ in range(cfg.train.buffer_size):  # a full ring of SAC's own transitions
+        rb.add(rng.random((1, S)), rng.random((1, S)), rng.uniform(-1, 1, (1, A)),
+               rng.random(1), np.zeros(1), [{}])
+    demos = WarmStartBuffer(
+        obs=rng.random((M, S), dtype=np.float32), actions=rng.uniform(-1, 1, (M, A)).astype(np.float32),
+        rewards=rng.random(M), next_obs=rng.random((M, S), dtype=np.float32),
+        dones=np.arange(M) % cfg.env.T == cfg.env.T - 1, belief={}, episode_rewards=np.zeros(1),
+        config=cfg)
+    seed_replay_buffer(rb, demos, 0.01, demo_buffer=True)
+
+    def block(ratio: float) -> float:
+        rb.demo_ratio = ratio
+        t0 = time.perf_counter()
+        for _ in range(args.updates):
+            model.train(1, cfg.train.batch_size)
+        return (time.perf_counter() - t0) / args.updates
+
+    block(0.0), block(0.5)  # warm-up
+    plain, mixed = [], []
+    for _ in range(args.blocks):
+        plain.append(block(0.0))
+        mixed.append(block(0.5))
+    ratios = [m / p for m, p in zip(mixed, plain, strict=True)]
+    sample_plain = _time_sample(rb, 0.0, cfg.train.batch_size)
+    sample_mixed = _time_sample(rb, 0.5, cfg.train.batch_size)
+    print(f"paper network 256-256, batch {cfg.train.batch_size}, torch threads {args.threads}, "
+          f"{args.blocks} x {args.updates} updates per kind")
+    print(f"  plain sampling: median {1e3 * statistics.median(plain):.2f} ms/update")
+    print(f"  mixed (0.5):    median {1e3 * statistics.median(mixed):.2f} ms/update")
+    print(f"  median ratio mixed / plain per block pair: {statistics.median(ratios):.4f} "
+          f"(min {min(ratios):.4f}, max {max(ratios):.4f})")
+    print(f"  sample() alone: plain {1e6 * sample_plain:.0f} us, mixed {1e6 * sample_mixed:.0f} us")
+
+
+def _time_sample(rb, ratio: float, batch: int, n: int = 2000) -> float:  # type: ignore[no-untyped-def]
+    rb.demo_ratio = ratio
+    t0 = time.perf_counter()
+    for _ in range(n):
+        rb.sample(batch)
+    return (time.perf_counter() - t0) / n
+
+
 def sweep(args: argparse.Namespace) -> None:
     scales = [float(x) for x in args.scales.split(",")]
     methods = args.methods.split(",")
@@ -70,11 +138,11 @@ def sweep(args: argparse.Namespace) -> None:
                 for seed in seeds:
                     cfg = Config.preset("small").override({
                         "env": {"backend": args.backend or backend()},
-                        "train": {"K": args.episodes, "reward_scale": scale},
+                        "train": {"K": args.episodes, "reward_scale": scale, "method": method},
                     })
                     out = Path(tmp) / f"{method}-{scale}-{seed}"
                     t0 = time.perf_counter()
-                    res = train(cfg, out, method=method, seed=seed)
+                    res = train(cfg, out, seed=seed)
                     rows = [r for r in res.metrics if r["phase"] == "train"]
                     last = statistics.fmean(r["reward"] for r in rows[-10:])
                     ent = [r["ent_coef"] for r in rows]
@@ -95,6 +163,11 @@ def sweep(args: argparse.Namespace) -> None:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sweep", action="store_true", help="run the reward-scale experiment")
+    ap.add_argument("--sampling", action="store_true",
+                    help="extra cost per SAC update of the mixed (demo buffer) sampling")
+    ap.add_argument("--blocks", type=int, default=15, help="sampling: block pairs")
+    ap.add_argument("--updates", type=int, default=40, help="sampling: updates per block")
+    ap.add_argument("--threads", type=int, default=1, help="sampling: torch threads")
     ap.add_argument("--episodes", type=int, default=200, help="K, total episodes (with K_w)")
     ap.add_argument("--warm", type=int, default=30, help="K_w, warm-start episodes (benchmark)")
     ap.add_argument("--seed", type=int, default=0)
@@ -103,7 +176,10 @@ def main() -> None:
     ap.add_argument("--methods", default="hbrl,sac", help="sweep: methods")
     ap.add_argument("--seeds", type=int, default=3, help="sweep: seeds 0..n-1")
     args = ap.parse_args()
-    sweep(args) if args.sweep else bench(args)
+    if args.sampling:
+        bench_sampling(args)
+    else:
+        sweep(args) if args.sweep else bench(args)
 
 
 if __name__ == "__main__":

@@ -73,6 +73,24 @@ class DemoStore:
     def __len__(self) -> int:
         return len(self.rewards)
 
+    def tensors(self, device: Any) -> dict[str, Any]:
+        """The arrays as torch tensors (made once; dones and rewards as (M, 1) columns)."""
+        cache = self.__dict__.get("_tensors")
+        if cache is None:
+            def t(a: Any) -> Any:
+                if isinstance(a, dict):
+                    return {k: th.as_tensor(v, device=device) for k, v in a.items()}
+                return th.as_tensor(a, device=device)
+
+            cache = {"observations": t(self.observations), "actions": t(self.actions),
+                     "next_observations": t(self.next_observations),
+                     "dones": t(self.dones).reshape(-1, 1),
+                     "rewards": t(self.rewards).reshape(-1, 1)}
+            if self.next_planner_actions is not None:
+                cache["next_planner_actions"] = t(self.next_planner_actions)
+            self.__dict__["_tensors"] = cache
+        return cache
+
     def to_arrays(self, prefix: str = "demo_") -> dict[str, NDArray[Any]]:
         out: dict[str, NDArray[Any]] = {}
         for name in ("observations", "next_observations"):
@@ -199,18 +217,17 @@ class _Thinning:
     def _demo_samples(self, n: int) -> Any:
         d = self.demo
         assert d is not None
-        i = np.random.randint(0, len(d), size=n)  # noqa: NPY002 - SB3 samples with it too
-
-        def t(a: Any) -> Any:
-            if isinstance(a, dict):
-                return {k: th.as_tensor(v[i], device=self.device) for k, v in a.items()}
-            return th.as_tensor(a[i], device=self.device)
-
+        i = th.from_numpy(np.random.randint(0, len(d), size=n))  # noqa: NPY002 - as SB3 samples
+        t = d.tensors(self.device)
         if d.next_planner_actions is not None:
-            self.last_next_planner_actions = t(d.next_planner_actions)
+            self.last_next_planner_actions = t["next_planner_actions"][i]
+
+        def take(a: Any) -> Any:
+            return {k: v[i] for k, v in a.items()} if isinstance(a, dict) else a[i]
+
         cls = DictReplayBufferSamples if isinstance(d.observations, dict) else ReplayBufferSamples
-        return cls(t(d.observations), t(d.actions), t(d.next_observations),
-                   t(d.dones).reshape(-1, 1), t(d.rewards).reshape(-1, 1))
+        return cls(take(t["observations"]), t["actions"][i], take(t["next_observations"]),
+                   t["dones"][i], t["rewards"][i])
 
     # -- checkpoints: plain arrays, never pickled -------------------------------------------------
     ARRAYS = ("observations", "next_observations", "actions", "rewards", "dones", "timeouts")
