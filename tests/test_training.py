@@ -92,8 +92,13 @@ def test_method_end_to_end(method: str, tmp_path: Path) -> None:
     else:  # Phase 1 inline, saved into the run
         assert phases == ["explore"] * K_W + ["train"] * (K - K_W)
         assert len(buffer_io.load(out / "buffer.npz")) == K_W * 50
+    learner = ("ent_coef", "actor_loss", "critic_loss")  # SAC's: NaN in planner episodes
     for r in rows:
-        assert all(math.isfinite(r[c]) for c in METRIC_COLUMNS if c != "phase")
+        assert all(math.isfinite(r[c]) for c in METRIC_COLUMNS if c not in ("phase", *learner))
+        if r["phase"] == "train":
+            assert all(math.isfinite(r[c]) for c in learner) and r["ent_coef"] > 0
+        else:
+            assert all(math.isnan(r[c]) for c in learner)
         assert r["reward_mean"] == pytest.approx(r["reward"] / 50)
     cfg = Config.load(out / "config.toml")
     assert cfg.train.method == method and cfg.env.scenario_seed == 1  # resolved from the seed

@@ -427,7 +427,7 @@ def _run_lgcp(rd: RunDir, config: Config, info: dict[str, Any], old_rows: list[d
         for k in range(start, K):
             res = run_episode(env, policy, episode=k + 1, phase="explore",
                               seed=seed if k == 0 else None, on_reset=plan.reset)
-            rows.append(res.metrics)
+            rows.append(_complete(res.metrics))
             rd.write_metrics(rows)
             last = boundary(k + 1)
             if (k + 1) % config.train.checkpoint_every == 0 or k + 1 == K:
