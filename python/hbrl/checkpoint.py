@@ -70,7 +70,8 @@ def save_checkpoint(folder: Path, model: SAC, env: Any, counters: dict[str, Any]
     state = {
         **counters, "num_timesteps": model.num_timesteps, "n_updates": model._n_updates,
         "episode_num": model._episode_num, "boundary": boundary,
-        "np_global_rng": _rng_json(np.random.get_state()),  # noqa: NPY002 - SB3 samples with it
+        # SB3 samples with NumPy's global generator; get_state() is the legacy tuple
+        "np_global_rng": _rng_json(np.random.get_state()),  # type: ignore[arg-type]  # noqa: NPY002
         "action_space_rng": model.action_space.np_random.bit_generator.state,
         "env_rng": env_rng or env.unwrapped.np_random.bit_generator.state,
         "thin_rng": rb.rng.bit_generator.state, "planner_rng": _planner_rng(env),
@@ -84,6 +85,7 @@ def save_checkpoint(folder: Path, model: SAC, env: Any, counters: dict[str, Any]
         "torch_rng": th.get_rng_state(),
     }
     if model.ent_coef_optimizer is not None:  # automatic temperature (not a fixed ent_coef)
+        assert model.log_ent_coef is not None  # SB3 makes both together
         blob["ent_coef_optimizer"] = model.ent_coef_optimizer.state_dict()
         blob["log_ent_coef"] = model.log_ent_coef.detach().clone()
     out = io.BytesIO()
@@ -137,6 +139,7 @@ def restore_checkpoint(model: SAC, env: Any, checkpoint: Checkpoint, where: str)
     model.critic.optimizer.load_state_dict(blob["critic_optimizer"])
     if model.ent_coef_optimizer is not None:
         model.ent_coef_optimizer.load_state_dict(blob["ent_coef_optimizer"])
+        assert model.log_ent_coef is not None  # SB3 makes both together
         with th.no_grad():
             model.log_ent_coef.copy_(blob["log_ent_coef"])
     rb: Any = model.replay_buffer

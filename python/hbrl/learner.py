@@ -55,7 +55,7 @@ class TrainEnv(gym.Wrapper):
         self.planner, self.mode, self.horizon = planner, mode, horizon
         self.proposal: NDArray[np.float32] | None = None
         self.t, self.h, self.episodes_done = 0, 0, 0
-        self.rng_before_reset: dict[str, Any] | None = None
+        self.rng_before_reset: Any = None  #: a bit generator's state (a dict)
         self._restore_rng: dict[str, Any] | None = None
         self.reset_phis: list[tuple[float, float, float]] = []
         self.env_s = 0.0

@@ -203,8 +203,10 @@ class _Thinning:
         parts.append(self._demo_samples(n_demo))
         if self.next_planner_actions is not None:
             demo_npa = self.last_next_planner_actions
-            self.last_next_planner_actions = (th.cat((own_npa, demo_npa)) if len(parts) == 2
-                                              else demo_npa)  # type: ignore[arg-type]
+            if len(parts) == 2:
+                assert own_npa is not None and demo_npa is not None
+                demo_npa = th.cat((own_npa, demo_npa))
+            self.last_next_planner_actions = demo_npa
         return parts[0] if len(parts) == 1 else _cat(parts[0], parts[1])
 
     def _get_samples(self, batch_inds: NDArray[Any], env: Any = None) -> Any:

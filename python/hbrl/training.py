@@ -189,9 +189,9 @@ def train(
     m = get_method(config.train.method)
     rd.path.mkdir(parents=True, exist_ok=True)
     rd.write_config(config)
+    used = str(Path(warm_start).resolve()) if warm_start is not None and buf is not None else None
     info = {"method": m.name, "seed": seed, "K": config.train.K,
-            "K_w": config.explore.K_w if m.needs_buffer else 0,
-            "warm_start": str(Path(warm_start).resolve()) if buf is not None else None}
+            "K_w": config.explore.K_w if m.needs_buffer else 0, "warm_start": used}
     rd.write_info(info, "running")
     return _run(rd, config, info, buf, None, on_episode)
 
@@ -460,7 +460,8 @@ def load_policy(run_dir: Path) -> tuple[Config, Policy | None]:
     blob = load_model_blob(path)
     env = MultiUAVEnv(config.env)
     name, kwargs = policy_spec(config.train, env.observation_space)
-    policy = policy_class(name)(env.observation_space, env.action_space,
+    policy = policy_class(name)(env.observation_space,  # type: ignore[arg-type]  # Box or Dict
+                                env.action_space,  # type: ignore[arg-type]  # a Box
                                 lambda _: config.train.learning_rate, **kwargs)
     try:
         policy.load_state_dict(blob["policy"])

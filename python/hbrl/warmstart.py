@@ -55,7 +55,8 @@ def _take(obs: Any, idx: th.Tensor) -> Any:
 def actor_nll(model: SAC, obs: Any, actions: th.Tensor) -> th.Tensor:
     """Mean negative log-likelihood of ``actions`` (B, 2N) under the squashed-Gaussian actor."""
     mean, log_std, _ = model.actor.get_action_dist_params(obs)
-    dist = model.actor.action_dist.proba_distribution(mean, log_std)
+    # SAC without gSDE: a squashed diagonal Gaussian (the stub also allows gSDE's signature)
+    dist = model.actor.action_dist.proba_distribution(mean, log_std)  # type: ignore[call-arg]
     return -dist.log_prob(actions).mean()
 
 
@@ -207,6 +208,7 @@ def ibrl_train(model: SAC, gradient_steps: int, batch_size: int) -> None:
         actions_pi, log_prob = model.actor.action_log_prob(data.observations)
         log_prob = log_prob.reshape(-1, 1)
         if model.ent_coef_optimizer is not None:
+            assert model.log_ent_coef is not None and isinstance(model.target_entropy, float)
             alpha = th.exp(model.log_ent_coef.detach())
             loss = -(model.log_ent_coef * (log_prob + model.target_entropy).detach()).mean()
             model.ent_coef_optimizer.zero_grad()
