@@ -86,6 +86,7 @@ SMALL_WORK = {
     "train.roll_in_steps": (0, 30), "train.roll_in_decay_episodes": (0, 3),
     "train.demo_decay_episodes": (0, 3), "train.torch_threads": (0, 2),
     "train.n_critics": (1, 3), "train.bc_batch_size": (1, 64), "train.checkpoint_every": (1, 3),
+    "train.buffer_size": (1, 20_000),  # 10^7 rows run minutes: every checkpoint writes 1.1 GB
 }
 REFUSED_HUGE = [10**9, 10**12, 2**62, 2**63 - 1]
 #: Real-valued sizes: valid values are drawn so that the grid stays at most 100 x 100 cells.
@@ -210,9 +211,11 @@ class Case:
 
 
 @st.composite
-def cases(draw: Any) -> Case:
-    command = ["explore"] * 5 + ["train"] * 3 + ["evaluate"] * 2 + ["sweep"] * 2
-    command = command[_roll(draw, len(command))]
+def cases(draw: Any, command: str | None = None) -> Case:
+    """A case: 5 explore, 3 train, 2 evaluate, 2 sweep in 12, or only ``command``."""
+    if command is None:
+        weights = ["explore"] * 5 + ["train"] * 3 + ["evaluate"] * 2 + ["sweep"] * 2
+        command = weights[_roll(draw, len(weights))]
     text = draw(toml_texts(cap_T=command != "explore"))
     use_config = _roll(draw, 10) < 9
     args: list[str] = ["--preset", draw(st.sampled_from(["small"] * 8 + ["paper", "x"]))] \
@@ -391,9 +394,11 @@ def _problem(code: int | str, stderr: str, stdout: str) -> str | None:
 # -- the benchmark ---------------------------------------------------------------------------------
 
 def fuzz(n: int, files: dict[str, str], budget: float = BUDGET_S, on_case: Any = None,
-         shard: tuple[int, int] = (0, 1)) -> list[tuple[Case, Outcome]]:
+         shard: tuple[int, int] = (0, 1), command: str | None = None
+         ) -> list[tuple[Case, Outcome]]:
     """Run ``n`` generated cases (the same ones every time: derandomised); return them all.
-    ``shard = (k, W)`` runs only the cases ``i`` with ``i % W == k`` (all are generated)."""
+    ``shard = (k, W)`` runs only the cases ``i`` with ``i % W == k`` (all are generated);
+    ``command`` draws cases of that command only."""
     os.environ.setdefault("HBRL_MEMORY_LIMIT", MEMORY_LIMIT)
     results: list[tuple[Case, Outcome]] = []
 
@@ -401,7 +406,7 @@ def fuzz(n: int, files: dict[str, str], budget: float = BUDGET_S, on_case: Any =
 
     @settings(max_examples=n, deadline=None, database=None, derandomize=True,
               phases=[Phase.generate], suppress_health_check=list(HealthCheck))
-    @given(case=cases())
+    @given(case=cases(command))
     def one(case: Case) -> None:
         index[0] += 1
         if (index[0] - 1) % shard[1] != shard[0]:
@@ -447,9 +452,10 @@ def main() -> None:
 
     def progress(i: int, case: Case, r: Outcome) -> None:
         if r.problem or i % 50 == 0 or r.seconds > 30:
-            print(f"[{i}] {time.perf_counter() - t0:.0f} s, {case.command}: exit {r.code}"
-                  + (f" PROBLEM {r.problem}: {r.stderr.strip()[-300:]!r}" if r.problem else ""),
-                  flush=True)
+            print(f"[{i}] {time.perf_counter() - t0:.0f} s, {case.command}: exit {r.code} in "
+                  f"{r.seconds:.0f} s" + (f" PROBLEM {r.problem}: {r.stderr.strip()[-300:]!r} "
+                                          f"argv {case.args} toml {case.toml[:300]!r}"
+                                          if r.problem else ""), flush=True)
 
     shard = (max(args.shard, 0), args.workers if args.shard >= 0 else 1)
     results = fuzz(args.cases, files, budget=args.budget, on_case=progress, shard=shard)

@@ -261,13 +261,14 @@ def test_ranges_are_documented() -> None:
 
 def test_fuzz_subset_every_case_exits_0_or_2_quietly(tmp_path_factory: pytest.TempPathFactory,
                                                      monkeypatch: pytest.MonkeyPatch) -> None:
-    """The first 50 cases of benchmarks/fuzz_config.py (the same every run): exit 0 or 2, no
-    traceback, no warning, one error line."""
+    """13 cases of each command from benchmarks/fuzz_config.py (the same every run): exit 0 or
+    2, no traceback, no warning, one error line."""
     monkeypatch.setenv(ENV_VAR, fuzz_config.MEMORY_LIMIT)
     files = fuzz_config.prepare(tmp_path_factory.mktemp("fuzz"))
-    results = fuzz_config.fuzz(50, files)
+    results = []
+    for command in ("explore", "train", "evaluate", "sweep"):  # budget: a safety net, not asserted
+        results += fuzz_config.fuzz(13, files, budget=3600.0, command=command)
     summary = fuzz_config.summary(results)
-    assert summary["cases"] == 50
+    assert summary["cases"] == 52
     assert not summary["failures"], json.dumps(summary["failures"][:3], indent=1, default=str)
-    assert {c.command for c, _ in results} == {"explore", "train", "evaluate", "sweep"}
     assert summary["exit_codes"].get("0", 0) >= 5  # some cases run, not only refusals

@@ -13,7 +13,8 @@ observation, ``N`` agents):
 * ``episode record``: one recorded episode, ``T * (8 o + 8 N + 9)`` plus the trajectory;
 * ``Phase-1 buffer``: ``K_w * T`` rows of ``8 o + 8 N + 9`` bytes, twice (the episodes and their
   concatenation) (explore, and train with a method that uses Phase-1 data);
-* ``replay buffer``: SAC's ``buffer_size`` rows of ``8 o + 8 N + 12`` bytes, allocated in full;
+* ``replay buffer``: SAC's ``buffer_size`` rows of ``8 o + 8 N + 12`` bytes, allocated in full,
+  twice (a checkpoint writes a copy: measured 1.85 GB peak for 10^7 rows of 108 B);
 * ``networks``: actor and ``n_critics`` critics with their targets, float32, with gradients and Adam's
   two moments, plus the activations of one batch;
 * ``evaluation frames``: the animation frames a report keeps (``GIF_FRAMES + 1`` RGB frames of
@@ -144,7 +145,7 @@ def _phase1_part(config: Config) -> Part:
 
 def _replay_part(config: Config) -> Part:
     rows = config.train.buffer_size
-    return Part(f"replay buffer {rows} rows", rows * (_row_bytes(config) + 3),
+    return Part(f"replay buffer {rows} rows", 2 * rows * (_row_bytes(config) + 3),
                 ("train.buffer_size", *_obs_fields(config)))
 
 
