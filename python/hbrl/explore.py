@@ -18,6 +18,7 @@ from numpy.typing import NDArray
 from hbrl.buffer import WarmStartBuffer
 from hbrl.config import Config
 from hbrl.env import INFO_TERMS, MultiUAVEnv
+from hbrl.observation import flat_width, flatten_observation
 from hbrl.planners import Planner, make_planner
 
 __all__ = ["EpisodeResult", "ExploreResult", "explore", "run_episode"]
@@ -62,10 +63,11 @@ def run_episode(
     if on_reset is not None:
         on_reset(env)
     T, N = env.cfg.T, env.cfg.N
-    rec_obs = np.zeros((T, obs.size), np.float32) if record else None
+    width = flat_width(env.cfg)  # a "map" Dict is recorded flat (hbrl.observation)
+    rec_obs = np.zeros((T, width), np.float32) if record else None
     rec_act = np.zeros((T, 2 * N), np.float32) if record else None
     rec_rew = np.zeros(T) if record else None
-    rec_next = np.zeros((T, obs.size), np.float32) if record else None
+    rec_next = np.zeros((T, width), np.float32) if record else None
     rec_done = np.zeros(T, bool) if record else None
     traj = np.zeros((T + 1, N, 2)) if record else None
     if traj is not None:
@@ -79,10 +81,10 @@ def run_episode(
         action = np.asarray(policy(env, obs), dtype=np.float32)
         next_obs, reward, terminated, truncated, info = env.step(action)
         if record:
-            rec_obs[steps] = obs  # type: ignore[index]
+            rec_obs[steps] = flatten_observation(obs)  # type: ignore[index]
             rec_act[steps] = np.clip(action, -1.0, 1.0)  # type: ignore[index]
             rec_rew[steps] = reward  # type: ignore[index]
-            rec_next[steps] = next_obs  # type: ignore[index]
+            rec_next[steps] = flatten_observation(next_obs)  # type: ignore[index]
             rec_done[steps] = terminated  # type: ignore[index]
             traj[steps + 1] = env.positions  # type: ignore[index]
         if frame_every and steps % frame_every == 0:
@@ -145,7 +147,7 @@ def explore(
                          f"{config.explore.K_w}; set explore.K_w in the config")
     K = config.explore.K_w
     env = MultiUAVEnv(config.env)
-    plan = make_planner(config.explore.planner, kappa=config.explore.kappa, seed=seed)
+    plan = make_planner(config.explore.planner, config=config.explore, seed=seed)
     policy = planner_policy(plan)
     done: list[_Finished] = []
     t0 = time.perf_counter()
