@@ -12,6 +12,7 @@ from __future__ import annotations
 import contextlib
 import sys
 import time
+import warnings
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Annotated, Any
@@ -57,7 +58,9 @@ def _errors() -> Iterator[None]:
     from hbrl.io import OutputError
 
     try:
-        yield
+        with warnings.catch_warnings():  # a warning is one line "warning: ..." on stderr
+            warnings.showwarning = _warning_line
+            yield
     except typer.Exit:
         raise
     except (ConfigError, BufferError, OutputError, FileNotFoundError, FileExistsError, IsADirectoryError,
@@ -81,6 +84,14 @@ def _errors() -> Iterator[None]:
         err.print(f"[bold red]internal error:[/] {type(exc).__name__}: {escape(str(exc))} "
                   "(run with --debug for the traceback)", highlight=False, soft_wrap=True)
         raise typer.Exit(1) from None
+
+
+def _warning_line(message: Warning | str, category: type[Warning], filename: str, lineno: int,
+                  file: Any = None, line: str | None = None) -> None:
+    """`warnings.showwarning` of the commands: the message alone, one line (``--debug``: where)."""
+    where = f" ({filename}:{lineno})" if _state["debug"] else ""
+    err.print(f"[yellow]warning:[/] {escape(str(message))}{escape(where)}", highlight=False,
+              soft_wrap=True)
 
 
 def _input_errors() -> tuple[type[BaseException], ...]:
@@ -313,7 +324,9 @@ def train(
 
 @app.command()
 def evaluate(
-    runs: Annotated[list[Path], typer.Argument(help="Run directories from `hbrl train`.")],
+    runs: Annotated[list[Path], typer.Argument(
+        help="Run directories from `hbrl train`, or exported results folders (one metrics CSV "
+        "per run, training metrics only).")],
     report: Annotated[bool, typer.Option("--report", help="Write the Markdown/HTML report.")] = False,
     out_dir: Annotated[Path | None, typer.Option(
         "--out", help="Folder for summary.json and the report (default with --report: report).")
@@ -321,6 +334,12 @@ def evaluate(
     episodes: Annotated[int, typer.Option(
         "--episodes", min=0, help="Evaluation episodes per run (0: training metrics only).")] = 5,
     seed: Annotated[int, typer.Option("--seed", min=0, help="First evaluation seed.")] = 10_000,
+    align: Annotated[str, typer.Option(
+        "--align", help="Paired comparisons at equal total episodes (total) or equal SAC "
+        "episodes (sac).")] = "total",
+    reference_episodes: Annotated[int, typer.Option(
+        "--reference-episodes", min=0, help="Episodes of the random and oracle planners per seed "
+        "for the normalised score (0: none).")] = 20,
 ) -> None:
     """Evaluate trained runs and the pure LGCP planner on the same seeds; optionally report."""
     with _errors():
@@ -330,7 +349,7 @@ def evaluate(
         check_run_dirs(runs)  # before any large allocation
         folder = out_dir if out_dir is not None else (Path("report") if report else None)
         run_evaluate(list(runs), out=folder, episodes=episodes, seed=seed, report=report,
-                     console=out)
+                     console=out, align=align, reference_episodes=reference_episodes)
 
 
 @app.command()
@@ -378,6 +397,12 @@ def sweep(
     export_dir: Annotated[Path | None, typer.Option(
         "--export", help="Copy each finished run's metrics CSV (readable names), summary.csv, "
         "paired.csv and the report's figures to this folder.")] = None,
+    align: Annotated[str, typer.Option(
+        "--align", help="Paired comparisons at equal total episodes (total) or equal SAC "
+        "episodes (sac).")] = "total",
+    reference_episodes: Annotated[int, typer.Option(
+        "--reference-episodes", min=0, help="Episodes of the random and oracle planners per seed "
+        "for the normalised score, cached in the sweep folder (0: none).")] = 20,
 ) -> None:
     """Run an experiment grid (methods x overrides x seeds), skip finished runs, aggregate."""
     with _errors():
@@ -395,6 +420,8 @@ def sweep(
                                   f"{sw.AGG_METRICS})")
         for b in baselines or []:  # before any run starts
             sw.check_baseline(exp, b)
+        if align not in ("total", "sac"):
+            raise ConfigError(f"--align {align}: expected total or sac")
         specs = exp.runs()
         if dry_run:
             _dry_run_table(exp.name, specs, folder)
@@ -428,12 +455,14 @@ def sweep(
             except KeyboardInterrupt:
                 raise Interrupted(f"sweep interrupted; finished runs are kept in {folder}/runs. "
                                   f"Run the same command again to continue.") from None
-        table = sw.aggregate(exp, folder)
-        _sweep_table(exp.name, table)
-        pairs = [row for m in metrics for b in baselines or [] for row in sw.paired(exp, folder, b, m)]
+        table = sw.aggregate(exp, folder, reference_episodes=reference_episodes)
+        out.print(sw.summary_table(exp.name, table, out.width) if table
+                  else "no finished runs to aggregate")
+        pairs = [row for m in metrics for b in baselines or [] for row in sw.paired(
+            exp, folder, b, m, align=align, reference_episodes=reference_episodes)]
         for m in metrics:
             if any(r["metric"] == m for r in pairs):
-                _paired_table([r for r in pairs if r["metric"] == m])
+                out.print(sw.paired_table([r for r in pairs if r["metric"] == m], out.width))
         if pairs:
             sw.write_rows(folder / "paired.csv", pairs)
         out.print(f"{counts['total']} runs: {counts['complete']} ran, {counts['skipped']} already "
@@ -449,7 +478,11 @@ def sweep(
             dirs = [folder / "runs" / s.name for s in specs
                     if sw.run_status(folder / "runs" / s.name) == "complete"]
             run_evaluate(dirs, out=folder / "report", episodes=exp.eval_episodes
-                         if eval_episodes is None else eval_episodes, report=True, console=out)
+                         if eval_episodes is None else eval_episodes, report=True, console=out,
+                         align=align, reference_episodes=reference_episodes,
+                         references=folder / sw.REFERENCES,
+                         baseline=next((b for b in baselines or [] if b in exp.methods
+                                        and len(exp.grid) == 0), None))
         if export_dir is not None:
             files = sw.export(exp, folder, export_dir, paired=bool(pairs), report=report)
             out.print(f"exported {len(files)} files to {export_dir}")

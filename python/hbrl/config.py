@@ -21,11 +21,10 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import tomllib
 from dataclasses import dataclass, field, fields
 from pathlib import Path
-from typing import Any, ClassVar, TypeVar
-
-import tomllib
+from typing import TYPE_CHECKING, Any, ClassVar, TypeVar
 
 __all__ = ["PRESETS", "Config", "ConfigError", "EnvConfig", "ExploreConfig", "TrainConfig"]
 
@@ -33,6 +32,14 @@ __all__ = ["PRESETS", "Config", "ConfigError", "EnvConfig", "ExploreConfig", "Tr
 class ConfigError(ValueError):
     """An invalid configuration value or file; the message names the field or file."""
 
+
+#: Accepted ranges (docs/model.md, "Accepted ranges"): lengths in metres, other real parameters.
+MIN_LENGTH, MAX_LENGTH = 1e-6, 1e12
+MIN_PARAM, MAX_PARAM = 1e-12, 1e12
+MAX_SCALED_REWARD = 1e38  #: bound on a learner's scaled reward (float32 replay buffer: 3.4e38)
+
+if TYPE_CHECKING:
+    from hbrl.belief import BeliefParams
 
 T = TypeVar("T", bound="_Section")
 
@@ -141,6 +148,9 @@ class EnvConfig(_Section):
     w3: float = 1.0  #: coordination weight
     delta_t: float = 0.01  #: travel cost per metre, eq. (travel_cost)
     overlap_penalty: str = "variance"  #: "variance" (paper), "fixed" (1 per cell) or "none"
+    # what the policy observes (hbrl.observation; docs/model.md "Observations")
+    observation: str = "state"  #: "state" (paper, 3N+4), "patch" (+ k x k belief windows) or "map"
+    patch_size: int = 5  #: k, the odd side of each agent's belief window for observation = "patch"
 
     _presets: ClassVar[dict[str, dict[str, Any]]] = {
         "paper": {},
@@ -164,30 +174,41 @@ class EnvConfig(_Section):
     def staleness_max(self) -> float:
         return float(self.T) if self.s_max == 0 else self.s_max
 
+    def belief_params(self) -> BeliefParams:
+        """The belief's parameters (`hbrl.belief.BeliefParams`) of this config."""
+        from hbrl.belief import BeliefParams
+
+        try:
+            return BeliefParams(
+                tau=self.tau, beta=self.beta, n_newton=self.n_newton, n_pcg=self.n_pcg,
+                gamma_v=self.gamma_v, sigma2_min=self.sigma2_min, sigma2_max=self.sigma2_max,
+                likelihood=self.likelihood, solver=self.solver, backend=self.backend,  # type: ignore[arg-type]
+            )
+        except ValueError as exc:  # the message starts with the field's name
+            raise ConfigError(f"env.{exc}") from None
+
     def validate(self) -> None:
         s = "env"
-        for name in ("Lx", "Ly", "delta", "r_c", "tau", "sigma2_max", "sigma2_min", "kde_bandwidth",
-                     "sigma_j_min", "sigma_j_max"):
+        self.belief_params()  # the belief's fields: validated by BeliefParams alone
+        for name in ("Lx", "Ly", "delta", "r_c", "kde_bandwidth", "sigma_j_min", "sigma_j_max"):
             _check(s, name, getattr(self, name) > 0, "must be > 0")
-        for name in ("d_max", "sigma_h", "r_b", "beta", "gamma_v", "omega_s", "w1", "w2", "w3",
-                     "delta_t", "s_max"):
+        for name in ("d_max", "sigma_h", "r_b", "omega_s", "w1", "w2", "w3", "delta_t", "s_max"):
             _check(s, name, getattr(self, name) >= 0, "must be >= 0")
-        for name in ("N", "T", "n_s", "n_newton", "n_pcg", "L", "k_sub", "J_min"):
+        for name in ("N", "T", "n_s", "L", "k_sub", "J_min"):
             _check(s, name, getattr(self, name) >= 1, "must be >= 1")
         _check(s, "J_max", self.J_max >= self.J_min, f"must be >= J_min ({self.J_min})")
         _check(s, "sigma_j_max", self.sigma_j_max >= self.sigma_j_min, "must be >= sigma_j_min")
         _check(s, "delta", self.delta <= min(self.Lx, self.Ly), "must not exceed Lx and Ly")
         _check(s, "r_c", self.r_c >= self.delta, f"must be >= delta ({self.delta})")
         _check(s, "pi_req", 0 < self.pi_req <= 1, "must be in (0, 1]")
-        _check(s, "sigma2_min", self.sigma2_min <= self.sigma2_max, "must be <= sigma2_max")
         _choice(s, "layout", self.layout, ("strips", "rects"))
         _choice(s, "overlap", self.overlap, ("none", "partial", "high"))
         _choice(s, "init", self.init, ("center", "random"))
         _choice(s, "demand", self.demand, ("gaussian", "raster", "points"))
-        _choice(s, "likelihood", self.likelihood, ("cumulative", "instant"))
-        _choice(s, "solver", self.solver, ("pcg", "pcg_tol", "cholesky"))
-        _choice(s, "backend", self.backend, ("rust", "numpy"))
         _choice(s, "overlap_penalty", self.overlap_penalty, ("variance", "fixed", "none"))
+        _choice(s, "observation", self.observation, ("state", "patch", "map"))
+        _check(s, "patch_size", self.patch_size >= 1 and self.patch_size % 2 == 1,
+               f"must be an odd integer >= 1 (the window is centred on the agent), got {self.patch_size}")
         if self.demand != "gaussian":
             _check(s, "demand_file", bool(self.demand_file), f"is required for demand = {self.demand!r}")
         if self.layout == "rects":
@@ -199,6 +220,51 @@ class EnvConfig(_Section):
             ok = 0 <= x0 < x1 <= self.Lx and 0 <= y0 < y1 <= self.Ly
             _check(s, "subregions", ok, f"rectangle {i} {list(r)} is not inside the area "
                    f"[0, {self.Lx}] x [0, {self.Ly}] with xmin < xmax, ymin < ymax")
+        self._validate_ranges()
+        self._validate_subregion_cells()
+
+    def _validate_ranges(self) -> None:
+        """The ranges the maths needs (docs/model.md, "Accepted ranges")."""
+        s = "env"
+        for name in ("Lx", "Ly", "delta", "r_c", "d_max", "sigma_h", "r_b", "kde_bandwidth",
+                     "sigma_j_min", "sigma_j_max"):
+            _check(s, name, getattr(self, name) <= MAX_LENGTH, f"must be <= {MAX_LENGTH:g} m")
+        for name in ("delta", "kde_bandwidth", "sigma_j_min"):  # squared spreads stay normal
+            _check(s, name, getattr(self, name) >= MIN_LENGTH, f"must be >= {MIN_LENGTH:g} m")
+        # gamma_v: eq. (variance predict) clamps at sigma2_max every step, so the growth
+        # (1 + gamma_v)^t saturates instead of overflowing, whatever T
+        for name in ("tau", "beta", "gamma_v", "sigma2_max", "omega_s", "w1", "w2", "w3",
+                     "delta_t"):
+            _check(s, name, getattr(self, name) <= MAX_PARAM, f"must be <= {MAX_PARAM:g}")
+        for name in ("tau", "sigma2_min"):
+            _check(s, name, getattr(self, name) >= MIN_PARAM, f"must be >= {MIN_PARAM:g}")
+        _check(s, "scenario_seed", self.scenario_seed >= -1, "must be >= 0, or -1 (the run's seed)")
+        # eq. (observation_model): the counts of a cell over an episode and a transferred belief
+        _check(s, "n_s", 2 * self.T * self.n_s < 2**53, f"counts up to n_s * 2T = "
+               f"{2 * self.T * self.n_s:.3g} per cell are not exact in float64 (must be < 2^53)")
+
+    def step_reward_bound(self) -> float:
+        """Upper bound of ``|r|`` of one step, eqs. (reward)-(overlap_penalty): every cell covered,
+        ``w1 n_s C + w2 sigma2_max C + w3 (C + delta_t N min(sqrt(2) d_max, diagonal))``."""
+        cells = float(self.Gx) * float(self.Gy)
+        move = min(math.sqrt(2.0) * self.d_max, math.hypot(self.Lx, self.Ly))
+        return (self.w1 * self.n_s * cells + self.w2 * self.sigma2_max * cells
+                + self.w3 * (cells + self.delta_t * self.N * move))
+
+    def _validate_subregion_cells(self) -> None:
+        """Every subregion holds at least one cell centre (its G_i is not empty)."""
+        from hbrl.grid import OVERLAP_LEVELS, empty_subregion
+
+        if self.layout == "rects":
+            i = empty_subregion(self.Lx, self.Ly, self.delta, self.N, None, self.subregions)
+            _check("env", "subregions", i is None, f"rectangle {i} holds no cell centre of the "
+                   f"{self.delta:g} m grid")
+            return
+        i = empty_subregion(self.Lx, self.Ly, self.delta, self.N, OVERLAP_LEVELS[self.overlap])
+        which = "some strips hold" if i == -1 else f"strip {i} holds"
+        _check("env", "N", i is None, f"{self.N} strips of width Lx / N = {self.Lx / self.N:.3g} m "
+               f"(overlap {self.overlap!r}): {which} no cell centre of the {self.delta:g} m grid; "
+               f"lower env.N or env.delta")
 
     def subregion_rects(self) -> list[tuple[float, float, float, float]]:
         """The agents' subregions A_i (SPEC section 3)."""
@@ -216,15 +282,21 @@ class ExploreConfig(_Section):
     _section: ClassVar[str] = "explore"
 
     K_w: int = 30  #: warm-start episodes
-    planner: str = "pathmi"  #: "pathmi", "ucb", "lawnmower" or "random"
+    planner: str = "pathmi"  #: a name of `hbrl.planners.planner_names` ("pathmi", "ucb", ...)
     kappa: float = 2.0  #: UCB exploration constant (Appendix A)
+    #: pathmi_service: weight of the expected service along a candidate path (docs/model.md)
+    service_weight: float = 1.0
+    hover: bool = True  #: pathmi_service: add the ninth candidate, hovering in place
 
     _presets: ClassVar[dict[str, dict[str, Any]]] = {"paper": {}, "small": {"K_w": 3}}
 
     def validate(self) -> None:
         _check("explore", "K_w", self.K_w >= 1, "must be >= 1")
         _check("explore", "kappa", self.kappa >= 0, "must be >= 0")
-        _choice("explore", "planner", self.planner, ("pathmi", "ucb", "lawnmower", "random"))
+        _check("explore", "service_weight", self.service_weight >= 0, "must be >= 0")
+        from hbrl.planners import planner_names  # the one planner registry (lazy: no cycle)
+
+        _choice("explore", "planner", self.planner, planner_names())
 
 
 @dataclass(frozen=True)
@@ -249,11 +321,23 @@ class TrainConfig(_Section):
     bc_learning_rate: float = 1e-3
     checkpoint_every: int = 10  #: episodes between checkpoints
     torch_threads: int = 0  #: torch intra-op threads; 0: all cores (env steps and updates alternate)
+    # SAC options of every SAC method (docs/training.md "hbrl_plus"); defaults: SB3's SAC as above
+    ent_coef_init: str = "auto"  #: SB3's ent_coef: "auto" (init 1.0), "auto_<init>" or a number
+    critic_layer_norm: bool = False  #: LayerNorm after each hidden layer of the critics (RLPD)
+    n_critics: int = 2  #: critics (Q networks); the target is the min over them
+    # hbrl_plus only (docs/training.md "hbrl_plus"); the defaults are its documented base
+    demo_ratio: float = 0.5  #: share of each minibatch from the never-evicted demo buffer (RLPD)
+    demo_decay_episodes: int = 0  #: SAC episodes over which demo_ratio decays to 0; 0: constant
+    bc_pretrain: bool = True  #: behaviour-cloning pre-training of the actor before SAC
+    offline_updates: int = 1000  #: SAC updates on the demonstrations before the first env step
+    planner_in_loop: str = "q_select"  #: "off", "q_select" (IBRL) or "roll_in" (Jump-Start RL)
+    roll_in_steps: int = 50  #: roll_in: steps the planner flies at the start of each episode
+    roll_in_decay_episodes: int = 20  #: roll_in: SAC episodes over which h shrinks to 0; 0: fixed
 
     _presets: ClassVar[dict[str, dict[str, Any]]] = {
         "paper": {},
         "small": {"K": 8, "batch_size": 64, "hidden": (64, 64), "bc_epochs": 5,
-                  "checkpoint_every": 2, "learning_starts": 20},
+                  "checkpoint_every": 2, "learning_starts": 20, "offline_updates": 100},
     }
 
     def validate(self) -> None:
@@ -270,6 +354,20 @@ class TrainConfig(_Section):
         _check(s, "p_loss", 0 <= self.p_loss < 1, "must be in [0, 1)")
         _check(s, "hidden", len(self.hidden) >= 1 and all(h >= 1 for h in self.hidden),
                "must be a non-empty list of positive layer widths")
+        _check(s, "batch_size", self.batch_size <= self.buffer_size,
+               f"{self.batch_size} exceeds train.buffer_size = {self.buffer_size} (a batch is drawn "
+               "from the replay buffer)")
+        for name in ("learning_rate", "bc_learning_rate", "reward_scale"):
+            _check(s, name, getattr(self, name) <= MAX_PARAM, f"must be <= {MAX_PARAM:g}")
+        _check(s, "ent_coef_init", _ent_coef_ok(self.ent_coef_init),
+               f"must be 'auto', 'auto_<value>' or a number, the value > 0, "
+               f"got {self.ent_coef_init!r}")
+        _check(s, "n_critics", self.n_critics >= 1, "must be >= 1")
+        _check(s, "demo_ratio", 0 <= self.demo_ratio <= 1, "must be in [0, 1]")
+        for name in ("demo_decay_episodes", "offline_updates", "roll_in_steps",
+                     "roll_in_decay_episodes"):
+            _check(s, name, getattr(self, name) >= 0, "must be >= 0")
+        _choice(s, "planner_in_loop", self.planner_in_loop, ("off", "q_select", "roll_in"))
         from hbrl.methods import method_names  # the one method registry
 
         _choice(s, "method", self.method, method_names())
@@ -291,6 +389,25 @@ class Config:
         "env": EnvConfig, "explore": ExploreConfig, "train": TrainConfig,
     }
 
+    def __post_init__(self) -> None:
+        self.validate()
+
+    def validate(self) -> None:
+        """Checks across sections: SAC learns within the run; scaled rewards fit float32."""
+        from hbrl.methods import METHODS
+
+        method = METHODS.get(self.train.method)
+        steps = self.train.K * self.env.T
+        # a method that seeds the replay buffer learns from the first step (learner.learning_start)
+        waits = method is not None and method.learns and not method.seeds_replay
+        _check("train", "learning_starts", not waits or self.train.learning_starts < steps,
+               f"{self.train.learning_starts} is not within the run's K * T = {steps} steps "
+               f"of method {self.train.method!r} (no update would happen)")
+        scaled = self.train.reward_scale * self.env.step_reward_bound()
+        _check("train", "reward_scale", scaled <= MAX_SCALED_REWARD,
+               f"scaled step rewards may reach {scaled:.3g}, beyond the float32 replay buffer "
+               f"(must stay <= {MAX_SCALED_REWARD:g}); lower it or env.w1, env.w2, env.w3")
+
     @classmethod
     def preset(cls, name: str = "paper") -> Config:
         if name not in PRESETS:
@@ -299,6 +416,8 @@ class Config:
 
     def override(self, values: dict[str, Any], where: str = "") -> Config:
         """Field-by-field override from a nested dict ``{"env": {...}, "train": {...}}``."""
+        if not isinstance(values, dict):
+            raise ConfigError(f"config: expected a table of sections{where}, got {_short(values)}")
         parts: dict[str, Any] = {}
         for key, sub in values.items():
             if key == "preset":
@@ -380,6 +499,18 @@ def _closest(key: str, names: set[str]) -> str | None:
     return m[0] if m else None
 
 
+def _ent_coef_ok(value: str) -> bool:
+    """SB3's ``ent_coef`` forms: "auto", "auto_<init>" or a fixed number (init, number > 0)."""
+    number = value[len("auto_"):] if value.startswith("auto_") else value
+    if value == "auto":
+        return True
+    try:
+        x = float(number)
+    except ValueError:
+        return False
+    return math.isfinite(x) and x > 0
+
+
 def _coerce(section: str, f: dataclasses.Field[Any], value: Any) -> Any:
     """Coerce TOML/keyword values to the field's declared type, or raise ConfigError."""
     name = _dotted(section, f.name)
@@ -387,28 +518,52 @@ def _coerce(section: str, f: dataclasses.Field[Any], value: Any) -> Any:
     if kind == "float":
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ConfigError(f"{name}: expected a number, got {value!r}")
+        if isinstance(value, int) and not _is_int64(value):
+            raise ConfigError(f"{name}: must be finite, got {_short(value)}")
         if not math.isfinite(value):
             raise ConfigError(f"{name}: must be finite, got {value!r}")
         return float(value)
     if kind == "int":
         if isinstance(value, bool) or not isinstance(value, int):
             if isinstance(value, float) and value.is_integer():
-                return int(value)
-            raise ConfigError(f"{name}: expected an integer, got {value!r}")
+                value = int(value)
+            else:
+                raise ConfigError(f"{name}: expected an integer, got {value!r}")
+        if not _is_int64(value):
+            raise ConfigError(f"{name}: {_short(value)} is beyond the 64-bit integer range")
         return int(value)
     if kind == "str":
         if not isinstance(value, str):
             raise ConfigError(f"{name}: expected a string, got {value!r}")
         return value
+    if kind == "bool":
+        if not isinstance(value, bool):
+            raise ConfigError(f"{name}: expected true or false, got {value!r}")
+        return value
     if f.name == "subregions":
-        try:
-            return tuple(tuple(float(x) for x in r) for r in value)
-        except (TypeError, ValueError):
-            raise ConfigError(f"{name}: expected a list of [xmin, xmax, ymin, ymax]") from None
+        def number(x: Any) -> bool:
+            return isinstance(x, (int, float)) and not isinstance(x, bool) and (
+                _is_int64(x) if isinstance(x, int) else math.isfinite(x))
+
+        if not isinstance(value, (list, tuple)) or not all(
+            isinstance(r, (list, tuple)) and all(map(number, r)) for r in value
+        ):
+            raise ConfigError(f"{name}: expected a list of [xmin, xmax, ymin, ymax] (finite numbers)")
+        return tuple(tuple(float(x) for x in r) for r in value)
     if f.name == "hidden":
         if not isinstance(value, (list, tuple)) or not all(
-            isinstance(h, int) and not isinstance(h, bool) for h in value
+            isinstance(h, int) and not isinstance(h, bool) and _is_int64(h) for h in value
         ):
-            raise ConfigError(f"{name}: expected a list of integers, got {value!r}")
+            raise ConfigError(f"{name}: expected a list of integers, got {_short(value)}")
         return tuple(value)
     return value
+
+
+def _is_int64(value: int) -> bool:
+    return -(2**63) <= value < 2**63
+
+
+def _short(value: Any) -> str:
+    """``repr`` of a value cut to 60 characters (a huge integer or list stays one short line)."""
+    text = repr(value)
+    return text if len(text) <= 60 else text[:57] + "..."
