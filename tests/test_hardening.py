@@ -110,6 +110,12 @@ def _bad_inputs(tmp: Path, buf: Path) -> list[tuple[str, list[str], str]]:
         ("bad grid option (brackets printed as typed)",
          ["sweep", str(tmp / "e.toml"), "--grid", "L=[abc]"], "--grid L=[abc]"),
         ("bad methods option", ["sweep", str(tmp / "e.toml"), "--methods", "hbrl,magic"], "magic"),
+        ("seed above 32 bits", ["train", "--preset", "small", "--seed", "4294967296"], "--seed"),
+        ("evaluate not a table", ["sweep", cfg("ev.toml", 'preset = "small"\nmethods = ["lgcp"]\n'
+                                  "evaluate = 5\n")], "evaluate"),
+        ("evaluate episodes not a number", ["sweep", cfg(
+            "ev2.toml", 'preset = "small"\nmethods = ["lgcp"]\n[evaluate]\nepisodes = "x"\n')],
+         "evaluate.episodes"),
         ("huge map", ["explore", "--config", cfg("hm.toml", "[env]\nLx = 1e9\nLy = 1e9\n")],
          "env.Lx, env.Ly"),
         ("huge T", ["explore", "--config", cfg("ht.toml", "[env]\nT = 1_000_000_000\n")], "env.T"),

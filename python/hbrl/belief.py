@@ -350,7 +350,7 @@ class LGCPBelief:
         pcg_tol: float | None = None,
         pcg_max_iter: int | None = None,
     ) -> None:
-        given = {k: v for k, v in (
+        given: dict[str, Any] = {k: v for k, v in (
             ("tau", tau), ("beta", beta), ("n_newton", n_newton), ("n_pcg", n_pcg),
             ("gamma_v", gamma_v), ("sigma2_min", sigma2_min), ("sigma2_max", sigma2_max),
             ("backend", backend), ("likelihood", likelihood), ("solver", solver),
@@ -370,7 +370,7 @@ class LGCPBelief:
         if params.backend == "rust":
             from hbrl import _core
 
-            self._impl: Any = _core.Belief(m, params)
+            self._impl: Any = _core.Belief(m, params)  # type: ignore[arg-type]  # frozen fields are read-only, the Protocol's settable
         else:
             self._impl = NumpyBelief(m, params)
         self.params = params

@@ -140,7 +140,9 @@ PresetOpt = Annotated[str | None, typer.Option(
     "--preset", help=f"Base preset: {', '.join(PRESETS)} (default: the config file's, else paper).")]
 ConfigOpt = Annotated[Path | None, typer.Option(
     "--config", help="TOML file overriding preset fields, sections [env] [explore] [train].")]
-SeedOpt = Annotated[int, typer.Option("--seed", min=0, help="Random seed (scenario and run).")]
+SEED_MAX = 2**32 - 1  #: SB3 and NumPy seeds are 32-bit
+SeedOpt = Annotated[int, typer.Option("--seed", min=0, max=SEED_MAX,
+                                      help="Random seed (scenario and run).")]
 
 
 def _resolve(preset: str | None, config: Path | None, seed: int | None = None) -> Config:
@@ -333,7 +335,8 @@ def evaluate(
     ] = None,
     episodes: Annotated[int, typer.Option(
         "--episodes", min=0, help="Evaluation episodes per run (0: training metrics only).")] = 5,
-    seed: Annotated[int, typer.Option("--seed", min=0, help="First evaluation seed.")] = 10_000,
+    seed: Annotated[int, typer.Option("--seed", min=0, max=SEED_MAX,
+                                      help="First evaluation seed.")] = 10_000,
     align: Annotated[str, typer.Option(
         "--align", help="Paired comparisons at equal total episodes (total) or equal SAC "
         "episodes (sac).")] = "total",

@@ -133,24 +133,31 @@ def load_experiment(path: str | Path, *, seeds: int | None = None, episodes: int
         if m not in METHODS:
             raise ConfigError(f"{p}: methods: unknown method {m!r} (choose from "
                               f"{', '.join(METHODS)})")
-    seeds = data.get("seeds", [0])
-    if isinstance(seeds, int) and not isinstance(seeds, bool):
-        seeds = list(range(seeds))
-    if not isinstance(seeds, list) or not seeds or not all(
-            isinstance(s, int) and s >= 0 for s in seeds):
+    seed_list: Any = data.get("seeds", [0])
+    if isinstance(seed_list, int) and not isinstance(seed_list, bool):
+        seed_list = list(range(seed_list))
+    if not isinstance(seed_list, list) or not seed_list or not all(
+            isinstance(s, int) and s >= 0 for s in seed_list):
         raise ConfigError(f"{p}: seeds: expected a count or a list of integers >= 0")
-    grid = data.get("grid", {})
-    for key, values in grid.items():
+    axes: Any = data.get("grid", {})
+    if not isinstance(axes, dict):
+        raise ConfigError(f"{p}: grid: expected a table of 'section.field' = [values]")
+    for key, values in axes.items():
         if "." not in key or key.split(".", 1)[0] not in Config.SECTIONS:
             raise ConfigError(f"{p}: grid.{key}: expected 'section.field' (env, explore, train)")
         if not isinstance(values, list) or not values:
             raise ConfigError(f"{p}: grid.{key}: expected a non-empty list of values")
-    episodes = data.get("episodes")
-    if episodes is not None and (not isinstance(episodes, int) or episodes < 1):
+    k_total = data.get("episodes")
+    if k_total is not None and (not isinstance(k_total, int) or k_total < 1):
         raise ConfigError(f"{p}: episodes: expected an integer >= 1")
     ev = data.get("evaluate", {})
-    exp = Experiment(data.get("name", p.stem), base, list(methods), list(seeds), dict(grid),
-                     episodes, int(ev.get("episodes", 5)), p)
+    if not isinstance(ev, dict):
+        raise ConfigError(f"{p}: evaluate: expected a table such as [evaluate] episodes = 5")
+    n_eval = ev.get("episodes", 5)
+    if isinstance(n_eval, bool) or not isinstance(n_eval, int) or n_eval < 0:
+        raise ConfigError(f"{p}: evaluate.episodes: expected an integer >= 0, got {n_eval!r}")
+    exp = Experiment(data.get("name", p.stem), base, list(methods), list(seed_list), dict(axes),
+                     k_total, n_eval, p)
     exp.runs()  # validate every grid point now, before anything runs
     return exp
 

@@ -108,7 +108,8 @@ class Grid:
             & (cy[:, None] <= r[3])
             for r in rects
         ])
-        return cls(float(Lx), float(Ly), float(delta), gx, gy, rects, masks, masks.any(axis=0))
+        return cls(float(Lx), float(Ly), float(delta), gx, gy, rects, masks,
+                   np.asarray(masks.any(axis=0), dtype=bool))
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -121,7 +122,9 @@ class Grid:
 
 
 def cell_centres(gx: int, gy: int, delta: float) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    return (np.arange(gx) + 0.5) * delta, (np.arange(gy) + 0.5) * delta
+    """Cell-centre x of each column ``(Gx,)`` and y of each row ``(Gy,)``, metres (SPEC section 1)."""
+    return ((np.arange(gx, dtype=np.float64) + 0.5) * delta,
+            (np.arange(gy, dtype=np.float64) + 0.5) * delta)
 
 
 def footprint_cells_reference(

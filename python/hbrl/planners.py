@@ -66,7 +66,12 @@ def _as_f64(name: str, a: Any, shape: tuple[int, ...] | None = None, finite: boo
     return arr
 
 
-def _check_pathmi_args(var, visits, staleness, mask, positions, bounds, finite: bool = True):
+_PathArgs = tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64], NDArray[np.bool_],
+                  NDArray[np.float64], NDArray[np.float64]]
+
+
+def _check_pathmi_args(var: Any, visits: Any, staleness: Any, mask: Any, positions: Any,
+                       bounds: Any, finite: bool = True) -> _PathArgs:
     """Shapes, dtypes and bounds of the PathMI inputs; with ``finite``, also that every value is
     finite (the core checks the cells its paths read either way)."""
     m = np.asarray(mask)
@@ -215,19 +220,20 @@ def pathmi_service_scores(
     Returns:
         ``(N, 8)`` float64, or ``(N, 9)`` with ``hover`` (the hover candidate last).
     """
-    base = dict(delta=delta, r_c=r_c, d_max=d_max, L=L, omega_s=omega_s, s_max=s_max)
-    _check_scalars(**base)
-    args = _check_pathmi_args(var, visits, staleness, mask, positions, bounds)
-    uu = _check_service_args(u, args[0].shape, service_weight, w1, n_s, pi_req)
-    svc = dict(service_weight=float(service_weight), w1=float(w1), n_s=float(n_s),
-               pi_req=float(pi_req), hover=bool(hover))
+    _check_scalars(delta=delta, r_c=r_c, d_max=d_max, L=L, omega_s=omega_s, s_max=s_max)
+    va, vi, st, ma, po, bo = _check_pathmi_args(var, visits, staleness, mask, positions, bounds)
+    uu = _check_service_args(u, (va.shape[0], va.shape[1]), service_weight, w1, n_s, pi_req)
     if backend == "numpy":
-        return pathmi_service_scores_reference(*args[:3], uu, *args[3:], **base, **svc)
+        return pathmi_service_scores_reference(
+            va, vi, st, uu, ma, po, bo, delta=delta, r_c=r_c, d_max=d_max, L=int(L),
+            omega_s=omega_s, s_max=s_max, service_weight=float(service_weight), w1=float(w1),
+            n_s=float(n_s), pi_req=float(pi_req), hover=bool(hover))
     from hbrl import _core
 
-    return _core.pathmi_service_scores(*args[:3], uu, *args[3:], float(delta), float(r_c),
+    return _core.pathmi_service_scores(va, vi, st, uu, ma, po, bo, float(delta), float(r_c),
                                        float(d_max), int(L), float(omega_s), float(s_max),
-                                       *svc.values())
+                                       float(service_weight), float(w1), float(n_s),
+                                       float(pi_req), bool(hover))
 
 
 def pathmi_service_scores_reference(
@@ -355,24 +361,25 @@ class PathMIService(PathMI):
     def act(self, env: MultiUAVEnv) -> NDArray[np.float32]:
         cfg, b = env.cfg, env.belief
         bounds = env.grid.subregions
-        svc = dict(service_weight=self.service_weight, w1=float(cfg.w1), n_s=float(cfg.n_s),
-                   pi_req=float(cfg.pi_req), hover=self.hover)
+        w, w1, n_s, pi_req = (float(self.service_weight), float(cfg.w1), float(cfg.n_s),
+                              float(cfg.pi_req))
         if cfg.backend == "rust":  # scores, argmax and eq. (pathmi_action) in one core call
             from hbrl import _core
 
             var, visits, stale, mask, pos, bnd = _check_pathmi_args(
                 b.var, b.visits, b.staleness, env.grid.mask, env.positions, bounds, finite=False)
-            u = _check_service_args(b.u, var.shape, **{k: v for k, v in svc.items()
-                                                       if k != "hover"}, finite=False)
+            u = _check_service_args(b.u, (var.shape[0], var.shape[1]), w, w1, n_s, pi_req,
+                                    finite=False)
             acts = _core.pathmi_service_actions(
                 var, visits, stale, u, mask, pos, bnd, float(cfg.delta), float(cfg.r_c),
                 float(cfg.d_max), int(cfg.L), float(cfg.omega_s), float(cfg.staleness_max),
-                *svc.values())
+                w, w1, n_s, pi_req, bool(self.hover))
             return acts.astype(np.float32).ravel()
         scores = pathmi_service_scores(
             b.var, b.visits, b.staleness, b.u, env.grid.mask, env.positions, bounds,
             delta=cfg.delta, r_c=cfg.r_c, d_max=cfg.d_max, L=cfg.L, omega_s=cfg.omega_s,
-            s_max=cfg.staleness_max, backend="numpy", **svc,
+            s_max=cfg.staleness_max, backend="numpy", service_weight=w, w1=w1, n_s=n_s,
+            pi_req=pi_req, hover=bool(self.hover),
         )
         return pathmi_actions(scores, env.positions, bounds, cfg.d_max).astype(np.float32).ravel()
 
