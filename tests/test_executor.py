@@ -107,3 +107,40 @@ def test_a_dead_sweep_leaves_no_claim(tmp_path: Path) -> None:
     c = claim_run(tmp_path / "a")
     assert c is not None
     c.release()
+
+
+def test_a_full_disk_during_export_leaves_the_previous_export_whole(
+        tmp_path: Path, monkeypatch: Any) -> None:
+    from hbrl import sweep
+    from hbrl.io import OutputError
+
+    dest = tmp_path / "export"
+    src = tmp_path / "src"
+    src.mkdir()
+    for k in range(4):
+        (src / f"m{k}.csv").write_text(f"episode\n{k}\n")
+    first = sweep._replace_folder(dest, [(src / "m0.csv", "a-seed0.csv"),
+                                         (src / "m1.csv", "a-seed1.csv")])
+    assert [p.name for p in first] == ["a-seed0.csv", "a-seed1.csv"]
+    before = {p.name: p.read_bytes() for p in dest.iterdir()}
+    real = sweep.atomic_write
+    calls = {"n": 0}
+
+    def full_disk(path: Path, data: Any) -> Path:
+        calls["n"] += 1
+        if calls["n"] == 2:
+            raise OutputError(f"{path}: cannot write (No space left on device)")
+        return real(path, data)
+
+    monkeypatch.setattr(sweep, "atomic_write", full_disk)
+    import pytest
+
+    with pytest.raises(OutputError, match="No space left"):
+        sweep._replace_folder(dest, [(src / "m2.csv", "a-seed2.csv"),
+                                     (src / "m3.csv", "a-seed0.csv")])
+    assert {p.name: p.read_bytes() for p in dest.iterdir()} == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["export", "src"]  # no temp folder left
+    monkeypatch.setattr(sweep, "atomic_write", real)
+    sweep._replace_folder(dest, [(src / "m2.csv", "a-seed2.csv"), (src / "m3.csv", "a-seed0.csv")])
+    assert sorted(p.name for p in dest.iterdir()) == ["a-seed0.csv", "a-seed1.csv", "a-seed2.csv"]
+    assert (dest / "a-seed0.csv").read_text() == "episode\n3\n"  # the new export wins, merged

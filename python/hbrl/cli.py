@@ -473,6 +473,9 @@ def sweep(
                   f"summary in {folder / 'summary.csv'}")
         if counts.get("not_run"):
             out.print(f"--no-run: {counts['not_run']} unfinished runs were left out")
+        if counts.get("claimed"):
+            out.print(f"{counts['claimed']} runs were skipped: another sweep process on "
+                      f"{folder} is running them")
         if counts["failed"]:
             out.print("failed runs keep error.txt in their folder; retry with --retry-failed")
         if report and table:

@@ -274,7 +274,7 @@ class MultiUAVEnv(gym.Env[Any, NDArray[np.float32]]):
             return 0.0
         return float(np.corrcoef(lam, rho)[0, 1])
 
-    def render(self) -> NDArray[np.uint8] | None:  # type: ignore[override]
+    def render(self) -> NDArray[np.uint8] | None:
         """The current frame (``"rgb_array"``), or None (``"human"`` redraws its window)."""
         if self.render_mode == "rgb_array":
             from hbrl.render import render_frame

@@ -8,7 +8,8 @@ inherited torch or rayon thread state). It is built for faults:
   would break as a whole here, which is why each run has its own process.
 * **Two sweeps on one folder** never run a run twice: before a run starts, its sweep process takes
   an exclusive claim of the run folder (`claim_run`: an ``flock`` on ``<run>/.claim``). A run
-  claimed by another process is skipped with the status ``claimed``. The kernel drops the lock when
+  claimed by another process is skipped with the status ``claimed``, and one that another process
+  finished after this one listed it is skipped with the status ``skipped``. The kernel drops the lock when
   its holder exits, however it exits, so a claim never outlives a dead sweep.
 * **Ctrl-C** reaches the workers too (same process group); each checkpoints its run and reports
   ``interrupted``; `run_local` waits for them, then raises `KeyboardInterrupt`.
@@ -128,6 +129,10 @@ def run_local(specs: Sequence[Any], root: Path, workers: int, threads: int, fn: 
                     if claim is None:
                         on_done({"name": spec.name, "status": "claimed",
                                  "error": "another sweep process is running it"})
+                        continue
+                    if RunDir(run_dir).status() == "complete":  # finished by another sweep
+                        claim.release()                         # since this one listed it
+                        on_done({"name": spec.name, "status": "skipped", "error": ""})
                         continue
                     held[spec.name] = claim
                     parent, child = ctx.Pipe(duplex=False)

@@ -284,7 +284,7 @@ class OraclePlanner(Planner):
 
 
 def _env_config(config: Config | EnvConfig) -> EnvConfig:
-    return config.env if hasattr(config, "env") else config  # type: ignore[return-value]
+    return config.env if hasattr(config, "env") else config
 
 
 def planner_returns(config: Config | EnvConfig, seed: int, planner: Planner,

@@ -65,7 +65,7 @@ def ego_order(n: int, i: int) -> NDArray[np.int64]:
     return np.array(pos + phi + cov + [3 * n + 3], dtype=np.int64)
 
 
-class MultiUAVParallelEnv(ParallelEnv):  # type: ignore[misc]
+class MultiUAVParallelEnv(ParallelEnv):
     """N UAVs as PettingZoo agents over one `MultiUAVEnv` (see the module docstring).
 
     Args:

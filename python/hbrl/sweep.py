@@ -23,10 +23,9 @@ is retried only with ``--retry-failed``; an interrupted one is resumed from its 
 
 from __future__ import annotations
 
-import concurrent.futures as cf
 import json
 import math
-import multiprocessing as mp
+import os
 import shutil
 import tempfile
 import traceback
@@ -37,7 +36,7 @@ from typing import Any
 
 from hbrl.config import ConfigError
 from hbrl.experiment import Experiment, RunSpec, check_baseline, load_experiment, parse_override
-from hbrl.io import atomic_write
+from hbrl.io import OutputError, atomic_write
 from hbrl.metrics import fmt_stat
 from hbrl.rundir import RunDir
 from hbrl.tables import paired_table, summary_table
@@ -93,18 +92,12 @@ def _unpack(result: dict[str, Any], run_dir: Path) -> None:
 
 def _local(specs: list[RunSpec], root: Path, workers: int, on_done: Callable[[dict[str, Any]], None]
            ) -> None:
+    """One process per run (`hbrl.executor`): a killed worker fails only its run, and a run
+    claimed by another sweep process on the same folder is skipped."""
+    from hbrl.executor import run_local
     from hbrl.threads import split_for_workers
 
-    rust_threads = split_for_workers(workers)
-    ctx = mp.get_context("spawn")  # fresh interpreters: no inherited torch/rayon thread state
-    with cf.ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
-        futures = {pool.submit(execute_run, s, str(root / s.name), rust_threads): s for s in specs}
-        try:
-            for fut in cf.as_completed(futures):
-                on_done(fut.result())
-        except KeyboardInterrupt:
-            pool.shutdown(wait=False, cancel_futures=True)
-            raise
+    run_local(specs, root, workers, split_for_workers(workers), execute_run, on_done)
 
 
 def _ray(specs: list[RunSpec], root: Path, workers: int, address: str | None,
@@ -413,4 +406,39 @@ def export(exp: Experiment, out: Path, dest: Path, *, paired: bool = False,
         extra += ["report/report.md",
                   *(str(f.relative_to(out)) for f in sorted((out / "report" / "figures").glob("*.png")))]
     copies += [(out / rel, rel) for rel in extra if (out / rel).is_file()]
-    return [atomic_write(dest / rel, src.read_bytes()) for src, rel in copies]
+    return _replace_folder(dest, copies)
+
+
+def _replace_folder(dest: Path, copies: list[tuple[Path, str]]) -> list[Path]:
+    """Write ``copies`` (source, relative name) into ``dest`` as one change: the new export is
+    built beside ``dest`` (the previous files, then the new ones) and swapped in by renames, so
+    a failure (a full disk, say) leaves the previous export whole and no partial folder behind."""
+    dest = Path(dest)
+    parent = dest.parent if str(dest.parent) else Path(".")
+    try:
+        parent.mkdir(parents=True, exist_ok=True)
+        tmp = Path(tempfile.mkdtemp(prefix=f".{dest.name}.", suffix=".tmp", dir=parent))
+    except OSError as exc:
+        raise OutputError(f"{dest}: cannot write here ({exc.strerror or exc})") from None
+    try:
+        if dest.is_dir():
+            shutil.copytree(dest, tmp, dirs_exist_ok=True)
+        for src, rel in copies:
+            atomic_write(tmp / rel, src.read_bytes())
+        old = parent / f".{dest.name}.old-{os.getpid()}"
+        had = dest.exists()
+        if had:
+            os.replace(dest, old)
+        try:
+            os.replace(tmp, dest)
+        except OSError:
+            if had:
+                os.replace(old, dest)  # put the previous export back
+            raise
+        shutil.rmtree(old, ignore_errors=True)
+    except OSError as exc:
+        shutil.rmtree(tmp, ignore_errors=True)
+        if isinstance(exc, OutputError):
+            raise
+        raise OutputError(f"{dest}: cannot write the export ({exc.strerror or exc})") from None
+    return [dest / rel for _, rel in copies]
