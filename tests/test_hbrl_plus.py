@@ -245,6 +245,21 @@ def test_dict_replay_buffer_mixes_dict_demonstrations() -> None:
     np.testing.assert_array_equal(rb2.demo.observations["maps"], demo_obs["maps"])
 
 
+@pytest.mark.parametrize("observation", ["patch", "map"])
+def test_hbrl_plus_with_belief_observations(observation: str, tmp_path: Path) -> None:
+    cfg = plus(offline_updates=5).override({"env": {"observation": observation}})
+    res = train(cfg, tmp_path / "r", seed=4)  # Phase 1 inline in the same observation mode
+    rb = res.model.replay_buffer
+    assert isinstance(rb, ThinnedDictReplayBuffer) == (observation == "map")
+    assert len(rb.demo) == K_W * 50 and res.stats["n_updates"] == 5 + (K - K_W) * 50
+    if observation == "map":
+        assert set(rb.demo.observations) == {"maps", "state"}
+    _, policy = load_policy(tmp_path / "r")
+    env = MultiUAVEnv(cfg.env)
+    obs, _ = env.reset(seed=0)
+    assert policy(env, obs).shape == (2 * cfg.env.N,)
+
+
 # -- the planner in the loop ----------------------------------------------------------------------
 
 def test_q_select_executes_the_proposal_with_the_larger_value(warm: Path) -> None:

@@ -297,15 +297,20 @@ def seed_replay_buffer(rb: ThinnedReplayBuffer, buf: WarmStartBuffer, reward_sca
     """Channel 2, eq. (buffer_seeding): D_SAC <- D_LGCP, rewards scaled as the learner's. With
     ``demo_buffer`` (hbrl_plus, RLPD) the demonstrations go into the never-evicted `DemoStore`
     instead of the ring. Returns the number of demonstrations."""
+    from hbrl.observation import unflatten_observations
+
     rewards = (buf.rewards * reward_scale).astype(np.float32)
     dones = buf.dones.astype(np.float32)
+    # a buffer stores every observation mode flat; "map" comes back as its Dict batch
+    obs = unflatten_observations(buf.config.env, buf.obs)
+    next_obs = unflatten_observations(buf.config.env, buf.next_obs)
     planner_next = (next_planner_actions(buf.actions, buf.dones)
                     if rb.next_planner_actions is not None else None)
     if demo_buffer:
-        rb.demo = DemoStore(buf.obs, buf.actions.astype(np.float32), rewards, buf.next_obs,
-                            dones, planner_next)
+        rb.demo = DemoStore(obs, buf.actions.astype(np.float32), rewards, next_obs, dones,
+                            planner_next)
         rb.demonstrations += len(buf)
     else:
-        rb.seed_demonstrations(buf.obs, buf.actions, buf.rewards * reward_scale, buf.next_obs,
-                               dones, planner_next)
+        rb.seed_demonstrations(obs, buf.actions, buf.rewards * reward_scale, next_obs, dones,
+                               planner_next)
     return len(buf)

@@ -64,8 +64,10 @@ def bc_pretrain(model: SAC, buf: WarmStartBuffer, config: Config, seed: int) -> 
     """Pre-train the actor on the buffer's state-action pairs by NLL (actions clipped to
     ``±(1 - 1e-6)``), Adam at ``train.bc_learning_rate``, ``train.bc_epochs`` epochs of
     ``train.bc_batch_size``; returns the mean NLL of each epoch. The critics are untouched."""
+    from hbrl.observation import unflatten_observations
+
     t = config.train
-    obs = _obs_tensor(buf.obs)
+    obs = _obs_tensor(unflatten_observations(buf.config.env, buf.obs))  # "map": a Dict batch
     act = th.as_tensor(np.clip(buf.actions, -BC_CLIP, BC_CLIP), dtype=th.float32)
     opt = th.optim.Adam(model.actor.parameters(), lr=t.bc_learning_rate)
     gen = th.Generator().manual_seed(seed)
