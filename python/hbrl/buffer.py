@@ -92,7 +92,7 @@ def save(path: str | Path, buf: WarmStartBuffer) -> Path:
         "hbrl_version": np.array(__version__),
     }
     data = io.BytesIO()
-    np.savez_compressed(data, **arrays)  # type: ignore[arg-type]
+    np.savez_compressed(data, **arrays)  # type: ignore[arg-type]  # numpy's stub types **kwds as ArrayLike only; the values are arrays
     return atomic_write(path, data.getvalue())
 
 

@@ -31,6 +31,7 @@ from rich.progress import (
 from rich.table import Table
 
 from hbrl.config import PRESETS, Config, ConfigError
+from hbrl.methods import METHODS
 
 app = typer.Typer(
     name="hbrl",
@@ -74,6 +75,11 @@ def _errors() -> Iterator[None]:
             raise
         err.print(f"[bold red]error:[/] {escape(str(exc))}", highlight=False, soft_wrap=True)
         raise typer.Exit(2) from None
+    except _diverged_errors() as exc:  # a run that stopped on a non-finite value: exit 1
+        if _state["debug"]:
+            raise
+        err.print(f"[bold red]error:[/] {escape(str(exc))}", highlight=False, soft_wrap=True)
+        raise typer.Exit(1) from None
     except _interrupt_errors() as exc:
         msg = str(exc) or "interrupted"
         err.print(f"[yellow]{escape(msg)}[/]", highlight=False, soft_wrap=True)
@@ -102,6 +108,13 @@ def _input_errors() -> tuple[type[BaseException], ...]:
 
         found.append(ReportError)
     return tuple(found)
+
+
+def _diverged_errors() -> tuple[type[BaseException], ...]:
+    """The training watchdog's exception, once training has been imported."""
+    if "hbrl.callbacks" in sys.modules:
+        return (sys.modules["hbrl.callbacks"].TrainDiverged,)
+    return ()
 
 
 def _interrupt_errors() -> tuple[type[BaseException], ...]:
@@ -195,7 +208,8 @@ def explore(
     preset: PresetOpt = None,
     config: ConfigOpt = None,
     planner: Annotated[str | None, typer.Option(
-        "--planner", help="pathmi (default), ucb, lawnmower or random.")] = None,
+        "--planner", help="pathmi (default), pathmi_service, ucb, lawnmower, random or oracle "
+        "(the registry hbrl.planners.PLANNERS).")] = None,
     seed: SeedOpt = 0,
     out_path: Annotated[Path, typer.Option("--out", help="Buffer file to write (.npz).")] = Path(
         "buffer.npz"),
@@ -263,8 +277,8 @@ def train(
     episodes: Annotated[int | None, typer.Option(
         "--episodes", min=1, help="Total episodes K including the K_w warm-start ones.")] = None,
     method: Annotated[str | None, typer.Option(
-        "--method", help="hbrl, buffer_only, belief_only, sac, bc or lgcp (default: from the "
-        "flags: sac without --warm-start, hbrl with it).")] = None,
+        "--method", help=f"{', '.join(METHODS)} (default: from the flags: sac without "
+        "--warm-start, hbrl with it).")] = None,
     no_belief_transfer: Annotated[bool, typer.Option(
         "--no-belief-transfer", help="Channel 2 only (buffer seeding).")] = False,
     no_buffer_seeding: Annotated[bool, typer.Option(
@@ -283,9 +297,10 @@ def train(
     """Phase 2: SAC warm-started through the belief and buffer channels, or a baseline."""
     with _errors():
         from hbrl import training
+        from hbrl.rundir import RunDir
 
         if resume:
-            cfg_file = out_dir / "config.toml"
+            cfg_file = RunDir(out_dir).config_path
             if not cfg_file.is_file():
                 raise FileNotFoundError(f"{cfg_file}: no run to resume (config.toml missing)")
             cfg = Config.load(cfg_file)
@@ -294,16 +309,21 @@ def train(
             if out_dir.exists() and any(out_dir.iterdir()):
                 raise ConfigError(f"{out_dir}: run directory exists and is not empty "
                                   "(use --resume to continue it, or another --out)")
-        if p_loss is not None:
-            cfg = cfg.override({"train": {"p_loss": p_loss}})
         name = training.resolve_method(
             warm_start=warm_start is not None, belief_transfer=not no_belief_transfer,
             buffer_seeding=not no_buffer_seeding, bc=bc, method=method,
         )
+        if not resume:  # the options go into the config: the one route to the library
+            knobs: dict[str, Any] = {"method": name}
+            if episodes is not None:
+                knobs["K"] = episodes
+            if p_loss is not None:
+                knobs["p_loss"] = p_loss
+            cfg = cfg.override({"train": knobs}, " (train options)")
         from hbrl.resources import check_resources
 
         check_resources(cfg, "train", method=name)  # before any large allocation
-        K = episodes or cfg.train.K
+        K = cfg.train.K
         t0 = time.perf_counter()
         with _progress("train") as bar:
             task = bar.add_task(f"train ({name})", total=K, reward="-", rate="")
@@ -314,13 +334,12 @@ def train(
                 bar.update(task, completed=done, reward=f"{row['reward']:.1f}",
                            rate=f"{rate:.0f} steps/s")
 
-            result = training.train(cfg, out_dir, method=name, warm_start=warm_start, seed=seed,
-                                    episodes=episodes, p_loss=None, resume=resume,
-                                    on_episode=tick)
+            result = training.train(cfg, out_dir, warm_start=warm_start, seed=seed,
+                                    resume=resume, on_episode=tick)
         wall = time.perf_counter() - t0
         learned = [r for r in result.metrics if r["phase"] == "train"] or result.metrics
         final = sum(r["reward"] for r in learned[-20:]) / max(len(learned[-20:]), 1)
-        out.print(f"{name}: {len(result.metrics)} episodes in {wall:.1f} s; final reward (mean of "
+        out.print(f"{result.method}: {len(result.metrics)} episodes in {wall:.1f} s; final reward (mean of "
                   f"the last {len(learned[-20:])} episodes) {final:.1f}; run directory {out_dir}")
 
 

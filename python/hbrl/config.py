@@ -51,7 +51,7 @@ class _Section:
     _section: ClassVar[str] = ""
 
     def __post_init__(self) -> None:
-        for f in fields(self):  # type: ignore[arg-type]
+        for f in fields(self):  # type: ignore[arg-type]  # mixin: self is a dataclass instance at run time, unknown to the mixin's type
             object.__setattr__(self, f.name, _coerce(self._section, f, getattr(self, f.name)))
         self.validate()
 
@@ -67,7 +67,7 @@ class _Section:
 
     @classmethod
     def from_dict(cls: type[T], values: dict[str, Any], where: str = "") -> T:
-        names = {f.name for f in fields(cls)}  # type: ignore[arg-type]
+        names = {f.name for f in fields(cls)}  # type: ignore[arg-type]  # mixin: cls is a dataclass at run time, unknown to the mixin's type
         for key in values:
             if key not in names:
                 hint = _closest(key, names)
@@ -82,7 +82,7 @@ class _Section:
 
     def to_dict(self) -> dict[str, Any]:
         out = {}
-        for f in fields(self):  # type: ignore[arg-type]
+        for f in fields(self):  # type: ignore[arg-type]  # mixin: self is a dataclass instance at run time, unknown to the mixin's type
             v = getattr(self, f.name)
             out[f.name] = list(map(list, v)) if f.name == "subregions" else (
                 list(v) if isinstance(v, tuple) else v
@@ -182,7 +182,7 @@ class EnvConfig(_Section):
             return BeliefParams(
                 tau=self.tau, beta=self.beta, n_newton=self.n_newton, n_pcg=self.n_pcg,
                 gamma_v=self.gamma_v, sigma2_min=self.sigma2_min, sigma2_max=self.sigma2_max,
-                likelihood=self.likelihood, solver=self.solver, backend=self.backend,  # type: ignore[arg-type]
+                likelihood=self.likelihood, solver=self.solver, backend=self.backend,  # type: ignore[arg-type]  # the str fields were validated against the Literal choices above
             )
         except ValueError as exc:  # the message starts with the field's name
             raise ConfigError(f"env.{exc}") from None
@@ -271,7 +271,7 @@ class EnvConfig(_Section):
         from hbrl.grid import OVERLAP_LEVELS, strip_subregions
 
         if self.layout == "rects":
-            return [tuple(r) for r in self.subregions]  # type: ignore[misc]
+            return [tuple(r) for r in self.subregions]  # type: ignore[misc]  # rows were validated to hold four numbers
         return strip_subregions(self.Lx, self.Ly, self.N, OVERLAP_LEVELS[self.overlap])
 
 

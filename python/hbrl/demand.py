@@ -91,7 +91,7 @@ class GaussianHotspots(Demand):
         return px, py
 
     @property
-    def rho_bar(self) -> NDArray[np.float64]:  # type: ignore[override]
+    def rho_bar(self) -> NDArray[np.float64]:  # type: ignore[override]  # a cached property where the base declares a method
         """Eq. (cell_density) on the whole grid: the mean over the k x k sub-grid of a separable
         Gaussian is (mean over x) * (mean over y), so the field is ``(Gy, J) @ (J, Gx)``."""
         if self._rho_bar is None:

@@ -64,13 +64,14 @@ def run_episode(
         on_reset(env)
     T, N = env.cfg.T, env.cfg.N
     width = flat_width(env.cfg)  # a "map" Dict is recorded flat (hbrl.observation)
-    rec_obs = np.zeros((T, width), np.float32) if record else None
-    rec_act = np.zeros((T, 2 * N), np.float32) if record else None
-    rec_rew = np.zeros(T) if record else None
-    rec_next = np.zeros((T, width), np.float32) if record else None
-    rec_done = np.zeros(T, bool) if record else None
-    traj = np.zeros((T + 1, N, 2)) if record else None
-    if traj is not None:
+    n = T if record else 0  # nothing is recorded without ``record``: zero-row arrays
+    rec_obs = np.zeros((n, width), np.float32)
+    rec_act = np.zeros((n, 2 * N), np.float32)
+    rec_rew = np.zeros(n)
+    rec_next = np.zeros((n, width), np.float32)
+    rec_done = np.zeros(n, bool)
+    traj = np.zeros((n + 1 if record else 0, N, 2))
+    if record:
         traj[0] = env.positions
     frames: list[NDArray[np.uint8]] = []
     sums = dict.fromkeys(INFO_TERMS, 0.0)
@@ -81,14 +82,16 @@ def run_episode(
         action = np.asarray(policy(env, obs), dtype=np.float32)
         next_obs, reward, terminated, truncated, info = env.step(action)
         if record:
-            rec_obs[steps] = flatten_observation(obs)  # type: ignore[index]
-            rec_act[steps] = np.clip(action, -1.0, 1.0)  # type: ignore[index]
-            rec_rew[steps] = reward  # type: ignore[index]
-            rec_next[steps] = flatten_observation(next_obs)  # type: ignore[index]
-            rec_done[steps] = terminated  # type: ignore[index]
-            traj[steps + 1] = env.positions  # type: ignore[index]
+            rec_obs[steps] = flatten_observation(obs)
+            rec_act[steps] = np.clip(action, -1.0, 1.0)
+            rec_rew[steps] = reward
+            rec_next[steps] = flatten_observation(next_obs)
+            rec_done[steps] = terminated
+            traj[steps + 1] = env.positions
         if frame_every and steps % frame_every == 0:
-            frames.append(env.render())  # type: ignore[arg-type]
+            frame = env.render()
+            if frame is not None:  # "human" mode draws a window and returns nothing
+                frames.append(frame)
         for k in INFO_TERMS:
             sums[k] += info[k]
         total += reward
@@ -101,6 +104,8 @@ def run_episode(
         **sums, "mean_var": var_sum / steps, "belief_corr": env.belief_correlation(),
         "coverage": float(info.get("coverage", 0.0)), "wall_s": time.perf_counter() - t0,
     }
+    if not record:
+        return EpisodeResult(metrics, frames=frames)
     return EpisodeResult(metrics, rec_obs, rec_act, rec_rew, rec_next, rec_done, traj, frames)
 
 

@@ -66,11 +66,11 @@ class TrainEnv(gym.Wrapper):
 
     def _propose(self) -> None:
         wanted = self.mode == "q_select" or (self.mode == "roll_in" and self.t < self.h)
-        self.proposal = (self.planner.act(self.env.unwrapped)  # type: ignore[arg-type]
+        self.proposal = (self.planner.act(self.env.unwrapped)  # type: ignore[arg-type]  # gymnasium types unwrapped as Env; it is the MultiUAVEnv built here
                          if wanted and self.planner is not None else None)
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
-        base: MultiUAVEnv = self.env.unwrapped  # type: ignore[assignment]
+        base: MultiUAVEnv = self.env.unwrapped  # type: ignore[assignment]  # gymnasium types unwrapped as Env; it is the MultiUAVEnv built here
         if self._restore_rng is not None:
             if base.demand is None:  # build the (fixed) scenario before the state goes back
                 base.reset(seed=0)

@@ -99,10 +99,10 @@ class MultiUAVParallelEnv(ParallelEnv):
             return ego
         if self.cfg.observation == "patch":
             S, w = self._S, self._win
-            low = np.concatenate([ego.low, full.low[S:S + w]])  # type: ignore[attr-defined]
-            high = np.concatenate([ego.high, full.high[S:S + w]])  # type: ignore[attr-defined]
+            low = np.concatenate([ego.low, full.low[S:S + w]])  # type: ignore[attr-defined]  # the space is the Box of the flat observation modes
+            high = np.concatenate([ego.high, full.high[S:S + w]])  # type: ignore[attr-defined]  # the space is the Box of the flat observation modes
             return spaces.Box(low, high, dtype=np.float32)
-        return spaces.Dict({"maps": full["maps"], "state": ego})  # type: ignore[index]
+        return spaces.Dict({"maps": full["maps"], "state": ego})  # type: ignore[index]  # the space is the Dict of the map mode
 
     def observation_space(self, agent: str) -> spaces.Space[Any]:
         return self.observation_spaces[agent]

@@ -148,5 +148,5 @@ def render_frame(env: Drawable, trails: list[NDArray[np.float64]] | None = None,
     fig.suptitle(f"t = {env.t} / {env.cfg.T}", fontsize=9)
     fig.tight_layout()
     fig.canvas.draw()
-    buf = np.asarray(fig.canvas.buffer_rgba())  # type: ignore[attr-defined]
+    buf = np.asarray(fig.canvas.buffer_rgba())  # type: ignore[attr-defined]  # Agg canvases have buffer_rgba; matplotlib types the base canvas
     return np.ascontiguousarray(buf[:, :, :3])

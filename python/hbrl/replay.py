@@ -137,7 +137,7 @@ class _Thinning:
 
     def __init__(self, *args: Any, p_loss: float = 0.0, seed: int = 0,
                  planner_actions: bool = False, **kwargs: Any) -> None:
-        super().__init__(*args, **kwargs)  # type: ignore[call-arg]
+        super().__init__(*args, **kwargs)
         self.p_loss = float(p_loss)
         self.rng = np.random.default_rng([seed, 0x7415])
         self.offered = 0  #: SAC transitions offered to `add`
@@ -150,14 +150,14 @@ class _Thinning:
         self.last_next_planner_actions: th.Tensor | None = None  #: those of the last minibatch
 
     # -- SAC's own transitions ------------------------------------------------------------------
-    def add(self, obs, next_obs, action, reward, done, infos) -> None:  # type: ignore[no-untyped-def]
+    def add(self, obs, next_obs, action, reward, done, infos) -> None:
         self.offered += 1
         if self.p_loss > 0.0 and self.rng.random() < self.p_loss:
             return
         self.kept += 1
         if self.next_planner_actions is not None:
             self.next_planner_actions[self.pos, 0] = infos[0].get("planner_action", 0.0)
-        super().add(obs, next_obs, action, reward, done, infos)  # type: ignore[misc]
+        super().add(obs, next_obs, action, reward, done, infos)  # type: ignore[misc]  # SB3's ReplayBuffer.add is untyped
 
     def seed_demonstrations(self, obs: Obs, actions: NDArray[Any], rewards: NDArray[Any],
                             next_obs: Obs, dones: NDArray[Any],
@@ -183,7 +183,7 @@ class _Thinning:
     @staticmethod
     def _put(store: Any, idx: NDArray[Any], values: Obs) -> None:
         if isinstance(store, dict):
-            for k, v in values.items():  # type: ignore[union-attr]
+            for k, v in values.items():  # type: ignore[union-attr]  # the Dict buffer's fields are dicts of arrays
                 store[k][idx, 0] = v
         else:
             store[idx, 0] = values
@@ -195,10 +195,10 @@ class _Thinning:
         demo buffer or the share is zero (then the same random numbers are drawn)."""
         n_demo = demo_share(batch_size, self.demo_ratio) if self.demo is not None else 0
         if n_demo == 0:
-            return super().sample(batch_size, env)  # type: ignore[misc]
-        if self.size() == 0:  # type: ignore[attr-defined]
+            return super().sample(batch_size, env)  # type: ignore[misc]  # SB3's sample is untyped
+        if self.size() == 0:  # type: ignore[attr-defined]  # size() comes from SB3's BaseBuffer through the mixin
             n_demo = batch_size
-        parts = [super().sample(batch_size - n_demo, env)] if n_demo < batch_size else []  # type: ignore[misc]
+        parts = [super().sample(batch_size - n_demo, env)] if n_demo < batch_size else []  # type: ignore[misc]  # SB3's sample is untyped
         own_npa = self.last_next_planner_actions
         parts.append(self._demo_samples(n_demo))
         if self.next_planner_actions is not None:
@@ -210,7 +210,7 @@ class _Thinning:
         return parts[0] if len(parts) == 1 else _cat(parts[0], parts[1])
 
     def _get_samples(self, batch_inds: NDArray[Any], env: Any = None) -> Any:
-        data = super()._get_samples(batch_inds, env)  # type: ignore[misc]
+        data = super()._get_samples(batch_inds, env)  # type: ignore[misc]  # SB3's _get_samples is untyped
         if self.next_planner_actions is not None:
             self.last_next_planner_actions = th.as_tensor(
                 self.next_planner_actions[batch_inds, 0], device=self.device)
@@ -288,8 +288,8 @@ def replay_buffer_class(observation_space: Any) -> type[ReplayBuffer]:
     from gymnasium import spaces
 
     if isinstance(observation_space, spaces.Dict):
-        return ThinnedDictReplayBuffer  # type: ignore[return-value]
-    return ThinnedReplayBuffer  # type: ignore[return-value]
+        return ThinnedDictReplayBuffer
+    return ThinnedReplayBuffer
 
 
 def seed_replay_buffer(rb: ThinnedReplayBuffer, buf: WarmStartBuffer, reward_scale: float, *,

@@ -204,7 +204,7 @@ def _sac_finals(groups: dict[str, list[Run]]) -> dict[int, float]:
     """Pure SAC's final reward per seed: the target of ``episodes_to_sac_final``."""
     sac = next((lab for lab, rs in groups.items() if rs[0].method == "sac"), None)
     return {} if sac is None else {
-        r.seed: float(run_metrics(r.rows)["final_reward"]) for r in groups[sac]}  # type: ignore[arg-type]
+        r.seed: float(run_metrics(r.rows)["final_reward"]) for r in groups[sac]}  # type: ignore[arg-type]  # run rows are dicts of floats and strings; the metric reads the numbers
 
 
 def _training_metrics(groups: dict[str, list[Run]]) -> dict[Path, dict[str, Any]]:
@@ -296,7 +296,7 @@ def _paired(groups: dict[str, list[Run]], baseline: str, align: str,
         for r in rs:
             if r.seed not in base:
                 continue
-            ra, rb = align_rows(r.rows, base[r.seed].rows, align)  # type: ignore[arg-type]
+            ra, rb = align_rows(r.rows, base[r.seed].rows, align)  # type: ignore[arg-type]  # run rows are dicts of floats and strings; align_rows reads the numbers
             va, vb = run_metrics(ra)[metric], run_metrics(rb)[metric]
             if va is not None and vb is not None:
                 a.append(float(va))

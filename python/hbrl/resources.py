@@ -36,6 +36,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from hbrl.config import Config, ConfigError
+from hbrl.rundir import RunDir
 
 __all__ = ["COMMANDS", "ENV_VAR", "Estimate", "check_resources", "check_run_dirs", "check_sweep",
            "estimate", "format_bytes", "memory_limit"]
@@ -256,7 +257,7 @@ def check_run_dirs(runs: Iterable[Path]) -> None:
     """`check_resources` for ``evaluate`` on each run folder's ``config.toml``; a folder without a
     readable config is left to the evaluation, which names what is wrong with it."""
     for run in runs:
-        cfg_file = Path(run) / "config.toml"
+        cfg_file = RunDir(run).config_path
         try:
             cfg = Config.from_toml(cfg_file.read_text(encoding="utf-8"), str(cfg_file))
         except (OSError, UnicodeDecodeError, ConfigError, ValueError):

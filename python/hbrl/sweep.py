@@ -67,8 +67,7 @@ def execute_run(spec: RunSpec, run_dir: str, rust_threads: int = 1, pack: bool =
     result: dict[str, Any] = {"name": spec.name, "status": "complete", "error": "", "files": {}}
     try:
         cfg = spec.config.override({"train": {"torch_threads": rust_threads}})
-        training.train(cfg, target, method=spec.method, seed=spec.seed,
-                       resume=RunDir(target).resumable())
+        training.train(cfg, target, seed=spec.seed, resume=RunDir(target).resumable())
     except (KeyboardInterrupt, training.TrainInterrupted):  # Ctrl-C: checkpointed, resumable
         result["status"] = "interrupted"
     except Exception as exc:  # a failed run is reported, the sweep goes on
@@ -349,12 +348,12 @@ def _aligned_values(fa: Finished, fb: Finished, by: dict[tuple[str, str, int], F
     of its own grid point and seed cut the same way (else SAC's mean at that point)."""
     from hbrl.metrics import align_rows, final_reward, learning_rows, sac_target
 
-    ra, rb = align_rows(fa.rows, fb.rows, align)  # type: ignore[arg-type]
+    ra, rb = align_rows(fa.rows, fb.rows, align)  # type: ignore[arg-type]  # run rows are dicts of floats and strings; align_rows reads the numbers
     values = []
     for f, rows in ((fa, ra), (fb, rb)):
         sac = by.get((f.key, "sac", f.spec.seed))
         if sac is not None:
-            srows = align_rows(rows, sac.rows, align)[1]  # type: ignore[arg-type]
+            srows = align_rows(rows, sac.rows, align)[1]  # type: ignore[arg-type]  # run rows are dicts of floats and strings; align_rows reads the numbers
             use = learning_rows([r["phase"] for r in srows])
             target: float | None = final_reward([r["reward"] for r, u in zip(srows, use,
                                                                              strict=True) if u])

@@ -305,7 +305,7 @@ def _warm_up(model: HbrlSAC, buf: WarmStartBuffer | None, config: Config, m: Met
         model.stages.append(stage("bc", model))
     if m.seeds_replay:
         assert buf is not None
-        stats["seeded"] = seed_replay_buffer(model.replay_buffer, buf, t.reward_scale,  # type: ignore[arg-type]
+        stats["seeded"] = seed_replay_buffer(model.replay_buffer, buf, t.reward_scale,  # type: ignore[arg-type]  # the model's replay buffer is the ThinnedReplayBuffer class it was built with
                                              demo_buffer=m.plus and t.demo_ratio > 0)
         model.stages.append(stage("seed", model))
     if m.plus:
@@ -344,7 +344,7 @@ def _run_sac(rd: RunDir, config: Config, info: dict[str, Any], buf: WarmStartBuf
     try:
         if n_sac - done > 0:
             model.learn(total_timesteps=(n_sac - done) * config.env.T, callback=callback,
-                        log_interval=None, tb_log_name="SAC",  # type: ignore[arg-type]
+                        log_interval=None, tb_log_name="SAC",  # type: ignore[arg-type]  # SB3 types log_interval as int; None switches its logging off
                         reset_num_timesteps=checkpoint is None)
     except KeyboardInterrupt:
         save_checkpoint(ck_dir, model, env, counters, boundary=callback.at_boundary)
@@ -384,7 +384,7 @@ def _on_finished(rd: RunDir, config: Config, model: HbrlSAC, env: TrainEnv,
             model.logger.record(f"episode/{key}", row[key])
         model.logger.dump(step=model.num_timesteps)
         if m.plus:
-            model.replay_buffer.demo_ratio = demo_ratio_at(config.train, k)  # type: ignore[union-attr]
+            model.replay_buffer.demo_ratio = demo_ratio_at(config.train, k)  # type: ignore[union-attr]  # the model's replay buffer is the ThinnedReplayBuffer class it was built with
         if k % config.train.checkpoint_every == 0 and k < n_sac:
             save_checkpoint(rd.checkpoints_dir, model, env, counters, boundary=True)
         if on_episode is not None:
@@ -414,7 +414,7 @@ def _run_lgcp(rd: RunDir, config: Config, info: dict[str, Any], old_rows: list[d
         env.reset(seed=seed)
         env.np_random.bit_generator.state = state["env_rng"]
         if state.get("planner_rng") is not None:
-            plan.rng.bit_generator.state = state["planner_rng"]  # type: ignore[attr-defined]
+            plan.rng.bit_generator.state = state["planner_rng"]  # type: ignore[attr-defined]  # the random planner has an rng attribute; the Planner base does not
     rd.write_metrics(rows)
 
     def boundary(done: int) -> str:
@@ -460,7 +460,7 @@ def load_policy(run_dir: Path) -> tuple[Config, Policy | None]:
     blob = load_model_blob(path)
     env = MultiUAVEnv(config.env)
     name, kwargs = policy_spec(config.train, env.observation_space)
-    policy = policy_class(name)(env.observation_space,  # type: ignore[arg-type]  # Box or Dict
+    policy = policy_class(name)(env.observation_space,  # Box or Dict
                                 env.action_space,  # type: ignore[arg-type]  # a Box
                                 lambda _: config.train.learning_rate, **kwargs)
     try:

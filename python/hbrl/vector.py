@@ -99,7 +99,7 @@ class MultiUAVVectorEnv(VectorEnv):
 
     def _batch(self, obs: list[Any]) -> Any:
         out = create_empty_array(self.single_observation_space, self.num_envs, fn=np.zeros)
-        return concatenate(self.single_observation_space, obs, out)  # type: ignore[arg-type]
+        return concatenate(self.single_observation_space, obs, out)  # type: ignore[arg-type]  # gymnasium's concatenate is typed for Sequence, a list is passed
 
     def _seeds(self, seed: int | Sequence[int | None] | None) -> list[int | None]:
         if seed is None:

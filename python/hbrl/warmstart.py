@@ -56,7 +56,7 @@ def actor_nll(model: SAC, obs: Any, actions: th.Tensor) -> th.Tensor:
     """Mean negative log-likelihood of ``actions`` (B, 2N) under the squashed-Gaussian actor."""
     mean, log_std, _ = model.actor.get_action_dist_params(obs)
     # SAC without gSDE: a squashed diagonal Gaussian (the stub also allows gSDE's signature)
-    dist = model.actor.action_dist.proba_distribution(mean, log_std)  # type: ignore[call-arg]
+    dist = model.actor.action_dist.proba_distribution(mean, log_std)  # type: ignore[call-arg]  # SB3's distribution signatures differ per subclass; SAC's takes these two
     return -dist.log_prob(actions).mean()
 
 
@@ -141,7 +141,7 @@ def policy_spec(train: TrainConfig, observation_space: spaces.Space) -> tuple[An
 
 def policy_class(policy: Any) -> type[SACPolicy]:
     """The class behind a `policy_spec` name."""
-    return SAC.policy_aliases[policy] if isinstance(policy, str) else policy  # type: ignore[return-value]
+    return SAC.policy_aliases[policy] if isinstance(policy, str) else policy  # type: ignore[return-value]  # SB3 types policy_aliases values as BasePolicy classes
 
 
 def ent_coef(train: TrainConfig) -> str | float:
@@ -228,13 +228,13 @@ def ibrl_train(model: SAC, gradient_steps: int, batch_size: int) -> None:
         current = model.critic(data.observations, data.actions)
         critic_loss = 0.5 * sum(F.mse_loss(q, target) for q in current)
         model.critic.optimizer.zero_grad()
-        critic_loss.backward()  # type: ignore[union-attr]
+        critic_loss.backward()  # type: ignore[union-attr]  # the critic loss is a tensor once the batch is non-empty
         model.critic.optimizer.step()
         actor_loss = (alpha * log_prob - _min_q(model.critic, data.observations, actions_pi)).mean()
         model.actor.optimizer.zero_grad()
         actor_loss.backward()
         model.actor.optimizer.step()
-        logs["critic_loss"].append(critic_loss.item())  # type: ignore[union-attr]
+        logs["critic_loss"].append(critic_loss.item())  # type: ignore[union-attr]  # the critic loss is a tensor once the batch is non-empty
         logs["actor_loss"].append(actor_loss.item())
         if step % model.target_update_interval == 0:
             polyak_update(model.critic.parameters(), model.critic_target.parameters(), model.tau)
