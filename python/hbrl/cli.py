@@ -5,6 +5,9 @@ one library function (`hbrl.explore.explore`, `hbrl.training.train`, `hbrl.repor
 shows progress with rich. Exit codes: 0 success, 2 bad input (usage, config, file: one line on
 stderr naming the field or file), 1 internal error (``--debug`` shows the traceback), 130 after
 Ctrl-C. Outputs are written atomically, so a failed command leaves no partial file.
+
+The module is longer than the others (about 600 lines) because Typer declares every option in the
+command's signature; the commands themselves only resolve the config and call the library.
 """
 
 from __future__ import annotations

@@ -15,6 +15,9 @@ directories hold::
 Presets: ``"paper"`` (the Table) and ``"small"`` (a 400 x 400 m map, 20 x 20 cells, T = 50: every
 command in seconds; used by tests, CI and the README). Every invalid value raises `ConfigError`
 (a ``ValueError``) whose message starts with the field name.
+
+The module is longer than the others (about 570 lines): every field of the paper's Table is
+declared, documented and range-checked here, in one place.
 """
 
 from __future__ import annotations

@@ -108,12 +108,12 @@ class MultiUAVEnv(gym.Env[Any, NDArray[np.float32]]):
     ) -> tuple[Any, dict[str, Any]]:
         super().reset(seed=seed)
         cfg = self.cfg
-        if cfg.demand != "gaussian":
-            pass
-        elif cfg.scenario_seed >= 0:
+        # a raster or points demand is fixed at construction; Gaussian hotspots are drawn from the
+        # scenario seed (the config's, else the reset seed's)
+        if cfg.demand == "gaussian" and cfg.scenario_seed >= 0:
             if self._scenario_seed != cfg.scenario_seed:
                 self._build_scenario(cfg.scenario_seed)
-        elif seed is not None or self.demand is None:
+        elif cfg.demand == "gaussian" and (seed is not None or self.demand is None):
             self._build_scenario(0 if seed is None else int(seed))
         assert self.demand is not None
         rng = self.np_random

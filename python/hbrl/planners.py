@@ -9,6 +9,9 @@ joint action ``(2N,)`` float32 in ``[-1, 1]``, reading the unwrapped `hbrl.env.M
 `pathmi_scores` is the SPEC section 6 function: PathMI scores of the 8 straight candidate paths of
 every agent (eqs. candidate_path, path_coverage, pathmi_score, xi_definition), computed by the Rust
 core; `pathmi_scores_reference` is the NumPy transcription it is tested against.
+
+The module is longer than the others (about 570 lines) because each core function has its NumPy
+reference and its argument checks beside it, where a reader compares them.
 """
 
 from __future__ import annotations

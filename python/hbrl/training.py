@@ -13,7 +13,6 @@ feeds it. See docs/training.md for the choices made here.
 from __future__ import annotations
 
 import math
-import os
 import time
 import warnings
 from collections.abc import Callable
@@ -22,7 +21,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import torch as th
 from numpy.typing import NDArray
 from stable_baselines3.common.vec_env import DummyVecEnv
 
@@ -45,6 +43,7 @@ from hbrl.methods import Method, get_method, resolve_method
 from hbrl.planners import make_planner
 from hbrl.replay import ThinnedReplayBuffer, seed_replay_buffer
 from hbrl.rundir import RunDir, sidecar
+from hbrl.threads import set_torch_threads, torch_threads_for
 from hbrl.warmstart import (
     actor_nll,
     bc_pretrain,
@@ -225,8 +224,8 @@ def _run(rd: RunDir, config: Config, info: dict[str, Any], buf: WarmStartBuffer 
          old_rows: list[dict[str, Any]] | None, on_episode: OnEpisode) -> TrainResult:
     m = get_method(info["method"])
     # deliberate: env steps (Rust pool) and SAC updates alternate in this process, so torch may use
-    # every core; a sweep with W workers sets cores // W (docs/training.md)
-    th.set_num_threads(config.train.torch_threads or os.cpu_count() or 1)
+    # every core; a sweep with W workers sets cores // W (docs/training.md, hbrl.threads)
+    set_torch_threads(torch_threads_for(config.train.torch_threads))
     t0 = time.perf_counter()
     stats: dict[str, Any] = {"phase1_s": 0.0}
     try:
@@ -278,7 +277,7 @@ def _build(rd: RunDir, config: Config, m: Method, buf: WarmStartBuffer | None, s
     t = config.train
     belief = buf.belief if (buf is not None and m.transfers_belief) else None
     mode = t.planner_in_loop if m.plus else "off"
-    planner = (make_planner(config.explore.planner, kappa=config.explore.kappa, seed=seed)
+    planner = (make_planner(config.explore.planner, config=config.explore, seed=seed)
                if mode != "off" else None)
     env = TrainEnv(MultiUAVEnv(config.env), belief=belief, reward_scale=t.reward_scale,
                    planner=planner, mode=mode, horizon=lambda k: roll_in_steps(t, k))
@@ -402,7 +401,7 @@ def _run_lgcp(rd: RunDir, config: Config, info: dict[str, Any], old_rows: list[d
 
     seed, K = info["seed"], config.train.K
     env = MultiUAVEnv(config.env)
-    plan = make_planner(config.explore.planner, kappa=config.explore.kappa, seed=seed)
+    plan = make_planner(config.explore.planner, config=config.explore, seed=seed)
     policy = planner_policy(plan)
     ck = rd.checkpoints_dir / "lgcp.json"
     rows: list[dict[str, Any]] = []
