@@ -362,3 +362,26 @@ def test_cli_train_hbrl_plus_small_end_to_end(tmp_path: Path) -> None:
     assert [r["phase"] for r in rows] == ["explore"] * K_w + ["train"] * (K_total - K_w)
     assert json.loads((out / "run.json").read_text())["status"] == "complete"
     assert (out / "model.pt").is_file()
+
+
+def test_auto_planner_is_the_methods_demonstrator() -> None:
+    paper = Config.preset("small")
+    assert paper.explore.planner == "auto"
+    assert paper.planner == "pathmi"  # the paper's method, pure SAC and lgcp keep PathMI
+    for method, want in (("hbrl", "pathmi"), ("sac", "pathmi"), ("lgcp", "pathmi"),
+                         ("hbrl_plus", "pathmi_service")):
+        assert paper.override({"train": {"method": method}}).planner == want
+    chosen = paper.override({"train": {"method": "hbrl_plus"}, "explore": {"planner": "ucb"}})
+    assert chosen.planner == "ucb"  # an explicit planner wins
+    with pytest.raises(ConfigError, match=r"explore\.planner"):
+        paper.override({"explore": {"planner": "automatic"}})
+
+
+def test_auto_explore_equals_an_explicit_pathmi_run() -> None:
+    """``auto`` is a name for PathMI under the paper's method: the same buffer arrays."""
+    cfg = Config.preset("small").override({"explore": {"K_w": 1}})
+    a = explore(cfg, seed=4)
+    b = explore(cfg.override({"explore": {"planner": "pathmi"}}), seed=4)
+    assert np.array_equal(a.buffer.obs, b.buffer.obs)
+    assert np.array_equal(a.buffer.actions, b.buffer.actions)
+    assert np.array_equal(a.buffer.rewards, b.buffer.rewards)

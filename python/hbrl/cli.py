@@ -211,7 +211,8 @@ def explore(
     preset: PresetOpt = None,
     config: ConfigOpt = None,
     planner: Annotated[str | None, typer.Option(
-        "--planner", help="pathmi (default), pathmi_service, ucb, lawnmower, random or oracle "
+        "--planner", help="auto (default: the method's demonstrator, PathMI for hbrl), pathmi, "
+        "pathmi_service, ucb, lawnmower, random or oracle "
         "(the registry hbrl.planners.PLANNERS).")] = None,
     seed: SeedOpt = 0,
     out_path: Annotated[Path, typer.Option("--out", help="Buffer file to write (.npz).")] = Path(
@@ -237,7 +238,7 @@ def explore(
         rows: list[dict[str, Any]] = []
         t0 = time.perf_counter()
         with _progress("explore") as bar:
-            task = bar.add_task(f"explore ({cfg.explore.planner})", total=K, reward="-", rate="")
+            task = bar.add_task(f"explore ({cfg.planner})", total=K, reward="-", rate="")
 
             def tick(row: dict[str, Any]) -> None:
                 rows.append(row)

@@ -285,7 +285,9 @@ class ExploreConfig(_Section):
     _section: ClassVar[str] = "explore"
 
     K_w: int = 30  #: warm-start episodes
-    planner: str = "pathmi"  #: a name of `hbrl.planners.planner_names` ("pathmi", "ucb", ...)
+    #: a name of `hbrl.planners.planner_names` ("pathmi", "ucb", ...), or "auto": the method's
+    #: own demonstrator (`hbrl.methods.Method.demonstrator`: PathMI, pathmi_service for hbrl_plus)
+    planner: str = "auto"
     kappa: float = 2.0  #: UCB exploration constant (Appendix A)
     #: pathmi_service: weight of the expected service along a candidate path (docs/model.md)
     service_weight: float = 1.0
@@ -299,7 +301,7 @@ class ExploreConfig(_Section):
         _check("explore", "service_weight", self.service_weight >= 0, "must be >= 0")
         from hbrl.planners import planner_names  # the one planner registry (lazy: no cycle)
 
-        _choice("explore", "planner", self.planner, planner_names())
+        _choice("explore", "planner", self.planner, ("auto", *planner_names()))
 
 
 @dataclass(frozen=True)
@@ -410,6 +412,16 @@ class Config:
         _check("train", "reward_scale", scaled <= MAX_SCALED_REWARD,
                f"scaled step rewards may reach {scaled:.3g}, beyond the float32 replay buffer "
                f"(must stay <= {MAX_SCALED_REWARD:g}); lower it or env.w1, env.w2, env.w3")
+
+    @property
+    def planner(self) -> str:
+        """The Phase-1 planner that runs: ``explore.planner``, or with ``"auto"`` the method's
+        demonstrator (`hbrl.methods.Method.demonstrator`)."""
+        if self.explore.planner != "auto":
+            return self.explore.planner
+        from hbrl.methods import METHODS
+
+        return METHODS[self.train.method].demonstrator
 
     @classmethod
     def preset(cls, name: str = "paper") -> Config:

@@ -139,9 +139,10 @@ def explore(
     seed: int = 0,
     on_episode: Callable[[dict[str, Any]], None] | None = None,
 ) -> ExploreResult:
-    """Run Phase 1: ``config.explore.K_w`` episodes with ``config.explore.planner``, the env seeded
-    once with ``seed`` (bit-reproducible). ``episodes`` is accepted for callers of the earlier
-    signature and must equal ``config.explore.K_w`` when given (the config is the one route).
+    """Run Phase 1: ``config.explore.K_w`` episodes with ``config.planner`` (``explore.planner``;
+    ``"auto"`` is the method's demonstrator), the env seeded once with ``seed``
+    (bit-reproducible). ``episodes`` is accepted for callers of the earlier signature and must
+    equal ``config.explore.K_w`` when given (the config is the one route).
 
     Ctrl-C stops after the last finished episode: the result holds those episodes (their
     transitions, metrics rows and final belief) and ``interrupted=True``; with none finished the
@@ -152,7 +153,7 @@ def explore(
                          f"{config.explore.K_w}; set explore.K_w in the config")
     K = config.explore.K_w
     env = MultiUAVEnv(config.env)
-    plan = make_planner(config.explore.planner, config=config.explore, seed=seed)
+    plan = make_planner(config.planner, config=config.explore, seed=seed)
     policy = planner_policy(plan)
     done: list[_Finished] = []
     t0 = time.perf_counter()

@@ -42,6 +42,9 @@ class Method:
     #: each minibatch, offline updates, the planner in the loop (the ``train.*`` options of
     #: docs/training.md "hbrl_plus"; its BC pre-training is ``train.bc_pretrain``)
     plus: bool = False
+    #: the Phase-1 planner when ``explore.planner = "auto"`` (the default); for hbrl_plus the
+    #: level its ablation chose (docs/results.md "Making the warm start pay")
+    demonstrator: str = "pathmi"
     ablation: str = ""  #: label in the transfer-channel ablation figure ("" : not in it)
 
 
@@ -49,7 +52,7 @@ METHODS: dict[str, Method] = {m.name: m for m in (
     Method("hbrl", "HBRL", "#d62728", needs_buffer=True, seeds_replay=True,
            transfers_belief=True, ablation="HBRL\n(both)"),
     Method("hbrl_plus", "HBRL+", "#e377c2", needs_buffer=True, seeds_replay=True,
-           transfers_belief=True, bc=True, plus=True),
+           transfers_belief=True, bc=True, plus=True, demonstrator="pathmi_service"),
     Method("buffer_only", "SAC + buffer seeding", "#2ca02c", needs_buffer=True, seeds_replay=True,
            transfers_belief=False, ablation="buffer\nonly"),
     Method("belief_only", "SAC + belief transfer", "#9467bd", needs_buffer=True,

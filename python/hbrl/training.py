@@ -277,7 +277,7 @@ def _build(rd: RunDir, config: Config, m: Method, buf: WarmStartBuffer | None, s
     t = config.train
     belief = buf.belief if (buf is not None and m.transfers_belief) else None
     mode = t.planner_in_loop if m.plus else "off"
-    planner = (make_planner(config.explore.planner, config=config.explore, seed=seed)
+    planner = (make_planner(config.planner, config=config.explore, seed=seed)
                if mode != "off" else None)
     env = TrainEnv(MultiUAVEnv(config.env), belief=belief, reward_scale=t.reward_scale,
                    planner=planner, mode=mode, horizon=lambda k: roll_in_steps(t, k))
@@ -394,14 +394,14 @@ def _on_finished(rd: RunDir, config: Config, model: HbrlSAC, env: TrainEnv,
 
 def _run_lgcp(rd: RunDir, config: Config, info: dict[str, Any], old_rows: list[dict[str, Any]],
               on_episode: OnEpisode) -> TrainResult:
-    """The pure LGCP-PathMI baseline: K planner episodes (``explore.planner``), no learning. The
+    """The pure LGCP-PathMI baseline: K planner episodes (``config.planner``), no learning. The
     episode loop is Phase 1's, so its first K_w episodes equal Phase 1 of a run with the same seed.
     Checkpoint: the env's (and planner's) RNG state at an episode boundary, as JSON."""
     import json
 
     seed, K = info["seed"], config.train.K
     env = MultiUAVEnv(config.env)
-    plan = make_planner(config.explore.planner, config=config.explore, seed=seed)
+    plan = make_planner(config.planner, config=config.explore, seed=seed)
     policy = planner_policy(plan)
     ck = rd.checkpoints_dir / "lgcp.json"
     rows: list[dict[str, Any]] = []
