@@ -306,3 +306,47 @@ def test_evaluate_table_fits_80_columns(tmp_path: Path) -> None:
     assert fmt_num(final) in text or fmt_compact(final) in text
     assert "vs sac, paired by seed" in text and "2/2" in text  # the ratio table leads
     assert text.index("paired by seed") < text.index("Training")
+
+
+# -- the warm start's scorecard ----------------------------------------------------------------
+
+def _phase_rows(explore: list[float], train: list[float]) -> list[dict[str, object]]:
+    phases = ["explore"] * len(explore) + ["train"] * len(train)
+    return [{"episode": i + 1, "phase": p, "reward": r}
+            for i, (p, r) in enumerate(zip(phases, explore + train, strict=True))]
+
+
+def test_switch_dip_is_the_worst_early_sac_episode_over_the_phase1_mean() -> None:
+    from hbrl.metrics import switch_dip
+
+    rows = _phase_rows([100.0, 300.0], [250.0, 90.0, 400.0, 500.0, 600.0, 10.0])
+    # Phase-1 mean 200; the first 5 SAC episodes' minimum is 90 (the 10 is episode 6)
+    assert switch_dip(rows) == pytest.approx(90.0 / 200.0)
+    assert switch_dip(rows, first=6) == pytest.approx(10.0 / 200.0)
+    assert switch_dip(_phase_rows([], [1.0, 2.0])) is None          # pure SAC: no switch
+    assert switch_dip(_phase_rows([5.0], [])) is None               # planner only
+    assert switch_dip(_phase_rows([-5.0], [1.0])) is None           # no positive Phase-1 mean
+
+
+def test_warmstart_scorecard_by_hand() -> None:
+    from hbrl.metrics import warmstart_scorecard
+
+    # seed 0: SAC climbs 10..40 (final = 40 over its last 20 episodes when all are 40 at the end)
+    sac = {0: _phase_rows([], [10.0, 20.0] + [40.0] * 20), 1: _phase_rows([], [5.0] * 22)}
+    warm = {0: _phase_rows([30.0, 30.0], [28.0, 50.0] + [60.0] * 18),
+            1: _phase_rows([10.0, 10.0], [1.0] * 20)}
+    demo = {0: _phase_rows([30.0] * 20, []), 1: _phase_rows([10.0] * 20, [])}
+    card = warmstart_scorecard(warm, sac, demo)
+    c0, c1 = card
+    assert c0["seed"] == 0 and c0["final"] == pytest.approx((28.0 + 50.0 + 60.0 * 18) / 20)
+    assert c0["sac_final"] == pytest.approx(40.0)
+    assert c0["log_ratio"] == pytest.approx(math.log(c0["final"] / 40.0))
+    assert c0["switch_dip"] == pytest.approx(28.0 / 30.0) and c0["no_dip"]
+    assert c0["above_demo"] and c0["no_collapse"]
+    # SAC first reaches its final 40 at episode 3; the warm start at episode 4 (Phase 1 counted)
+    assert c0["sac_needs"] == 3 and c0["warm_needs"] == 4
+    assert c0["speed_ratio"] == pytest.approx(4 / 3)
+    # seed 1: collapse (1 < 0.9 * 10), below the demonstrator, never reaches SAC's 5
+    assert c1["switch_dip"] == pytest.approx(0.1) and not c1["no_dip"]
+    assert not c1["above_demo"] and not c1["no_collapse"]
+    assert c1["sac_needs"] == 1 and c1["warm_needs"] is None and c1["speed_ratio"] is None

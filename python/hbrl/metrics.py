@@ -10,6 +10,8 @@ those of docs/report.md (per run) and docs/sweep.md (paired comparisons):
   %, the wins and the exact two-sided sign test.
 - `normalized_score`: ``(R - R_random) / (R_oracle - R_random)``.
 - `align_rows`: cut two runs' episodes to equal total or equal SAC (Phase-2) episodes.
+- `switch_dip`: the worst of the first SAC episodes after the switch, over the Phase-1 mean.
+- `warmstart_scorecard`: per seed, a warm start against pure SAC and its demonstrator alone.
 """
 
 from __future__ import annotations
@@ -46,7 +48,9 @@ __all__ = [
     "sac_target",
     "score_aggregates",
     "sign_test_p",
+    "switch_dip",
     "t_quantile",
+    "warmstart_scorecard",
 ]
 
 #: Episodes averaged for the final reward (the paper: "the last 20 episodes").
@@ -57,6 +61,8 @@ CONFIDENCE = 0.95
 #: ``total``: compare runs at equal total episodes (Phase 1 counts towards K, as in the paper);
 #: ``sac``: at equal Phase-2 (SAC) episodes.
 ALIGNMENTS = ("total", "sac")
+#: SAC episodes right after the switch that `switch_dip` looks at.
+SWITCH_EPISODES = 5
 Alignment = Literal["total", "sac"]
 
 
@@ -295,10 +301,73 @@ def run_metrics(rows: Sequence[dict[str, Any]], sac_target: float | None = None,
         "mean_var": _nanmean([r["mean_var"] for r in rows]),
         "belief_corr_final": _nanmean(learn_corr[-window:]),
         "wall_s_per_episode": _nanmean([r["wall_s"] for r in rows]),
+        "switch_dip": switch_dip(rows),
     }
     if sac_target is not None:
         out["episodes_to_sac_final"] = episodes_to_reach(ep, rew, sac_target, ph)
     return out
+
+
+def switch_dip(rows: Sequence[dict[str, Any]], first: int = SWITCH_EPISODES) -> float | None:
+    """The lowest return among the first ``first`` Phase-2 (``train``) episodes divided by the
+    mean return of the run's Phase-1 (``explore``) episodes: 1 means no dip at the switch from
+    the planner to the learner, 0.88 the paper's dip of about 12%. None for a run without both
+    phases or with a Phase-1 mean that is not positive."""
+    ph = [str(r["phase"]) for r in rows]
+    explore = [float(r["reward"]) for r, p in zip(rows, ph, strict=True) if p == "explore"]
+    train = [float(r["reward"]) for r, p in zip(rows, ph, strict=True) if p == "train"]
+    base = _nanmean(explore)
+    if base is None or base <= 0 or not train:
+        return None
+    return min(train[:first]) / base
+
+
+def warmstart_scorecard(warm: Mapping[int, Sequence[dict[str, Any]]],
+                        sac: Mapping[int, Sequence[dict[str, Any]]],
+                        demonstrator: Mapping[int, Sequence[dict[str, Any]]] | None = None, *,
+                        dip_floor: float = 0.9, first: int = SWITCH_EPISODES
+                        ) -> list[dict[str, Any]]:
+    """One row per seed that ``warm`` and ``sac`` share (metrics rows per seed) with what a warm
+    start must show on it:
+
+    - ``final``, ``sac_final``, ``log_ratio``: the final rewards and ``log(final / sac_final)``
+      (None unless both are positive);
+    - ``switch_dip`` (`switch_dip`) and ``no_dip``: ``switch_dip >= dip_floor``;
+    - ``demo_final`` (the demonstrator alone, e.g. ``lgcp`` with the same planner, same seed) and
+      ``above_demo``: ``final >= demo_final``; ``no_collapse`` = ``no_dip`` and ``above_demo``;
+    - ``sac_needs``: the first episode where pure SAC reaches its own final reward;
+      ``warm_needs``: the first episode (Phase 1 counted, as in the paper) where the warm start
+      reaches it (None if never); ``speed_ratio`` = ``warm_needs / sac_needs``.
+    """
+    out = []
+    for seed in sorted(set(warm) & set(sac)):
+        w, s = warm[seed], sac[seed]
+        fw, fs = _run_final(w), _run_final(s)
+        ep_s = [int(r["episode"]) for r in s]
+        rew_s = [float(r["reward"]) for r in s]
+        sac_needs = episodes_to_reach(ep_s, rew_s, fs, [str(r["phase"]) for r in s])
+        warm_needs = episodes_to_reach([int(r["episode"]) for r in w],
+                                       [float(r["reward"]) for r in w], fs,
+                                       [str(r["phase"]) for r in w])
+        dip = switch_dip(w, first)
+        demo = _run_final(demonstrator[seed]) if demonstrator and seed in demonstrator else None
+        no_dip = dip is not None and dip >= dip_floor
+        above = demo is None or fw >= demo
+        out.append({
+            "seed": seed, "final": fw, "sac_final": fs,
+            "log_ratio": math.log(fw / fs) if fw > 0 and fs > 0 else None,
+            "switch_dip": dip, "no_dip": no_dip, "demo_final": demo, "above_demo": above,
+            "no_collapse": no_dip and above, "sac_needs": sac_needs, "warm_needs": warm_needs,
+            "speed_ratio": (warm_needs / sac_needs if warm_needs is not None and sac_needs
+                            else None),
+        })
+    return out
+
+
+def _run_final(rows: Sequence[dict[str, Any]]) -> float:
+    """A run's final reward: the mean of its last `FINAL_WINDOW` learning episodes."""
+    use = learning_rows([str(r["phase"]) for r in rows])
+    return final_reward(np.asarray([float(r["reward"]) for r in rows])[use])
 
 
 def _nanmean(values: Any) -> float | None:

@@ -177,7 +177,7 @@ def run_sweep(
 
 AGG_METRICS = ("final_reward", "normalized_final_reward", "final_service", "final_overlap",
                "convergence_episode", "episodes_to_sac_final", "mean_var", "belief_corr_final",
-               "wall_s_per_episode")
+               "wall_s_per_episode", "switch_dip")
 #: The file in the sweep folder that caches the random and oracle planners' references.
 REFERENCES = "references.json"
 

@@ -235,7 +235,7 @@ _TABLE_METRICS: tuple[tuple[str, str, str], ...] = (
     ("episodes_to_sac_final", "ep. to SAC", "1"), ("convergence_episode", "conv. ep.", "1"),
     ("final_service", "final service", "reward"), ("final_overlap", "final overlap", "reward"),
     ("mean_var", "mean σ²", "3"), ("belief_corr_final", "corr (final)", "3"),
-    ("wall_s_per_episode", "s / episode", "3"),
+    ("wall_s_per_episode", "s / episode", "3"), ("switch_dip", "switch dip", "3"),
 )
 
 
