@@ -89,6 +89,18 @@ class MultiUAVEnv(gym.Env[Any, NDArray[np.float32]]):
         self._lo = self.grid.subregions[:, [0, 2]]  # (N, 2) xmin, ymin
         self._hi = self.grid.subregions[:, [1, 3]]  # (N, 2) xmax, ymax
         self._scale = np.array([cfg.Lx, cfg.Ly])
+        #: the whole step in one core call (backend "rust"); `_python_step` forces the NumPy path
+        self._core_step: Any = None
+        self._python_step = False
+        if cfg.backend == "rust":
+            from hbrl import _core
+
+            self._core_step = _core.EnvStep(
+                np.ascontiguousarray(self.grid.mask, dtype=bool), cfg.delta,
+                np.ascontiguousarray(self._lo, dtype=np.float64),
+                np.ascontiguousarray(self._hi, dtype=np.float64),
+                np.ascontiguousarray(self._region_flat, dtype=bool),
+                cfg.d_max, cfg.r_c, cfg.delta_t, cfg.overlap_penalty)
         self._scenario_seed: int | None = None
         self.demand: Demand | None = None
         if cfg.demand != "gaussian":  # a user's map: static, read (and checked) right away
@@ -136,7 +148,6 @@ class MultiUAVEnv(gym.Env[Any, NDArray[np.float32]]):
         self._seen = np.zeros(self._ncell, dtype=bool)
         self._seen_count = 0
         self._footprints: list[NDArray[np.int64]] = [np.zeros(0, np.int64)] * cfg.N
-        self._last_y = np.zeros(self.grid.shape)
         obs = self._obs()
         if self.render_mode == "human":
             self._render_human()
@@ -145,8 +156,59 @@ class MultiUAVEnv(gym.Env[Any, NDArray[np.float32]]):
     def step(
         self, action: NDArray[np.float32]
     ) -> tuple[Any, float, bool, bool, dict[str, Any]]:
+        cfg = self.cfg
+        a = np.ascontiguousarray(action, dtype=np.float64).reshape(cfg.N, 2)
+        if self._core_step is not None and not self._python_step:
+            service, explore, overlap, travel, n_multi, phi = self._step_core(a)
+        else:
+            service, explore, overlap, travel, n_multi = self._step_python(a)
+            phi = None
+        reward = cfg.w1 * service + cfg.w2 * explore - cfg.w3 * (overlap + travel)  # eq. (reward)
+        # 6. eq. (hotspot_drift), then the next state
+        assert self.demand is not None
+        self.demand.step(self.np_random)
+        terminated = self.t >= cfg.T - 1
+        self.t += 1
+        obs = self._obs(phi)
+        info = {
+            "service": service, "explore": explore, "overlap": overlap, "travel": travel,
+            "n_req": service, "coverage": self._seen_count / self._n_active,
+            "overlap_cells": n_multi,  # cells with m_c >= 2, whatever the penalty mode
+            "mean_var": self._phi[1],
+        }
+        if terminated:  # measured before any auto-reset of a vector env
+            info["belief_corr"] = self.belief_correlation()
+        if self.render_mode == "human":
+            self._render_human()
+        return obs, float(reward), bool(terminated), False, info
+
+    def _draw_counts(self, covered: NDArray[np.int64]) -> NDArray[np.int64]:
+        """Eq. (observation_model): one binomial count per covered cell (ascending flat indices),
+        from the env's generator; ``(len(covered),)`` int64."""
+        assert self.demand is not None
+        cfg = self.cfg
+        return self.np_random.binomial(cfg.n_s, cfg.pi_req * self.demand.rho_bar_at(covered))
+
+    def _step_core(self, a: NDArray[np.float64]) -> tuple[Any, ...]:
+        """Steps 1 to 5 and the coverage bookkeeping in one core call (`hbrl._core.EnvStep`):
+        the same equations and summation order as `_step_python`, the counts drawn by
+        `_draw_counts` between sensing and the belief step. Returns the reward terms, the
+        overlap cell count and the belief summary phi."""
+        old = np.ascontiguousarray(self.positions, dtype=np.float64)
+        pos, fps, covered, fields, terms, n_multi, fresh, fresh_any, phi = self._core_step.step(
+            self.belief._impl, old, a, self._visited, self._seen, self._draw_counts)
+        self.positions = pos
+        self._footprints = fps
+        self._last_step = (old, covered, *fields)  # for agent_reward_terms
+        self._visited_count += fresh
+        self._seen_count += fresh_any
+        return (*terms, n_multi, phi)
+
+    def _step_python(self, a: NDArray[np.float64]) -> tuple[float, float, float, float, int]:
+        """Steps 1 to 5 and the coverage bookkeeping in NumPy (the reference path; `backend =
+        "numpy"`). Returns the reward terms and the overlap cell count."""
         cfg, grid = self.cfg, self.grid
-        a = np.clip(np.asarray(action, dtype=np.float64).reshape(cfg.N, 2), -1.0, 1.0)
+        a = np.clip(a, -1.0, 1.0)
         if not np.isfinite(a).all():
             raise ValueError("action: must be finite")
         # 1. eqs. (action_mapping), (position_update): clip to the agent's subregion A_i
@@ -161,12 +223,10 @@ class MultiUAVEnv(gym.Env[Any, NDArray[np.float32]]):
         exposure = np.zeros(self._ncell, dtype=bool)
         exposure[covered] = True
         # 3. eq. (observation_model): one binomial count per covered cell
-        assert self.demand is not None
         y = np.zeros(self._ncell)
-        y[covered] = self.np_random.binomial(cfg.n_s, cfg.pi_req * self.demand.rho_bar_at(covered))
-        self._last_y = y.reshape(grid.shape)
+        y[covered] = self._draw_counts(covered)
         # 4. belief step (variance predict, Laplace/Newton, variance update)
-        var_pred, var_post = self.belief.step(self._last_y, exposure.reshape(grid.shape))
+        var_pred, var_post = self.belief.step(y.reshape(grid.shape), exposure.reshape(grid.shape))
         vp, vq = var_pred.ravel(), var_post.ravel()
         # 5. reward terms
         service = float(y[covered].sum())  # eqs. (total_requests), (service_reward)
@@ -179,8 +239,8 @@ class MultiUAVEnv(gym.Env[Any, NDArray[np.float32]]):
         else:
             overlap = 0.0
         travel = cfg.delta_t * float(np.linalg.norm(self.positions - old, axis=1).sum())
-        reward = cfg.w1 * service + cfg.w2 * explore - cfg.w3 * (overlap + travel)  # eq. (reward)
-        self._last_step = (old, vp, vq, m)  # for agent_reward_terms
+        # for agent_reward_terms: the fields at the covered cells
+        self._last_step = (old, covered, y[covered], vp[covered], vq[covered], m[covered])
         # coverage progress, eq. (coverage_progress): cells of G_i seen by agent i
         for i, fp in enumerate(fps):
             own = fp[self._region_flat[i, fp]]
@@ -190,32 +250,18 @@ class MultiUAVEnv(gym.Env[Any, NDArray[np.float32]]):
         fresh_any = covered[~self._seen[covered]]
         self._seen[fresh_any] = True
         self._seen_count += fresh_any.size
-        # 6. eq. (hotspot_drift), then the next state
-        self.demand.step(self.np_random)
-        terminated = self.t >= cfg.T - 1
-        self.t += 1
-        obs = self._obs()
-        info = {
-            "service": service, "explore": explore, "overlap": overlap, "travel": travel,
-            "n_req": service, "coverage": self._seen_count / self._n_active,
-            "overlap_cells": int(multi.size),  # cells with m_c >= 2, whatever the penalty mode
-            "mean_var": self._phi[1],
-        }
-        if terminated:  # measured before any auto-reset of a vector env
-            info["belief_corr"] = self.belief_correlation()
-        if self.render_mode == "human":
-            self._render_human()
-        return obs, float(reward), bool(terminated), False, info
+        return service, explore, overlap, travel, int(multi.size)
 
-    def _obs(self) -> Any:
+    def _obs(self, phi: tuple[float, float, float] | None = None) -> Any:
         """The observation in the configured mode (`hbrl.observation`), built on `state`."""
-        return self._observe(self, self._state())
+        return self._observe(self, self._state(phi))
 
-    def _state(self) -> NDArray[np.float32]:
-        """The paper's state, eq. (state_space): ``(3N + 4,)`` float32."""
+    def _state(self, phi: tuple[float, float, float] | None = None) -> NDArray[np.float32]:
+        """The paper's state, eq. (state_space): ``(3N + 4,)`` float32 (``phi``: the belief
+        summary if already computed, else the belief's)."""
         cfg = self.cfg
         pos = 2.0 * self.positions / self._scale - 1.0
-        phi = self._phi = self.belief.summary()
+        phi = self._phi = self.belief.summary() if phi is None else phi
         cov = self._visited_count / self._region_size if self.t > 0 else np.zeros(cfg.N)
         obs = np.concatenate([pos.ravel(), phi, cov, [self.t / cfg.T]]).astype(np.float32)
         return np.clip(obs, self.state_space.low, self.state_space.high)
@@ -249,8 +295,7 @@ class MultiUAVEnv(gym.Env[Any, NDArray[np.float32]]):
         out = {k: np.zeros(N) for k in INFO_TERMS}
         if self.t == 0 or not hasattr(self, "_last_step"):
             return out
-        old, vp, vq, m = self._last_step
-        y = self._last_y.ravel()
+        old, covered, y, vp, vq, m = self._last_step  # each field at the covered cells
         if cfg.overlap_penalty == "variance":  # eq. (overlap_penalty), per cell
             pen = np.where(m >= 2, 1.0 - vp / cfg.sigma2_max, 0.0)
         elif cfg.overlap_penalty == "fixed":
@@ -258,10 +303,11 @@ class MultiUAVEnv(gym.Env[Any, NDArray[np.float32]]):
         else:
             pen = np.zeros(m.size)
         for i, fp in enumerate(self._footprints):
-            share = 1.0 / m[fp]
-            out["service"][i] = float((y[fp] * share).sum())
-            out["explore"][i] = float(((vp[fp] - vq[fp]) * share).sum())
-            out["overlap"][i] = float((pen[fp] * share).sum())
+            j = np.searchsorted(covered, fp)  # fp is a subset of the (ascending) covered cells
+            share = 1.0 / m[j]
+            out["service"][i] = float((y[j] * share).sum())
+            out["explore"][i] = float(((vp[j] - vq[j]) * share).sum())
+            out["overlap"][i] = float((pen[j] * share).sum())
         out["travel"] = cfg.delta_t * np.linalg.norm(self.positions - old, axis=1)
         return out
 

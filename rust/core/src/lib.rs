@@ -5,6 +5,7 @@
 //! - [`belief`]: the LGCP belief and its step (Newton with PCG or Cholesky).
 //! - [`footprint`]: sensing footprints and coverage counts.
 //! - [`pathmi`]: PathMI path scores and actions.
+//! - [`step`]: the whole environment step around the belief step (movement, sensing, reward).
 //! - [`parallel`]: the crate-local thread pool and the fixed-chunk reduction rule.
 //! - [`simd`]: the run-time choice of the hot kernels' instruction set.
 //! - [`error`]: the error type.
@@ -17,6 +18,7 @@ pub mod grid;
 pub mod parallel;
 pub mod pathmi;
 pub mod simd;
+pub mod step;
 
 pub use belief::{
     log_posterior, log_posterior_gradient, Belief, BeliefParams, Likelihood, Solver, U_BOUND,
@@ -30,3 +32,4 @@ pub use pathmi::{
     best_direction, pathmi_actions, pathmi_scores, pathmi_service_actions, pathmi_service_scores,
     PathMiFields, PathMiParams, ServiceParams, DIRECTIONS, SERVICE_DIRECTIONS,
 };
+pub use step::{numpy_sum, EnvStep, OverlapPenalty, StepOutcome, StepParams};

@@ -9,10 +9,13 @@ use hbrl_core::{
     ServiceParams, Solver,
 };
 use numpy::ndarray::Array2;
-use numpy::{Element, IntoPyArray, PyArray1, PyArray2, PyReadonlyArray2, PyUntypedArrayMethods};
+use numpy::{
+    Element, IntoPyArray, PyArray1, PyArray2, PyReadonlyArray1, PyReadonlyArray2,
+    PyReadwriteArray1, PyReadwriteArray2, PyUntypedArrayMethods,
+};
 use pyo3::prelude::*;
 
-use errors::{arg_err, count, BindResult};
+use errors::{arg_err, count, BindResult, CoreErr};
 
 /// The values of a `(gy, gx)` C-contiguous array.
 fn grid_slice<'a, T: Element>(
@@ -629,6 +632,131 @@ fn footprint_cells<'py>(
         .collect())
 }
 
+/// What `EnvStep.step` returns (see `hbrl._core.pyi`).
+type EnvStepOut<'py> = (
+    Bound<'py, PyArray2<f64>>,
+    Vec<Bound<'py, PyArray1<i64>>>,
+    Bound<'py, PyArray1<i64>>,
+    (
+        Bound<'py, PyArray1<f64>>,
+        Bound<'py, PyArray1<f64>>,
+        Bound<'py, PyArray1<f64>>,
+        Bound<'py, PyArray1<i64>>,
+    ),
+    (f64, f64, f64, f64),
+    usize,
+    Vec<usize>,
+    usize,
+    (f64, f64, f64),
+);
+
+/// The sensing counts returned by the caller's `draw`: a 1-D int64 or float64 array.
+fn drawn_counts(drawn: &Bound<'_, PyAny>) -> BindResult<Vec<f64>> {
+    if let Ok(a) = drawn.extract::<PyReadonlyArray1<'_, f64>>() {
+        return Ok(a.as_array().iter().copied().collect());
+    }
+    if let Ok(a) = drawn.extract::<PyReadonlyArray1<'_, i64>>() {
+        return Ok(a.as_array().iter().map(|&v| v as f64).collect());
+    }
+    Err(arg_err("draw", "must return a 1-D int64 or float64 array"))
+}
+
+/// The whole env step around a `Belief`, in one call (see `hbrl._core.pyi`).
+#[pyclass(module = "hbrl._core", name = "EnvStep")]
+struct EnvStep {
+    inner: hbrl_core::EnvStep,
+}
+
+#[pymethods]
+impl EnvStep {
+    #[new]
+    #[pyo3(signature = (mask, delta, lo, hi, regions, d_max, r_c, delta_t, overlap_penalty))]
+    #[allow(clippy::too_many_arguments)]
+    fn new(
+        mask: PyReadonlyArray2<'_, bool>,
+        delta: f64,
+        lo: PyReadonlyArray2<'_, f64>,
+        hi: PyReadonlyArray2<'_, f64>,
+        regions: PyReadonlyArray2<'_, bool>,
+        d_max: f64,
+        r_c: f64,
+        delta_t: f64,
+        overlap_penalty: &str,
+    ) -> BindResult<Self> {
+        let shape = mask.shape();
+        let grid = Grid::new(shape[0], shape[1], delta, contiguous("mask", &mask)?)?;
+        let lo = rows::<2>("lo", &lo, None)?;
+        let hi = rows::<2>("hi", &hi, Some(lo.len()))?;
+        let regions = grid_slice("regions", &regions, lo.len(), grid.n_cells())?;
+        let params = hbrl_core::StepParams {
+            d_max,
+            r_c,
+            delta_t,
+            overlap: overlap_penalty.parse()?,
+        };
+        let inner = hbrl_core::EnvStep::new(grid, &lo, &hi, regions, params)?;
+        Ok(Self { inner })
+    }
+
+    /// One env step: part 1 (GIL released), `draw(covered)`, part 2 (GIL released).
+    #[allow(clippy::too_many_arguments)]
+    fn step<'py>(
+        &mut self,
+        py: Python<'py>,
+        belief: &Bound<'py, Belief>,
+        positions: PyReadonlyArray2<'py, f64>,
+        action: PyReadonlyArray2<'py, f64>,
+        mut visited: PyReadwriteArray2<'py, bool>,
+        mut seen: PyReadwriteArray1<'py, bool>,
+        draw: &Bound<'py, PyAny>,
+    ) -> PyResult<EnvStepOut<'py>> {
+        let n = self.inner.n_agents();
+        let pos = rows::<2>("positions", &positions, Some(n))?;
+        let act = rows::<2>("action", &action, Some(n))?;
+        let inner = &mut self.inner;
+        py.detach(|| inner.sense(&pos, &act)).map_err(CoreErr)?;
+        let covered: Vec<i64> = inner.covered().iter().map(|&k| k as i64).collect();
+        let covered = PyArray1::from_vec(py, covered);
+        let counts = drawn_counts(&draw.call1((covered.clone(),))?)?;
+        let mut b = belief.try_borrow_mut()?;
+        let core_belief = &mut b.inner;
+        let vis = visited
+            .as_slice_mut()
+            .map_err(|_| arg_err("visited", "must be a C-contiguous bool array"))?;
+        let sn = seen
+            .as_slice_mut()
+            .map_err(|_| arg_err("seen", "must be a C-contiguous bool array"))?;
+        let out = py
+            .detach(|| inner.update(core_belief, &counts, vis, sn))
+            .map_err(CoreErr)?;
+        let flat: Vec<f64> = inner.positions().iter().flatten().copied().collect();
+        let new_pos = to_grid_array(py, flat, n, 2)?;
+        let fps = inner
+            .footprints()
+            .iter()
+            .map(|fp| PyArray1::from_iter(py, fp.iter().map(|&k| k as i64)))
+            .collect();
+        let (vp, vq, m) = inner.covered_fields();
+        let fields = (
+            PyArray1::from_vec(py, counts),
+            PyArray1::from_vec(py, vp),
+            PyArray1::from_vec(py, vq),
+            PyArray1::from_iter(py, m.into_iter().map(i64::from)),
+        );
+        Ok((
+            new_pos,
+            fps,
+            covered,
+            fields,
+            (out.service, out.explore, out.overlap, out.travel),
+            out.overlap_cells,
+            out.fresh,
+            out.fresh_any,
+            out.summary,
+        ))
+    }
+}
+
 /// Sets the number of threads of the core's pool (`n >= 1`; results do not depend on it).
 #[pyfunction]
 fn set_num_threads(n: i64) -> BindResult<()> {
@@ -671,6 +799,7 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
     m.add("U_BOUND", hbrl_core::U_BOUND)?;
     m.add_class::<Belief>()?;
+    m.add_class::<EnvStep>()?;
     m.add_function(wrap_pyfunction!(pathmi_scores, m)?)?;
     m.add_function(wrap_pyfunction!(pathmi_actions, m)?)?;
     m.add_function(wrap_pyfunction!(pathmi_service_scores, m)?)?;
