@@ -5,12 +5,17 @@
     python benchmarks/bench_core.py --markdown      # print the table as Markdown (docs/benchmarks.md)
     python benchmarks/bench_core.py --clock thread  # CPU time of the calling thread (busy machine)
     python benchmarks/bench_core.py --levels        # the Rust rows once per instruction set
+    python benchmarks/bench_core.py --env           # the env-step rows only (and both step paths)
 
 Rows: one belief step (variance predict, 3 Newton x 8 PCG, variance update; 2 agents' footprints
 covered) at 50^2 ... 1000^2 cells with the paper's parameters; PathMI scores for 2 agents at L = 5
 (r_c = 5 cells); the full environment step at paper scale (demand drift, sensing, belief, reward,
 state), alone and with PathMI's decision. The ratio column is NumPy median / Rust median,
-measured in the same run. ``--clock thread`` times with the calling thread's CPU time
+measured in the same run. A second table times the two paths of the env step with the Rust
+belief: the whole step in one core call (`hbrl._core.EnvStep`, the default) and the NumPy-path
+step (`MultiUAVEnv._python_step`, the reference the first is tested against), interleaved in
+rounds so that both see the same load; ratio = NumPy-path median / one-call median.
+``--clock thread`` times with the calling thread's CPU time
 (`time.thread_time`), which a busy machine's other processes do not inflate by preemption; use it
 with one core thread (``HBRL_NUM_THREADS=1``), since other threads' time is not counted.
 """
@@ -40,8 +45,8 @@ PAPER = dict(tau=1.0, beta=0.2, n_newton=3, n_pcg=8, gamma_v=0.002, sigma2_min=0
 CLOCK: Callable[[], float] = time.perf_counter
 
 
-def median_time(fn: Callable[[], object], reps: int, warmup: int = 3) -> float:
-    """Median seconds per call of ``fn`` over ``reps`` calls after ``warmup`` calls."""
+def sample_times(fn: Callable[[], object], reps: int, warmup: int = 3) -> list[float]:
+    """Seconds of each of ``reps`` calls of ``fn`` after ``warmup`` calls."""
     for _ in range(warmup):
         fn()
     times = []
@@ -49,7 +54,12 @@ def median_time(fn: Callable[[], object], reps: int, warmup: int = 3) -> float:
         t0 = CLOCK()
         fn()
         times.append(CLOCK() - t0)
-    return statistics.median(times)
+    return times
+
+
+def median_time(fn: Callable[[], object], reps: int, warmup: int = 3) -> float:
+    """Median seconds per call of ``fn`` over ``reps`` calls after ``warmup`` calls."""
+    return statistics.median(sample_times(fn, reps, warmup))
 
 
 def cpu_name() -> str:
@@ -115,9 +125,12 @@ def service_case(n: int, backend: str, reps: int) -> float:
                                                      **kw, backend="numpy"), reps)
 
 
-def env_case(backend: str, reps: int, decide: bool = False) -> float:
-    """One env step at paper scale (random actions), or with PathMI's decision before it."""
+def env_stepper(backend: str, decide: bool = False,
+                python_step: bool = False) -> Callable[[], None]:
+    """One env step at paper scale per call (random actions, or PathMI's decision before it);
+    ``python_step`` forces the NumPy-path step (Rust backend only)."""
     env = MultiUAVEnv(EnvConfig.preset("paper", backend=backend))
+    env._python_step = python_step
     env.reset(seed=0)
     rng = np.random.default_rng(2)
     actions = rng.uniform(-1, 1, (10_000, 4)).astype(np.float32)
@@ -131,31 +144,52 @@ def env_case(backend: str, reps: int, decide: bool = False) -> float:
         if term:
             env.reset()
 
-    return median_time(one, reps, warmup=20)
+    return one
+
+
+def env_case(backend: str, reps: int, decide: bool = False) -> float:
+    """Median of one env step at paper scale (see `env_stepper`)."""
+    return median_time(env_stepper(backend, decide), reps, warmup=20)
+
+
+def env_paths(reps: int, decide: bool, rounds: int = 5) -> tuple[float, float]:
+    """Medians of the one-call step and the NumPy-path step (Rust belief), timed in alternating
+    rounds of ``reps / rounds`` steps each (after 20 warm-up steps of each)."""
+    one_call, python = env_stepper("rust", decide), env_stepper("rust", decide, python_step=True)
+    t_one: list[float] = []
+    t_py: list[float] = []
+    for r in range(rounds):
+        warm = 20 if r == 0 else 0
+        t_one += sample_times(one_call, reps // rounds, warmup=warm)
+        t_py += sample_times(python, reps // rounds, warmup=warm)
+    return statistics.median(t_one), statistics.median(t_py)
 
 
 def fmt(t: float) -> str:
     return f"{t * 1e6:.1f} us" if t < 1e-3 else f"{t * 1e3:.2f} ms"
 
 
-def rust_rows(sizes: list[int]) -> list[tuple[str, float]]:
-    """The Rust side of every row, in table order."""
+def rust_rows(sizes: list[int], env_only: bool = False) -> list[tuple[str, float]]:
+    """The Rust side of every row, in table order (``env_only``: the env-step rows alone)."""
     out = []
-    for n in sizes:
+    for n in [] if env_only else sizes:
         out.append((f"belief step {n}^2", belief_case(n, "rust", 200 if n <= 200 else
                                                       20 if n <= 500 else 7)))
-    for n in sizes[:3]:
+    for n in [] if env_only else sizes[:3]:
         out.append((f"PathMI N=2 L=5 {n}^2", pathmi_case(n, "rust", 500)))
-    out.append(("PathMI service + hover, 100^2", service_case(100, "rust", 500)))
+    if not env_only:
+        out.append(("PathMI service + hover, 100^2", service_case(100, "rust", 500)))
     out.append(("env step, paper scale", env_case("rust", 2000)))
     out.append(("env step + PathMI decision", env_case("rust", 1000, decide=True)))
     return out
 
 
-def numpy_rows(sizes: list[int]) -> list[float]:
-    out = [belief_case(n, "numpy", 30 if n <= 200 else 5 if n <= 500 else 3) for n in sizes]
-    out += [pathmi_case(n, "numpy", 5) for n in sizes[:3]]
-    out.append(service_case(100, "numpy", 5))
+def numpy_rows(sizes: list[int], env_only: bool = False) -> list[float]:
+    out: list[float] = []
+    if not env_only:
+        out += [belief_case(n, "numpy", 30 if n <= 200 else 5 if n <= 500 else 3) for n in sizes]
+        out += [pathmi_case(n, "numpy", 5) for n in sizes[:3]]
+        out.append(service_case(100, "numpy", 5))
     out.append(env_case("numpy", 300))
     out.append(env_case("numpy", 100, decide=True))
     return out
@@ -176,6 +210,7 @@ def main() -> None:
     ap.add_argument("--markdown", action="store_true")
     ap.add_argument("--clock", choices=("wall", "thread"), default="wall")
     ap.add_argument("--levels", action="store_true", help="time the Rust rows on every level")
+    ap.add_argument("--env", action="store_true", help="the env-step rows only")
     args = ap.parse_args()
     if args.clock == "thread":
         CLOCK = time.thread_time
@@ -185,9 +220,11 @@ def main() -> None:
     timed = {}
     for level in levels:
         _core.set_simd_level(level)
-        timed[level] = rust_rows(sizes)
+        timed[level] = rust_rows(sizes, args.env)
     _core.set_simd_level(best)
-    ref = numpy_rows(sizes)
+    ref = numpy_rows(sizes, args.env)
+    paths = [(name, *env_paths(reps, decide)) for name, reps, decide in (
+        ("env step, paper scale", 2000, False), ("env step + PathMI decision", 1000, True))]
     names = [name for name, _ in timed[best]]
     head = (f"CPU: {cpu_name()}; core instruction set: {best} (levels {', '.join(levels)}); "
             f"threads: {_core.num_threads()} (HBRL_NUM_THREADS="
@@ -212,6 +249,21 @@ def main() -> None:
             print(f"{name:32s} " + " ".join(f"{fmt(x):>12s}" for x in rs)
                   + f" {fmt(ref[k]):>12s} {ref[k] / r:>7.1f}x"
                   + f" {ns_per_cell_iteration(name, r):>10s}")
+    print_paths(paths, args.markdown)
+
+
+def print_paths(paths: list[tuple[str, float, float]], markdown: bool) -> None:
+    """The second table: one core call vs the NumPy-path step, both on the Rust belief."""
+    print()
+    if markdown:
+        print("| case | one core call | NumPy-path step | ratio |")
+        print("| --- | ---: | ---: | ---: |")
+        for name, one, py in paths:
+            print(f"| {name} | {fmt(one)} | {fmt(py)} | {py / one:.2f}x |")
+        return
+    print(f"{'case':32s} {'one call':>12s} {'NumPy path':>12s} {'ratio':>8s}")
+    for name, one, py in paths:
+        print(f"{name:32s} {fmt(one):>12s} {fmt(py):>12s} {py / one:>7.2f}x")
 
 
 if __name__ == "__main__":
