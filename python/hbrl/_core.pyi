@@ -9,9 +9,10 @@ Every invalid argument raises ``ValueError`` whose message starts with the argum
 (a wrong dtype or a non-array raises ``TypeError`` from the conversion); a numerical failure (a
 solver breakdown, a non-finite result) raises ``RuntimeError``. Non-C-contiguous arrays
 are rejected (use ``numpy.ascontiguousarray``). ``step``, ``pathmi_*`` and ``footprint_cells``
-release the GIL. Results are bit-identical for every thread count.
+release the GIL (``EnvStep.step`` around its two parts). Results are bit-identical for every thread count.
 """
 
+from collections.abc import Callable
 from typing import Final, Protocol
 
 import numpy as np
@@ -142,6 +143,66 @@ class Belief:
     @property
     def n_active(self) -> int:
         """Number of cells of G."""
+
+class EnvStep:
+    """The whole env step around a `Belief` in one call (`hbrl.env.MultiUAVEnv`, backend "rust").
+
+    ``mask``: ``(Gy, Gx)`` bool, G; ``delta``: cell size (m); ``lo``, ``hi``: ``(N, 2)`` float64,
+    each agent's subregion ``A_i`` as ``(xmin, ymin)`` and ``(xmax, ymax)`` (m, ``lo <= hi``);
+    ``regions``: ``(N, Gy * Gx)`` bool, each agent's own cells G_i; ``d_max`` (m, >= 0),
+    ``r_c`` (m, > 0), ``delta_t`` (>= 0); ``overlap_penalty``: ``"variance"``, ``"fixed"`` or
+    ``"none"``.
+    """
+
+    def __init__(
+        self,
+        mask: NDArray[np.bool_],
+        delta: float,
+        lo: NDArray[np.float64],
+        hi: NDArray[np.float64],
+        regions: NDArray[np.bool_],
+        d_max: float,
+        r_c: float,
+        delta_t: float,
+        overlap_penalty: str,
+    ) -> None: ...
+    def step(
+        self,
+        belief: Belief,
+        positions: NDArray[np.float64],
+        action: NDArray[np.float64],
+        visited: NDArray[np.bool_],
+        seen: NDArray[np.bool_],
+        draw: Callable[[NDArray[np.int64]], NDArray[np.int64] | NDArray[np.float64]],
+    ) -> tuple[
+        NDArray[np.float64],
+        list[NDArray[np.int64]],
+        NDArray[np.int64],
+        tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64], NDArray[np.int64]],
+        tuple[float, float, float, float],
+        int,
+        list[int],
+        int,
+        tuple[float, float, float],
+    ]:
+        """One env step from ``positions`` ``(N, 2)`` and the raw ``action`` ``(N, 2)`` (float64).
+
+        With the GIL released: actions clipped to [-1, 1] (NaN: ``ValueError("action: must be
+        finite")``), moves clipped to ``A_i``, footprints, overlap counts ``m_c``. Then
+        ``draw(covered)`` is called with the covered cells (ascending flat indices, int64) and
+        must return one count per cell (1-D int64 or float64). Then, GIL released again: the
+        belief step, the reward terms (sums over cells in ascending order, in NumPy's pairwise
+        order), the coverage marks ``visited`` ``(N, Gy * Gx)`` and ``seen`` ``(Gy * Gx,)``
+        (bool, updated in place) and the belief summary.
+
+        Returns ``(positions, footprints, covered, (y, var_pred, var_post, m), (service,
+        explore, overlap, travel), overlap_cells, fresh, fresh_any, summary)``: the new
+        positions ``(N, 2)``; per agent its footprint (int64 flat indices, ascending); the
+        covered cells; the counts, predicted and posterior variances and ``m_c`` at the covered
+        cells; the unscaled reward terms; the number of cells with ``m_c >= 2``; per agent the
+        cells of G_i seen for the first time, and those of G; ``(mean exp(u), mean var,
+        mean visits)`` over G after the step.
+        """
 
 def pathmi_scores(
     var: NDArray[np.float64],
