@@ -184,7 +184,7 @@ def test_resume_keeps_the_demo_buffer_and_continues_exactly(warm: Path, tmp_path
 # -- critics, temperature, observation spaces -----------------------------------------------------
 
 def test_policy_spec_by_observation_space_and_options() -> None:
-    t = plus().train
+    t = plus(critic_layer_norm=False).train
     box = spaces.Box(-1, 1, (10,), np.float32)
     dct = spaces.Dict({"state": box, "maps": spaces.Box(0, 1, (2, 8, 8), np.float32)})
     assert policy_spec(t, box) == ("MlpPolicy", {"net_arch": [64, 64]})
@@ -192,6 +192,11 @@ def test_policy_spec_by_observation_space_and_options() -> None:
     t2 = plus(critic_layer_norm=True, n_critics=3).train
     assert policy_spec(t2, box) == (LayerNormSACPolicy, {"net_arch": [64, 64], "n_critics": 3})
     assert policy_spec(t2, dct)[0] is LayerNormMultiInputPolicy
+    # "auto" (the default): hbrl_plus's LayerNorm critics, the paper's plain ones for hbrl
+    assert plus().train.critic_layer_norm == "auto"
+    assert policy_spec(plus().train, box)[0] is LayerNormSACPolicy
+    hbrl = plus().override({"train": {"method": "hbrl"}}).train
+    assert policy_spec(hbrl, box)[0] == "MlpPolicy"
 
 
 def test_layer_norm_critics_train_and_reload(warm: Path, tmp_path: Path) -> None:
@@ -324,7 +329,7 @@ def test_roll_in_flies_the_planner_for_the_first_h_steps(warm: Path, tmp_path: P
     ("ent_coef_init", "0", r"train\.ent_coef_init"),
     ("ent_coef_init", "warm", r"train\.ent_coef_init"),
     ("ent_coef_init", 0.1, r"train\.ent_coef_init: expected a string"),
-    ("critic_layer_norm", "yes", r"train\.critic_layer_norm: expected true or false"),
+    ("critic_layer_norm", "yes", r"train\.critic_layer_norm: expected true, false or \"auto\""),
     ("n_critics", 0, r"train\.n_critics: must be >= 1"),
     ("planner_in_loop", "always", r"train\.planner_in_loop: must be one of"),
     ("roll_in_steps", -1, r"train\.roll_in_steps: must be >= 0"),
@@ -357,6 +362,8 @@ def test_cli_train_hbrl_plus_small_end_to_end(tmp_path: Path) -> None:
     assert r.exit_code == 0, r.output
     cfg = Config.load(out / "config.toml")
     assert cfg.train.method == "hbrl_plus" and cfg.train.offline_updates == 100  # small preset
+    # the run writes the method's values of the "auto" fields: what ran
+    assert cfg.explore.planner == "pathmi_service" and cfg.train.critic_layer_norm is True
     rows = read_metrics(out / "metrics.csv")
     K_total, K_w = cfg.train.K, cfg.explore.K_w
     assert [r["phase"] for r in rows] == ["explore"] * K_w + ["train"] * (K_total - K_w)
@@ -378,10 +385,13 @@ def test_auto_planner_is_the_methods_demonstrator() -> None:
 
 
 def test_auto_explore_equals_an_explicit_pathmi_run() -> None:
-    """``auto`` is a name for PathMI under the paper's method: the same buffer arrays."""
+    """``auto`` is a name for PathMI under the paper's method: the same buffer arrays, and the
+    buffer records the resolved config."""
     cfg = Config.preset("small").override({"explore": {"K_w": 1}})
     a = explore(cfg, seed=4)
     b = explore(cfg.override({"explore": {"planner": "pathmi"}}), seed=4)
+    assert a.buffer.config == b.buffer.config and a.buffer.config.explore.planner == "pathmi"
+    assert a.buffer.config.train.critic_layer_norm is False
     assert np.array_equal(a.buffer.obs, b.buffer.obs)
     assert np.array_equal(a.buffer.actions, b.buffer.actions)
     assert np.array_equal(a.buffer.rewards, b.buffer.rewards)

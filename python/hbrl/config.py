@@ -328,7 +328,9 @@ class TrainConfig(_Section):
     torch_threads: int = 0  #: torch intra-op threads; 0: all cores (env steps and updates alternate)
     # SAC options of every SAC method (docs/training.md "hbrl_plus"); defaults: SB3's SAC as above
     ent_coef_init: str = "auto"  #: SB3's ent_coef: "auto" (init 1.0), "auto_<init>" or a number
-    critic_layer_norm: bool = False  #: LayerNorm after each hidden layer of the critics (RLPD)
+    #: LayerNorm after each hidden layer of the critics (RLPD); "auto": the method's default
+    #: (`hbrl.methods.Method.defaults`: on for hbrl_plus, as its ablation chose; off otherwise)
+    critic_layer_norm: bool | str = "auto"
     n_critics: int = 2  #: critics (Q networks); the target is the min over them
     # hbrl_plus only (docs/training.md "hbrl_plus"); the defaults are its documented base
     demo_ratio: float = 0.5  #: share of each minibatch from the never-evicted demo buffer (RLPD)
@@ -368,6 +370,8 @@ class TrainConfig(_Section):
                f"must be 'auto', 'auto_<value>' or a number, the value > 0, "
                f"got {self.ent_coef_init!r}")
         _check(s, "n_critics", self.n_critics >= 1, "must be >= 1")
+        _check(s, "critic_layer_norm", self.critic_layer_norm in (True, False, "auto"),
+               f'expected true, false or "auto", got {self.critic_layer_norm!r}')
         _check(s, "demo_ratio", 0 <= self.demo_ratio <= 1, "must be in [0, 1]")
         for name in ("demo_decay_episodes", "offline_updates", "roll_in_steps",
                      "roll_in_decay_episodes"):
@@ -416,12 +420,24 @@ class Config:
     @property
     def planner(self) -> str:
         """The Phase-1 planner that runs: ``explore.planner``, or with ``"auto"`` the method's
-        demonstrator (`hbrl.methods.Method.demonstrator`)."""
-        if self.explore.planner != "auto":
-            return self.explore.planner
-        from hbrl.methods import METHODS
+        (`hbrl.methods.method_default`: PathMI; pathmi_service for hbrl_plus)."""
+        from hbrl.methods import method_default
 
-        return METHODS[self.train.method].demonstrator
+        return str(method_default(self.train.method, "explore.planner", self.explore.planner))
+
+    def resolved(self) -> Config:
+        """This config with every ``"auto"`` field (`hbrl.methods.AUTO_FIELDS`) replaced by the
+        method's value: what a run writes as its config and runs with."""
+        from hbrl.methods import AUTO_FIELDS, method_default
+
+        values: dict[str, dict[str, Any]] = {}
+        for key in AUTO_FIELDS:
+            section, name = key.split(".")
+            current = getattr(getattr(self, section), name)
+            if isinstance(current, str) and current == "auto":
+                values.setdefault(section, {})[name] = method_default(self.train.method, key,
+                                                                     current)
+        return self.override(values) if values else self
 
     @classmethod
     def preset(cls, name: str = "paper") -> Config:
@@ -554,6 +570,10 @@ def _coerce(section: str, f: dataclasses.Field[Any], value: Any) -> Any:
     if kind == "bool":
         if not isinstance(value, bool):
             raise ConfigError(f"{name}: expected true or false, got {value!r}")
+        return value
+    if kind == "bool | str":  # a method-dependent switch: true, false or "auto"
+        if not (isinstance(value, bool) or value == "auto"):
+            raise ConfigError(f'{name}: expected true, false or "auto", got {value!r}')
         return value
     if f.name == "subregions":
         def number(x: Any) -> bool:

@@ -151,6 +151,7 @@ def explore(
     if episodes is not None and episodes != config.explore.K_w:
         raise ValueError(f"explore: episodes={episodes} differs from explore.K_w = "
                          f"{config.explore.K_w}; set explore.K_w in the config")
+    config = config.resolved()  # "auto" fields: the method's values (the buffer records them)
     K = config.explore.K_w
     env = MultiUAVEnv(config.env)
     plan = make_planner(config.planner, config=config.explore, seed=seed)

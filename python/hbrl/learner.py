@@ -204,8 +204,11 @@ def make_model(config: Config, vec_env: DummyVecEnv, *, seed: int, method: str |
     """SAC with the paper's Table: MLP ``hidden`` (256, 256) ReLU, lr 3e-4, buffer 10^4, batch 256,
     gamma 0.99, tau 0.005, automatic temperature (``ent_coef_init``) with target entropy -dim(A),
     one update per step, on the CPU; the method is ``method`` or ``config.train.method``."""
+    m = get_method(method or config.train.method)
+    if m.name != config.train.method:
+        config = config.override({"train": {"method": m.name}})
+    config = config.resolved()  # the method's values of the "auto" fields
     t = config.train
-    m = get_method(method or t.method)
     learning_starts, warmup = learning_start(config, m)
     policy, policy_kwargs = policy_spec(t, vec_env.observation_space)
     ibrl = m.plus and t.planner_in_loop == "q_select"

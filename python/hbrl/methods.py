@@ -18,12 +18,22 @@ in `METHODS` and, if it trains differently, its branch in `hbrl.training` (``lea
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from types import MappingProxyType
+from typing import Any
 
 __all__ = [
-    "METHODS", "METHOD_ORDER", "PLANNER_LABEL", "Method", "get_method", "method_names",
-    "resolve_method",
+    "AUTO_FIELDS", "METHODS", "METHOD_ORDER", "PLANNER_LABEL", "Method", "get_method",
+    "method_default", "method_names", "resolve_method",
 ]
+
+#: The fields whose default, ``"auto"``, means "the method's value", and that value for every
+#: method that does not set its own in `Method.defaults`: the paper's choices.
+AUTO_FIELDS: Mapping[str, Any] = MappingProxyType({
+    "explore.planner": "pathmi",
+    "train.critic_layer_norm": False,
+})
 
 
 @dataclass(frozen=True)
@@ -42,9 +52,9 @@ class Method:
     #: each minibatch, offline updates, the planner in the loop (the ``train.*`` options of
     #: docs/training.md "hbrl_plus"; its BC pre-training is ``train.bc_pretrain``)
     plus: bool = False
-    #: the Phase-1 planner when ``explore.planner = "auto"`` (the default); for hbrl_plus the
-    #: level its ablation chose (docs/results.md "Making the warm start pay")
-    demonstrator: str = "pathmi"
+    #: values of `AUTO_FIELDS` for this method (those left out keep the paper's); for hbrl_plus
+    #: the levels its ablation chose (docs/results.md "Making the warm start pay")
+    defaults: Mapping[str, Any] = field(default_factory=lambda: MappingProxyType({}))
     ablation: str = ""  #: label in the transfer-channel ablation figure ("" : not in it)
 
 
@@ -52,7 +62,9 @@ METHODS: dict[str, Method] = {m.name: m for m in (
     Method("hbrl", "HBRL", "#d62728", needs_buffer=True, seeds_replay=True,
            transfers_belief=True, ablation="HBRL\n(both)"),
     Method("hbrl_plus", "HBRL+", "#e377c2", needs_buffer=True, seeds_replay=True,
-           transfers_belief=True, bc=True, plus=True, demonstrator="pathmi_service"),
+           transfers_belief=True, bc=True, plus=True,
+           defaults=MappingProxyType({"explore.planner": "pathmi_service",
+                                      "train.critic_layer_norm": True})),
     Method("buffer_only", "SAC + buffer seeding", "#2ca02c", needs_buffer=True, seeds_replay=True,
            transfers_belief=False, ablation="buffer\nonly"),
     Method("belief_only", "SAC + belief transfer", "#9467bd", needs_buffer=True,
@@ -71,6 +83,15 @@ METHOD_ORDER: tuple[str, ...] = ("hbrl_plus", "hbrl", "buffer_only", "belief_onl
 
 #: The report's name and colour for the Phase-1 planner's own episodes.
 PLANNER_LABEL = ("PathMI planner", "#222222")
+
+
+def method_default(method: str, key: str, value: Any = "auto") -> Any:
+    """``value``, or when it is ``"auto"`` the value of the `AUTO_FIELDS` field ``key``
+    (``"section.field"``) for ``method``: its own `Method.defaults` entry, else the paper's."""
+    if not (isinstance(value, str) and value == "auto"):
+        return value
+    m = METHODS.get(method)
+    return m.defaults.get(key, AUTO_FIELDS[key]) if m is not None else AUTO_FIELDS[key]
 
 
 def method_names() -> tuple[str, ...]:

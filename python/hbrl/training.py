@@ -134,6 +134,7 @@ def _resolve(config: Config, seed: int, warm_start: Path | None
     """The run's resolved config (K_w, scenario seed) and its warm-start buffer; all input checks
     happen here, before anything is written."""
     m = get_method(config.train.method)
+    config = config.resolved()  # the method's values of the "auto" fields, written with the run
     buf = None
     if warm_start is not None and not m.needs_buffer:
         warnings.warn(f"method {m.name!r} uses no warm start; ignoring {warm_start}", stacklevel=3)

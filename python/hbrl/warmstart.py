@@ -30,6 +30,7 @@ from stable_baselines3.sac.policies import SACPolicy
 
 from hbrl.buffer import WarmStartBuffer
 from hbrl.config import Config, TrainConfig
+from hbrl.methods import method_default
 
 __all__ = [
     "BC_CLIP", "LayerNormCritic", "LayerNormMultiInputPolicy", "LayerNormSACPolicy", "actor_nll",
@@ -134,7 +135,7 @@ def policy_spec(train: TrainConfig, observation_space: spaces.Space) -> tuple[An
     kwargs: dict[str, Any] = {"net_arch": list(train.hidden)}
     if train.n_critics != 2:
         kwargs["n_critics"] = train.n_critics
-    if train.critic_layer_norm:
+    if method_default(train.method, "train.critic_layer_norm", train.critic_layer_norm):
         return (LayerNormMultiInputPolicy if is_dict else LayerNormSACPolicy), kwargs
     return ("MultiInputPolicy" if is_dict else "MlpPolicy"), kwargs
 
