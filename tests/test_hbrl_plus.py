@@ -184,7 +184,7 @@ def test_resume_keeps_the_demo_buffer_and_continues_exactly(warm: Path, tmp_path
 # -- critics, temperature, observation spaces -----------------------------------------------------
 
 def test_policy_spec_by_observation_space_and_options() -> None:
-    t = plus(critic_layer_norm=False).train
+    t = plus(critic_layer_norm=False, n_critics=2).train
     box = spaces.Box(-1, 1, (10,), np.float32)
     dct = spaces.Dict({"state": box, "maps": spaces.Box(0, 1, (2, 8, 8), np.float32)})
     assert policy_spec(t, box) == ("MlpPolicy", {"net_arch": [64, 64]})
@@ -194,9 +194,11 @@ def test_policy_spec_by_observation_space_and_options() -> None:
     assert policy_spec(t2, dct)[0] is LayerNormMultiInputPolicy
     # "auto" (the default): hbrl_plus's LayerNorm critics, the paper's plain ones for hbrl
     assert plus().train.critic_layer_norm == "auto"
-    assert policy_spec(plus().train, box)[0] is LayerNormSACPolicy
+    assert plus().train.n_critics == "auto"
+    assert policy_spec(plus().train, box) == (LayerNormSACPolicy,
+                                              {"net_arch": [64, 64], "n_critics": 10})
     hbrl = plus().override({"train": {"method": "hbrl"}}).train
-    assert policy_spec(hbrl, box)[0] == "MlpPolicy"
+    assert policy_spec(hbrl, box) == ("MlpPolicy", {"net_arch": [64, 64]})
 
 
 def test_layer_norm_critics_train_and_reload(warm: Path, tmp_path: Path) -> None:
@@ -331,6 +333,7 @@ def test_roll_in_flies_the_planner_for_the_first_h_steps(warm: Path, tmp_path: P
     ("ent_coef_init", 0.1, r"train\.ent_coef_init: expected a string"),
     ("critic_layer_norm", "yes", r"train\.critic_layer_norm: expected true, false or \"auto\""),
     ("n_critics", 0, r"train\.n_critics: must be >= 1"),
+    ("n_critics", "many", r"train\.n_critics: expected an integer or \"auto\""),
     ("planner_in_loop", "always", r"train\.planner_in_loop: must be one of"),
     ("roll_in_steps", -1, r"train\.roll_in_steps: must be >= 0"),
     ("roll_in_decay_episodes", -2, r"train\.roll_in_decay_episodes: must be >= 0"),
@@ -364,6 +367,7 @@ def test_cli_train_hbrl_plus_small_end_to_end(tmp_path: Path) -> None:
     assert cfg.train.method == "hbrl_plus" and cfg.train.offline_updates == 100  # small preset
     # the run writes the method's values of the "auto" fields: what ran
     assert cfg.explore.planner == "pathmi_service" and cfg.train.critic_layer_norm is True
+    assert cfg.train.n_critics == 10
     rows = read_metrics(out / "metrics.csv")
     K_total, K_w = cfg.train.K, cfg.explore.K_w
     assert [r["phase"] for r in rows] == ["explore"] * K_w + ["train"] * (K_total - K_w)

@@ -331,7 +331,9 @@ class TrainConfig(_Section):
     #: LayerNorm after each hidden layer of the critics (RLPD); "auto": the method's default
     #: (`hbrl.methods.Method.defaults`: on for hbrl_plus, as its ablation chose; off otherwise)
     critic_layer_norm: bool | str = "auto"
-    n_critics: int = 2  #: critics (Q networks); the target is the min over them
+    #: critics (Q networks), the target the min over them; "auto": the method's default (10 for
+    #: hbrl_plus, as its ablation chose; SB3's 2 otherwise)
+    n_critics: int | str = "auto"
     # hbrl_plus only (docs/training.md "hbrl_plus"); the defaults are its documented base
     demo_ratio: float = 0.5  #: share of each minibatch from the never-evicted demo buffer (RLPD)
     demo_decay_episodes: int = 0  #: SAC episodes over which demo_ratio decays to 0; 0: constant
@@ -369,7 +371,8 @@ class TrainConfig(_Section):
         _check(s, "ent_coef_init", _ent_coef_ok(self.ent_coef_init),
                f"must be 'auto', 'auto_<value>' or a number, the value > 0, "
                f"got {self.ent_coef_init!r}")
-        _check(s, "n_critics", self.n_critics >= 1, "must be >= 1")
+        _check(s, "n_critics", self.n_critics == "auto" or int(self.n_critics) >= 1,
+               'must be >= 1 (or "auto")')
         _check(s, "critic_layer_norm", self.critic_layer_norm in (True, False, "auto"),
                f'expected true, false or "auto", got {self.critic_layer_norm!r}')
         _check(s, "demo_ratio", 0 <= self.demo_ratio <= 1, "must be in [0, 1]")
@@ -542,6 +545,18 @@ def _ent_coef_ok(value: str) -> bool:
     return math.isfinite(x) and x > 0
 
 
+def _as_int(name: str, value: Any, alternative: str = "") -> int:
+    """``value`` as a 64-bit integer (a whole float is accepted), or ConfigError naming ``name``."""
+    if isinstance(value, bool) or not isinstance(value, int):
+        if isinstance(value, float) and value.is_integer():
+            value = int(value)
+        else:
+            raise ConfigError(f"{name}: expected an integer{alternative}, got {value!r}")
+    if not _is_int64(value):
+        raise ConfigError(f"{name}: {_short(value)} is beyond the 64-bit integer range")
+    return int(value)
+
+
 def _coerce(section: str, f: dataclasses.Field[Any], value: Any) -> Any:
     """Coerce TOML/keyword values to the field's declared type, or raise ConfigError."""
     name = _dotted(section, f.name)
@@ -555,14 +570,7 @@ def _coerce(section: str, f: dataclasses.Field[Any], value: Any) -> Any:
             raise ConfigError(f"{name}: must be finite, got {value!r}")
         return float(value)
     if kind == "int":
-        if isinstance(value, bool) or not isinstance(value, int):
-            if isinstance(value, float) and value.is_integer():
-                value = int(value)
-            else:
-                raise ConfigError(f"{name}: expected an integer, got {value!r}")
-        if not _is_int64(value):
-            raise ConfigError(f"{name}: {_short(value)} is beyond the 64-bit integer range")
-        return int(value)
+        return _as_int(name, value)
     if kind == "str":
         if not isinstance(value, str):
             raise ConfigError(f"{name}: expected a string, got {value!r}")
@@ -571,6 +579,8 @@ def _coerce(section: str, f: dataclasses.Field[Any], value: Any) -> Any:
         if not isinstance(value, bool):
             raise ConfigError(f"{name}: expected true or false, got {value!r}")
         return value
+    if kind == "int | str":  # a method-dependent count: an integer or "auto"
+        return value if value == "auto" else _as_int(name, value, ' or "auto"')
     if kind == "bool | str":  # a method-dependent switch: true, false or "auto"
         if not (isinstance(value, bool) or value == "auto"):
             raise ConfigError(f'{name}: expected true, false or "auto", got {value!r}')

@@ -33,6 +33,7 @@ __all__ = [
 AUTO_FIELDS: Mapping[str, Any] = MappingProxyType({
     "explore.planner": "pathmi",
     "train.critic_layer_norm": False,
+    "train.n_critics": 2,
 })
 
 
@@ -64,7 +65,8 @@ METHODS: dict[str, Method] = {m.name: m for m in (
     Method("hbrl_plus", "HBRL+", "#e377c2", needs_buffer=True, seeds_replay=True,
            transfers_belief=True, bc=True, plus=True,
            defaults=MappingProxyType({"explore.planner": "pathmi_service",
-                                      "train.critic_layer_norm": True})),
+                                      "train.critic_layer_norm": True,
+                                      "train.n_critics": 10})),
     Method("buffer_only", "SAC + buffer seeding", "#2ca02c", needs_buffer=True, seeds_replay=True,
            transfers_belief=False, ablation="buffer\nonly"),
     Method("belief_only", "SAC + belief transfer", "#9467bd", needs_buffer=True,

@@ -36,6 +36,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from hbrl.config import Config, ConfigError
+from hbrl.methods import method_default
 from hbrl.rundir import RunDir
 
 __all__ = ["COMMANDS", "ENV_VAR", "Estimate", "check_resources", "check_run_dirs", "check_sweep",
@@ -159,7 +160,7 @@ def _network_part(config: Config) -> Part:
         return sum((i + 1) * j for i, j in itertools.pairwise(dims))
 
     actor = mlp(o, 2 * a)  # mean and log-std
-    critics = int(getattr(t, "n_critics", 2)) * mlp(o + a, 1)
+    critics = int(method_default(t.method, "train.n_critics", t.n_critics)) * mlp(o + a, 1)
     params = actor + 2 * critics  # the critics and their targets
     activations = 6 * t.batch_size * (o + a + sum(widths)) * 4
     return Part("networks", 16 * params + activations,

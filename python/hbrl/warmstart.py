@@ -133,8 +133,9 @@ def policy_spec(train: TrainConfig, observation_space: spaces.Space) -> tuple[An
     ``train.critic_layer_norm``; ``n_critics`` only when it differs from SB3's 2."""
     is_dict = isinstance(observation_space, spaces.Dict)
     kwargs: dict[str, Any] = {"net_arch": list(train.hidden)}
-    if train.n_critics != 2:
-        kwargs["n_critics"] = train.n_critics
+    n_critics = int(method_default(train.method, "train.n_critics", train.n_critics))
+    if n_critics != 2:
+        kwargs["n_critics"] = n_critics
     if method_default(train.method, "train.critic_layer_norm", train.critic_layer_norm):
         return (LayerNormMultiInputPolicy if is_dict else LayerNormSACPolicy), kwargs
     return ("MultiInputPolicy" if is_dict else "MlpPolicy"), kwargs
