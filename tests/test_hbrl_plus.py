@@ -125,8 +125,8 @@ def test_demo_ratio_zero_seeds_the_ring_as_hbrl(warm: Path, tmp_path: Path) -> N
 
 def test_bc_then_seeding_then_offline_updates_then_online(warm: Path, tmp_path: Path) -> None:
     seen: list[int] = []
-    res = train(plus(planner_in_loop="off"), tmp_path / "r", warm_start=warm, seed=3,
-                on_episode=lambda r: seen.append(r["episode"]))
+    res = train(plus(planner_in_loop="off", bc_pretrain=True), tmp_path / "r", warm_start=warm,
+                seed=3, on_episode=lambda r: seen.append(r["episode"]))
     M = K_W * 50
     assert res.stats["warmup"] == [
         {"stage": "bc", "n_updates": 0, "ring": 0, "demo": 0, "env_steps": 0},

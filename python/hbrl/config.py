@@ -337,7 +337,8 @@ class TrainConfig(_Section):
     # hbrl_plus only (docs/training.md "hbrl_plus"); the defaults are its documented base
     demo_ratio: float = 0.5  #: share of each minibatch from the never-evicted demo buffer (RLPD)
     demo_decay_episodes: int = 0  #: SAC episodes over which demo_ratio decays to 0; 0: constant
-    bc_pretrain: bool = True  #: behaviour-cloning pre-training of the actor before SAC
+    #: behaviour-cloning pre-training of the actor before SAC (off: the ablation's choice)
+    bc_pretrain: bool = False
     offline_updates: int = 1000  #: SAC updates on the demonstrations before the first env step
     planner_in_loop: str = "q_select"  #: "off", "q_select" (IBRL) or "roll_in" (Jump-Start RL)
     roll_in_steps: int = 50  #: roll_in: steps the planner flies at the start of each episode
