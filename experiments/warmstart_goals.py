@@ -8,6 +8,8 @@ with the same planner), and checks, with `hbrl.metrics.warmstart_scorecard` on e
    t-interval (`hbrl.metrics.ratio_stats`), wins out of n and the sign test;
 2. no collapse after the switch: none of the first 5 SAC episodes below ``--dip-floor`` (0.9)
    times the run's own mean Phase-1 episode, and the final reward not below the demonstrator's;
+   As a yardstick the same dip is measured on the demonstrator flying alone: its episodes
+   K_w + 1 to K_w + 5 against its first K_w (``demo_dip``): the episodes' own spread;
 3. speed: the first episode (Phase 1 counted, as in the paper) that reaches pure SAC's final
    reward, over the episodes pure SAC itself needs; the geometric mean of the per-seed ratios with
    its interval, over the seeds where the warm start reaches it (the others are counted).
@@ -44,6 +46,20 @@ def runs_of(folder: Path, method: str) -> dict[int, list[dict[str, Any]]]:
     return out
 
 
+def demo_dips(card: list[dict[str, Any]], warm: dict[int, list[dict[str, Any]]],
+              demo: dict[int, list[dict[str, Any]]], first: int = 5) -> None:
+    """Add ``demo_dip`` to each row: the demonstrator-alone run's episodes K_w + 1 to
+    K_w + ``first`` (its lowest) over the mean of its first K_w, K_w the warm run's Phase 1."""
+    for c in card:
+        rows = demo.get(c["seed"])
+        k_w = sum(r["phase"] == "explore" for r in warm[c["seed"]])
+        c["demo_dip"] = None
+        if rows is not None and k_w and len(rows) >= k_w + first:
+            base = sum(float(r["reward"]) for r in rows[:k_w]) / k_w
+            if base > 0:
+                c["demo_dip"] = min(float(r["reward"]) for r in rows[k_w:k_w + first]) / base
+
+
 def summarise(card: list[dict[str, Any]], dip_floor: float) -> list[str]:
     """The Markdown lines of the three goals over the scorecard's seeds."""
     n = len(card)
@@ -65,6 +81,11 @@ def summarise(card: list[dict[str, Any]], dip_floor: float) -> list[str]:
               else "")
         speed_txt = f"{back(s.mean):.2f}x{ci} over {s.n} seeds; {never} never reach it"
     median_dip = f"{dips[len(dips) // 2]:.2f}" if dips else "-"
+    ddips = sorted(c["demo_dip"] for c in card if c.get("demo_dip") is not None)
+    demo_line = [] if not ddips else [
+        f"| yardstick: the demonstrator alone, same dip | no dip on "
+        f"{sum(d >= dip_floor for d in ddips)}/{len(ddips)}, median dip "
+        f"{ddips[len(ddips) // 2]:.2f} | - |"]
     return [
         f"| final reward vs `sac` (geometric mean) | {r['ratio_pct']:+.1f}% "
         f"[{r['ratio_ci_low_pct']:+.1f}, {r['ratio_ci_high_pct']:+.1f}], {r['wins']}/{n} above, "
@@ -72,6 +93,7 @@ def summarise(card: list[dict[str, Any]], dip_floor: float) -> list[str]:
         f"| no collapse (dip >= {dip_floor:g} and final >= demonstrator's) | {ok}/{n} "
         f"(no dip {no_dip}/{n}, median dip {median_dip}; above demonstrator {above}/{n}) | "
         f">= {math.ceil(0.9 * n)}/{n} |",
+        *demo_line,
         f"| episodes to `sac`'s final / `sac`'s own | {speed_txt} | <= 0.60x |",
     ]
 
@@ -95,6 +117,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
     card = warmstart_scorecard(warm, sac, demo or None, dip_floor=a.dip_floor)
+    demo_dips(card, warm, demo)
     if not card:
         print(f"error: {a.folder}: no seed has both {a.method}-seed<k>.csv and "
               f"{a.sac}-seed<k>.csv", file=sys.stderr)

@@ -58,6 +58,9 @@ def test_goals_of_a_folder(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -
     # SAC reaches its final at episode 3; the warm start at episode 4 (Phase 1 counted)
     assert rows[0]["sac_needs"] == "3" and rows[0]["warm_needs"] == "4"
     assert rows[2]["warm_needs"] == ""  # never reaches SAC's 200
+    # the demonstrator alone flies 110 in every episode: no dip of its own
+    assert [float(r["demo_dip"]) for r in rows] == [1.0, 1.0, 1.0]
+    assert "no dip on 3/3, median dip 1.00" in text
 
 
 def test_bad_input_one_line_exit_2(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
