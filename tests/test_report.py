@@ -437,3 +437,25 @@ def test_paired_comparison_leads_the_report(report: tuple[Path, dict[str, Any]])
         assert m["normalized_final_reward"] == pytest.approx(
             (m["final_reward"] - m["reference_random"])
             / (m["reference_oracle"] - m["reference_random"]))
+
+
+def test_planner_only_runs_are_labelled_with_their_planner() -> None:
+    from hbrl.evaluation import Run, assign_labels
+    from hbrl.figures import display_name
+
+    def run(method: str, seed: int, planner: str) -> Run:
+        return Run(Path(f"/x/{method}-{planner}-{seed}"), method, seed, "complete", 4, 2, None, [],
+                   fields={"explore.planner": planner})
+
+    runs = [run("lgcp", 0, "pathmi_service"), run("lgcp", 1, "pathmi_service"),
+            run("hbrl", 0, "pathmi")]
+    assign_labels(runs)
+    assert [r.label for r in runs] == ["lgcp [planner=pathmi_service]"] * 2 + ["hbrl"]
+    assert display_name(runs[0].label) == "Pure LGCP (pathmi_service)"
+    plain = [run("lgcp", 0, "pathmi")]
+    assign_labels(plain)
+    assert plain[0].label == "lgcp" and display_name("lgcp") == "Pure LGCP (PathMI)"
+    grid = [run("lgcp", 0, "ucb"), run("lgcp", 0, "random")]  # a planner grid: one label each
+    assign_labels(grid)
+    assert [display_name(r.label) for r in grid] == ["Pure LGCP (ucb)", "Pure LGCP (random)"]
+    assert display_name("lgcp [planner=ucb, T=100]") == "Pure LGCP (ucb) [T=100]"

@@ -169,8 +169,13 @@ def assign_labels(runs: list[Run]) -> None:
         group = [r for r in runs if r.method == method]
         keys = sorted({k for r in group for k in r.fields})
         varying = [k for k in keys if len({r.fields.get(k) for r in group}) > 1]
+        planner_only = method in METHODS and not METHODS[method].learns
         for r in group:
             parts = [f"{k.split('.', 1)[-1]}={r.fields.get(k, '?')}" for k in varying]
+            planner = r.fields.get("explore.planner")
+            if planner_only and "explore.planner" not in varying and planner not in (
+                    None, "pathmi", "auto"):  # a planner-only run names a planner not PathMI
+                parts.append(f"planner={planner}")
             r.label = method + (f" [{', '.join(parts)}]" if parts else "")
 
 

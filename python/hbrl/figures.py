@@ -40,6 +40,12 @@ def display_name(label: str) -> str:
     """A group label with the method's report name: ``hbrl [K_w=20]`` -> ``HBRL [K_w=20]``."""
     m, _, rest = label.partition(" ")
     name = METHODS[m].label if m in METHODS else (PLANNER_LABEL[0] if m == "pathmi" else m)
+    parts = rest.strip("[]").split(", ") if rest else []
+    planner = [x.split("=", 1)[1] for x in parts if x.startswith("planner=")]
+    if m in METHODS and not METHODS[m].learns and planner:  # "lgcp [planner=ucb]": Pure LGCP (ucb)
+        name = f"{name.split(' (')[0]} ({planner[0]})"
+        parts = [x for x in parts if not x.startswith("planner=")]
+        rest = f"[{', '.join(parts)}]" if parts else ""
     return name + (f" {rest}" if rest else "")
 
 
