@@ -32,11 +32,10 @@ from hbrl.io import read_metrics
 from hbrl.metrics import (
     ALIGNMENTS,
     align_rows,
-    final_reward,
-    learning_rows,
     mean_ci,
     paired_stats,
     ratio_stats,
+    run_final_reward,
     run_metrics,
     sac_target,
 )
@@ -122,8 +121,7 @@ def _metric(run: Run, rows: list[dict[str, Any]], sac: Run | None, align: str,
     the same point and seed cut the same way, else SAC's mean at that point (as the sweep)."""
     if sac is not None:
         srows = align_rows(rows, sac.rows, align)[1]  # type: ignore[arg-type]  # rows of read_metrics
-        use = learning_rows([r["phase"] for r in srows])
-        target = final_reward([r["reward"] for r, u in zip(srows, use, strict=True) if u])
+        target = run_final_reward(srows)
     else:
         target = sac_target(sac_finals, run.seed)[0]
     v = run_metrics(rows, target).get(metric)
@@ -134,9 +132,7 @@ def _sac_finals(runs: Sequence[Run], point: tuple[tuple[str, str], ...]) -> dict
     out = {}
     for r in runs:
         if r.method == "sac" and r.point == point:
-            use = learning_rows([x["phase"] for x in r.rows])
-            out[r.seed] = final_reward([x["reward"] for x, u in zip(r.rows, use, strict=True)
-                                        if u])
+            out[r.seed] = run_final_reward(r.rows)
     return out
 
 

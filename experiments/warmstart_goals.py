@@ -25,39 +25,32 @@ from __future__ import annotations
 import argparse
 import csv
 import math
-import re
 import sys
 from pathlib import Path
 from typing import Any
 
-from hbrl.io import read_metrics
-from hbrl.metrics import mean_ci, ratio_stats, warmstart_scorecard
-
-NAME = re.compile(r"^(?P<method>[A-Za-z_]+)-seed(?P<seed>\d+)\.csv$")
+from hbrl.evaluation import load_exported
+from hbrl.metrics import SWITCH_EPISODES, mean_ci, ratio_stats, switch_dip, warmstart_scorecard
 
 
 def runs_of(folder: Path, method: str) -> dict[int, list[dict[str, Any]]]:
-    """``seed -> metrics rows`` of ``<method>-seed<k>.csv`` in ``folder``."""
-    out = {}
-    for p in sorted(folder.glob(f"{method}-seed*.csv")):
-        m = NAME.match(p.name)
-        if m and m["method"] == method:
-            out[int(m["seed"])] = read_metrics(p)
-    return out
+    """``seed -> metrics rows`` of the ``<method>-seed<k>.csv`` runs in ``folder``
+    (`hbrl.evaluation.load_exported`; runs of a grid point, with fields in the name, are not
+    read)."""
+    runs = (load_exported(p) for p in sorted(folder.glob(f"{method}-seed*.csv")))
+    return {r.seed: r.rows for r in runs if r.method == method and not r.fields}
 
 
 def demo_dips(card: list[dict[str, Any]], warm: dict[int, list[dict[str, Any]]],
-              demo: dict[int, list[dict[str, Any]]], first: int = 5) -> None:
-    """Add ``demo_dip`` to each row: the demonstrator-alone run's episodes K_w + 1 to
-    K_w + ``first`` (its lowest) over the mean of its first K_w, K_w the warm run's Phase 1."""
+              demo: dict[int, list[dict[str, Any]]], first: int = SWITCH_EPISODES) -> None:
+    """Add ``demo_dip`` to each row: `switch_dip` of the demonstrator-alone run with its first
+    K_w episodes taken as Phase 1 and the rest as Phase 2, K_w the warm run's Phase 1."""
     for c in card:
         rows = demo.get(c["seed"])
         k_w = sum(r["phase"] == "explore" for r in warm[c["seed"]])
-        c["demo_dip"] = None
-        if rows is not None and k_w and len(rows) >= k_w + first:
-            base = sum(float(r["reward"]) for r in rows[:k_w]) / k_w
-            if base > 0:
-                c["demo_dip"] = min(float(r["reward"]) for r in rows[k_w:k_w + first]) / base
+        c["demo_dip"] = None if rows is None or not k_w or len(rows) < k_w + first else \
+            switch_dip([{**r, "phase": "explore" if i < k_w else "train"}
+                        for i, r in enumerate(rows)], first)
 
 
 def summarise(card: list[dict[str, Any]], dip_floor: float) -> list[str]:
@@ -113,7 +106,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         warm, sac = runs_of(a.folder, a.method), runs_of(a.folder, a.sac)
         demo = runs_of(a.folder, a.demonstrator)
-    except ValueError as e:
+    except ValueError as e:  # a bad file name or metrics file (ReportError is one)
         print(f"error: {e}", file=sys.stderr)
         return 2
     card = warmstart_scorecard(warm, sac, demo or None, dip_floor=a.dip_floor)

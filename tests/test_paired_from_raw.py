@@ -4,14 +4,13 @@ takes from `hbrl.metrics`, its agreement with the sweep's committed paired.csv, 
 from __future__ import annotations
 
 import csv
-import importlib.util
 import math
-import sys
 from pathlib import Path
 from typing import Any
 
 import pytest
 
+from conftest import load_script
 from hbrl.io import write_metrics
 from hbrl.metrics import final_reward, paired_stats, ratio_stats
 
@@ -19,17 +18,7 @@ ROOT = Path(__file__).resolve().parents[1]
 RAW = ROOT / "docs" / "results" / "raw"
 
 
-def _load():
-    spec = importlib.util.spec_from_file_location("paired_from_raw",
-                                                  ROOT / "experiments" / "paired_from_raw.py")
-    assert spec is not None and spec.loader is not None
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules["paired_from_raw"] = mod
-    spec.loader.exec_module(mod)
-    return mod
-
-
-pfr = _load()
+pfr = load_script("paired_from_raw")
 
 
 def _rows(rewards: list[float], phase: str = "train") -> list[dict[str, Any]]:

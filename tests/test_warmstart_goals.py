@@ -4,30 +4,15 @@ per-seed CSV, and bad input (one line, exit 2)."""
 from __future__ import annotations
 
 import csv
-import importlib.util
 import math
-import sys
 from pathlib import Path
-from typing import Any
 
 import pytest
 
+from conftest import load_script
 from hbrl.io import write_metrics
 
-ROOT = Path(__file__).resolve().parents[1]
-
-
-def _load() -> Any:
-    spec = importlib.util.spec_from_file_location("warmstart_goals",
-                                                  ROOT / "experiments" / "warmstart_goals.py")
-    assert spec is not None and spec.loader is not None
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules["warmstart_goals"] = mod
-    spec.loader.exec_module(mod)
-    return mod
-
-
-goals = _load()
+goals = load_script("warmstart_goals")
 
 
 def _write(path: Path, explore: list[float], train: list[float]) -> None:

@@ -154,6 +154,12 @@ def _main(
 
 PresetOpt = Annotated[str | None, typer.Option(
     "--preset", help=f"Base preset: {', '.join(PRESETS)} (default: the config file's, else paper).")]
+AlignOpt = Annotated[str, typer.Option(
+    "--align", help="Paired comparisons at equal total episodes (total) or equal SAC episodes "
+    "(sac).")]
+ReferenceEpisodesOpt = Annotated[int, typer.Option(
+    "--reference-episodes", min=0, help="Episodes of the random and oracle planners per seed for "
+    "the normalised score (0: none); a sweep caches them in its folder.")]
 ConfigOpt = Annotated[Path | None, typer.Option(
     "--config", help="TOML file overriding preset fields, sections [env] [explore] [train].")]
 SEED_MAX = 2**32 - 1  #: SB3 and NumPy seeds are 32-bit
@@ -360,12 +366,8 @@ def evaluate(
         "--episodes", min=0, help="Evaluation episodes per run (0: training metrics only).")] = 5,
     seed: Annotated[int, typer.Option("--seed", min=0, max=SEED_MAX,
                                       help="First evaluation seed.")] = 10_000,
-    align: Annotated[str, typer.Option(
-        "--align", help="Paired comparisons at equal total episodes (total) or equal SAC "
-        "episodes (sac).")] = "total",
-    reference_episodes: Annotated[int, typer.Option(
-        "--reference-episodes", min=0, help="Episodes of the random and oracle planners per seed "
-        "for the normalised score (0: none).")] = 20,
+    align: AlignOpt = "total",
+    reference_episodes: ReferenceEpisodesOpt = 20,
 ) -> None:
     """Evaluate trained runs and the pure LGCP planner on the same seeds; optionally report."""
     with _errors():
@@ -423,12 +425,8 @@ def sweep(
     export_dir: Annotated[Path | None, typer.Option(
         "--export", help="Copy each finished run's metrics CSV (readable names), summary.csv, "
         "paired.csv and the report's figures to this folder.")] = None,
-    align: Annotated[str, typer.Option(
-        "--align", help="Paired comparisons at equal total episodes (total) or equal SAC "
-        "episodes (sac).")] = "total",
-    reference_episodes: Annotated[int, typer.Option(
-        "--reference-episodes", min=0, help="Episodes of the random and oracle planners per seed "
-        "for the normalised score, cached in the sweep folder (0: none).")] = 20,
+    align: AlignOpt = "total",
+    reference_episodes: ReferenceEpisodesOpt = 20,
 ) -> None:
     """Run an experiment grid (methods x overrides x seeds), skip finished runs, aggregate."""
     with _errors():

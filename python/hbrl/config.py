@@ -374,8 +374,6 @@ class TrainConfig(_Section):
                f"got {self.ent_coef_init!r}")
         _check(s, "n_critics", self.n_critics == "auto" or int(self.n_critics) >= 1,
                'must be >= 1 (or "auto")')
-        _check(s, "critic_layer_norm", self.critic_layer_norm in (True, False, "auto"),
-               f'expected true, false or "auto", got {self.critic_layer_norm!r}')
         _check(s, "demo_ratio", 0 <= self.demo_ratio <= 1, "must be in [0, 1]")
         for name in ("demo_decay_episodes", "offline_updates", "roll_in_steps",
                      "roll_in_decay_episodes"):

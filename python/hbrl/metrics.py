@@ -44,6 +44,7 @@ __all__ = [
     "performance_profiles",
     "ratio_stats",
     "reach_threshold",
+    "run_final_reward",
     "run_metrics",
     "sac_target",
     "score_aggregates",
@@ -342,7 +343,7 @@ def warmstart_scorecard(warm: Mapping[int, Sequence[dict[str, Any]]],
     out = []
     for seed in sorted(set(warm) & set(sac)):
         w, s = warm[seed], sac[seed]
-        fw, fs = _run_final(w), _run_final(s)
+        fw, fs = run_final_reward(w), run_final_reward(s)
         ep_s = [int(r["episode"]) for r in s]
         rew_s = [float(r["reward"]) for r in s]
         sac_needs = episodes_to_reach(ep_s, rew_s, fs, [str(r["phase"]) for r in s])
@@ -350,7 +351,8 @@ def warmstart_scorecard(warm: Mapping[int, Sequence[dict[str, Any]]],
                                        [float(r["reward"]) for r in w], fs,
                                        [str(r["phase"]) for r in w])
         dip = switch_dip(w, first)
-        demo = _run_final(demonstrator[seed]) if demonstrator and seed in demonstrator else None
+        demo = (run_final_reward(demonstrator[seed]) if demonstrator and seed in demonstrator
+                else None)
         no_dip = dip is not None and dip >= dip_floor
         above = demo is None or fw >= demo
         out.append({
@@ -364,8 +366,9 @@ def warmstart_scorecard(warm: Mapping[int, Sequence[dict[str, Any]]],
     return out
 
 
-def _run_final(rows: Sequence[dict[str, Any]]) -> float:
-    """A run's final reward: the mean of its last `FINAL_WINDOW` learning episodes."""
+def run_final_reward(rows: Sequence[dict[str, Any]]) -> float:
+    """A run's final reward from its metrics rows: `final_reward` of its learning episodes
+    (`learning_rows`: the Phase-2 ones, or all of a planner-only run)."""
     use = learning_rows([str(r["phase"]) for r in rows])
     return final_reward(np.asarray([float(r["reward"]) for r in rows])[use])
 

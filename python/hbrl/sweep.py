@@ -229,14 +229,12 @@ def _metrics(rows: list[dict[str, Any]], target: float | None,
 
 def _sac_finals(done: list[Finished]) -> dict[str, dict[int, float]]:
     """Pure SAC's final reward per grid point and seed."""
-    from hbrl.metrics import final_reward, learning_rows
+    from hbrl.metrics import run_final_reward
 
     out: dict[str, dict[int, float]] = {}
     for f in done:
         if f.spec.method == "sac":
-            use = learning_rows([r["phase"] for r in f.rows])
-            out.setdefault(f.key, {})[f.spec.seed] = final_reward(
-                [r["reward"] for r, u in zip(f.rows, use, strict=True) if u])
+            out.setdefault(f.key, {})[f.spec.seed] = run_final_reward(f.rows)
     return out
 
 
