@@ -5,6 +5,7 @@ config's checks, on the small preset."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 from pathlib import Path
@@ -36,6 +37,8 @@ from hbrl.warmstart import (
     LayerNormMultiInputPolicy,
     LayerNormSACPolicy,
     demo_ratio_at,
+    map_extractor,
+    policy_class,
     policy_spec,
     q_select,
     roll_in_steps,
@@ -201,6 +204,45 @@ def test_policy_spec_by_observation_space_and_options() -> None:
     assert policy_spec(hbrl, box) == ("MlpPolicy", {"net_arch": [64, 64]})
 
 
+def test_map_extractor_cnn_where_the_maps_fit() -> None:
+    """"auto" runs SB3's NatureCNN on maps of at least 36 x 36 and flattens smaller ones; the CNN
+    feeds every Q head of the critic (one extractor), the flattened map gives each its own layer."""
+    t = plus(critic_layer_norm=False, n_critics=3).train
+    state = spaces.Box(-1, 1, (10,), np.float32)
+    big = spaces.Dict({"state": state, "maps": spaces.Box(0, 1, (3, 50, 50), np.float32)})
+    small = spaces.Dict({"state": state, "maps": spaces.Box(0, 1, (3, 20, 20), np.float32)})
+    assert map_extractor(t, big) == "cnn" and map_extractor(t, small) == "flatten"
+    assert policy_spec(t, big)[1] == {"net_arch": [64, 64], "n_critics": 3,
+                                      "normalize_images": False}
+    assert "normalize_images" not in policy_spec(t, small)[1]
+    flat = dataclasses.replace(t, map_extractor="flatten")
+    assert map_extractor(flat, big) == "flatten" and "normalize_images" not in policy_spec(flat, big)[1]
+    for extractor, conv in (("cnn", True), ("flatten", False)):
+        tt = dataclasses.replace(t, map_extractor=extractor)
+        policy, kwargs = policy_spec(tt, big)
+        net = policy_class(policy)(big, spaces.Box(-1, 1, (4,), np.float32), lambda _: 1e-3,
+                                   **kwargs)
+        convs = [m for m in net.critic.modules() if isinstance(m, th.nn.Conv2d)]
+        assert bool(convs) == conv
+        first = [q[0].in_features for q in net.critic.q_networks]
+        assert first == [(256 if conv else 3 * 50 * 50) + 10 + 4] * 3  # CombinedExtractor: 256
+
+
+def test_map_extractor_cnn_on_too_small_maps_is_a_config_error(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match=r"train\.map_extractor: .*20 x 20"):
+        plus(map_extractor="cnn").override({"env": {"observation": "map"}})
+    plus(map_extractor="cnn")  # a "state" run does not read maps: no check
+    from hbrl.cli import app
+
+    cfg_file = tmp_path / "bad.toml"
+    cfg_file.write_text('preset = "small"\n[env]\nobservation = "map"\n'
+                        '[train]\nmap_extractor = "cnn"\n')
+    r = CliRunner().invoke(app, ["train", "--method", "hbrl_plus", "--config", str(cfg_file),
+                                 "--out", str(tmp_path / "run")])
+    assert r.exit_code == 2 and "train.map_extractor" in r.output, r.output
+    assert "Traceback" not in r.output and not (tmp_path / "run").exists()
+
+
 def test_layer_norm_critics_train_and_reload(warm: Path, tmp_path: Path) -> None:
     cfg = plus(critic_layer_norm=True, n_critics=3, ent_coef_init="auto_0.1",
                planner_in_loop="off", offline_updates=5)
@@ -338,6 +380,7 @@ def test_roll_in_flies_the_planner_for_the_first_h_steps(warm: Path, tmp_path: P
     ("roll_in_steps", -1, r"train\.roll_in_steps: must be >= 0"),
     ("roll_in_decay_episodes", -2, r"train\.roll_in_decay_episodes: must be >= 0"),
     ("bc_pretrain", 1, r"train\.bc_pretrain: expected true or false"),
+    ("map_extractor", "conv", r"train\.map_extractor: must be one of"),
 ])
 def test_bad_values_name_the_field(field: str, value: Any, match: str, tmp_path: Path) -> None:
     with pytest.raises(ConfigError, match=match):

@@ -334,6 +334,10 @@ class TrainConfig(_Section):
     #: critics (Q networks), the target the min over them; "auto": the method's default (10 for
     #: hbrl_plus, as its ablation chose; SB3's 2 otherwise)
     n_critics: int | str = "auto"
+    #: how the policy reads the "map" channels: "cnn" (SB3's NatureCNN, shared by the critics),
+    #: "flatten" (SB3's default for float maps: into the MLP, one wide first layer per critic) or
+    #: "auto": "cnn" when the pooled maps are at least 36 x 36 (NatureCNN's minimum), else "flatten"
+    map_extractor: str = "auto"
     # hbrl_plus only (docs/training.md "hbrl_plus"); the defaults are its documented base
     demo_ratio: float = 0.5  #: share of each minibatch from the never-evicted demo buffer (RLPD)
     demo_decay_episodes: int = 0  #: SAC episodes over which demo_ratio decays to 0; 0: constant
@@ -379,6 +383,7 @@ class TrainConfig(_Section):
                      "roll_in_decay_episodes"):
             _check(s, name, getattr(self, name) >= 0, "must be >= 0")
         _choice(s, "planner_in_loop", self.planner_in_loop, ("off", "q_select", "roll_in"))
+        _choice(s, "map_extractor", self.map_extractor, ("auto", "cnn", "flatten"))
         from hbrl.methods import method_names  # the one method registry
 
         _choice(s, "method", self.method, method_names())
@@ -414,6 +419,13 @@ class Config:
         _check("train", "learning_starts", not waits or self.train.learning_starts < steps,
                f"{self.train.learning_starts} is not within the run's K * T = {steps} steps "
                f"of method {self.train.method!r} (no update would happen)")
+        if self.env.observation == "map" and self.train.map_extractor == "cnn":
+            from hbrl.observation import CNN_MIN, map_shape
+
+            _, h, w = map_shape(self.env)
+            _check("train", "map_extractor", min(h, w) >= CNN_MIN,
+                   f'"cnn" needs maps of at least {CNN_MIN} x {CNN_MIN} cells, this grid pools to '
+                   f'{h} x {w} (use "flatten" or "auto")')
         scaled = self.train.reward_scale * self.env.step_reward_bound()
         _check("train", "reward_scale", scaled <= MAX_SCALED_REWARD,
                f"scaled step rewards may reach {scaled:.3g}, beyond the float32 replay buffer "

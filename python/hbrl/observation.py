@@ -23,9 +23,10 @@ can hold it (exp(u) > 0, var >= sigma2_min > 0, staleness >= 1 on G), so 0 marks
 A pooled block averages the cells of G it holds; a block without any is padded with 0.
 
 These are floats already on a unit scale, not uint8 images: SB3's ``MultiInputPolicy`` flattens
-them into its MLP by default (any map size); with ``policy_kwargs=dict(normalize_images=False)``
-it runs its ``NatureCNN`` on ``"maps"`` instead, which needs ``H, W >= 36`` (the paper grid's
-100 x 100 pools to 50 x 50; the small preset's 20 x 20 is too small for it).
+them into its MLP by default (any map size), and runs its ``NatureCNN`` on ``"maps"`` with
+``normalize_images=False``, which needs ``H, W >= 36`` (the paper grid's 100 x 100 pools to
+50 x 50; the small preset's 20 x 20 is too small for it). ``train.map_extractor`` chooses
+(`hbrl.warmstart.map_extractor`): the CNN where it fits, by default.
 """
 
 from __future__ import annotations
@@ -43,12 +44,14 @@ if TYPE_CHECKING:
     from hbrl.config import EnvConfig
     from hbrl.env import MultiUAVEnv
 
-__all__ = ["MAP_MAX", "MODES", "PAD", "ObservationBuilder", "belief_channels", "flat_width",
+__all__ = ["CNN_MIN", "MAP_MAX", "MODES", "PAD", "ObservationBuilder", "belief_channels", "flat_width",
            "flatten_observation", "map_shape", "pool_factor", "unflatten_observations"]
 
 MODES = ("state", "patch", "map")
 #: Largest side of the ``"map"`` channels after pooling.
 MAP_MAX = 64
+#: Smallest side SB3's ``NatureCNN`` takes (``train.map_extractor = "cnn"``).
+CNN_MIN = 36
 #: Value of the cells outside the grid or outside G, in every channel.
 PAD = 0.0
 N_CHANNELS = 3

@@ -31,11 +31,12 @@ from stable_baselines3.sac.policies import SACPolicy
 from hbrl.buffer import WarmStartBuffer
 from hbrl.config import Config, TrainConfig
 from hbrl.methods import method_default
+from hbrl.observation import CNN_MIN
 
 __all__ = [
     "BC_CLIP", "LayerNormCritic", "LayerNormMultiInputPolicy", "LayerNormSACPolicy", "actor_nll",
-    "bc_pretrain", "demo_ratio_at", "ent_coef", "ibrl_train", "policy_class", "policy_spec",
-    "q_select", "roll_in_steps",
+    "bc_pretrain", "demo_ratio_at", "ent_coef", "ibrl_train", "map_extractor", "policy_class",
+    "policy_spec", "q_select", "roll_in_steps",
 ]
 
 BC_CLIP = 1.0 - 1e-6  #: demonstration actions are clipped inside (-1, 1) for the tanh NLL
@@ -133,12 +134,27 @@ def policy_spec(train: TrainConfig, observation_space: spaces.Space) -> tuple[An
     ``train.critic_layer_norm``; ``n_critics`` only when it differs from SB3's 2."""
     is_dict = isinstance(observation_space, spaces.Dict)
     kwargs: dict[str, Any] = {"net_arch": list(train.hidden)}
+    if is_dict and map_extractor(train, observation_space) == "cnn":
+        kwargs["normalize_images"] = False  # float channels on a unit scale: SB3 runs NatureCNN
     n_critics = int(method_default(train.method, "train.n_critics", train.n_critics))
     if n_critics != 2:
         kwargs["n_critics"] = n_critics
     if method_default(train.method, "train.critic_layer_norm", train.critic_layer_norm):
         return (LayerNormMultiInputPolicy if is_dict else LayerNormSACPolicy), kwargs
     return ("MultiInputPolicy" if is_dict else "MlpPolicy"), kwargs
+
+
+def map_extractor(train: TrainConfig, observation_space: spaces.Space) -> str:
+    """``"cnn"`` or ``"flatten"``: how the policy reads the ``"maps"`` of a Dict observation,
+    ``train.map_extractor`` with ``"auto"`` resolved by the maps' size (`hbrl.observation.CNN_MIN`).
+
+    With ``"cnn"`` one NatureCNN per network (actor, critic, target) feeds all ``n_critics`` Q heads;
+    ``"flatten"`` gives each Q head a first layer as wide as the map (3 H W inputs)."""
+    if train.map_extractor != "auto":
+        return train.map_extractor
+    maps = observation_space["maps"] if isinstance(observation_space, spaces.Dict) else None
+    fits = maps is not None and maps.shape is not None and min(maps.shape[1:]) >= CNN_MIN
+    return "cnn" if fits else "flatten"
 
 
 def policy_class(policy: Any) -> type[SACPolicy]:
