@@ -17,6 +17,13 @@ batch (256-256, batch 256), a full 10^4 ring and 6,000 demonstrations; blocks of
 kinds alternate and the median ratio of paired blocks is printed::
 
     PYTHONPATH=python python benchmarks/bench_train.py --sampling [--blocks 15 --updates 40]
+
+``--observations``: the cost of one SAC update per observation mode (``state``, ``patch``, ``map``
+read by the CNN and flattened), hbrl_plus's networks (10 LayerNorm critics) and SAC's (2 plain
+critics), at reduced scale (paper grid, T = 100) on a filled replay ring; the modes take turns in
+rounds, and the median per mode and its ratio to ``state`` are printed::
+
+    PYTHONPATH=python python benchmarks/bench_train.py --observations [--blocks 5 --updates 10]
 """
 
 from __future__ import annotations
@@ -119,6 +126,49 @@ def bench_sampling(args: argparse.Namespace) -> None:
     print(f"  sample() alone: plain {1e6 * sample_plain:.0f} us, mixed {1e6 * sample_mixed:.0f} us")
 
 
+OBSERVATION_CASES = (("state", "auto"), ("patch", "auto"), ("map", "cnn"), ("map", "flatten"))
+
+
+def bench_observations(args: argparse.Namespace) -> None:
+    import torch as th
+    from stable_baselines3.common.logger import configure
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    from hbrl.env import MultiUAVEnv
+    from hbrl.training import TrainEnv, make_model
+
+    th.set_num_threads(args.threads)
+    models = {}
+    for method, critics in (("hbrl_plus", "10 LayerNorm critics"), ("sac", "2 critics")):
+        for obs, extractor in OBSERVATION_CASES:
+            cfg = Config.preset("paper").override({
+                "env": {"backend": args.backend or backend(), "T": 100, "observation": obs},
+                "train": {"method": method, "map_extractor": extractor}})
+            vec = DummyVecEnv([lambda c=cfg: TrainEnv(MultiUAVEnv(c.env))])
+            model = make_model(cfg, vec, seed=0)
+            model.set_logger(configure(None, []))
+            model.learning_starts = 0
+            model.learn(cfg.train.batch_size + 10, log_interval=None)  # a ring to sample from
+            models[(method, critics, obs, extractor)] = (model, cfg.train.batch_size)
+    times: dict[tuple[str, str, str, str], list[float]] = {k: [] for k in models}
+    for _ in range(args.blocks + 1):  # the first round is the warm-up
+        for key, (model, batch) in models.items():
+            t0 = time.perf_counter()
+            model.train(args.updates, batch)
+            times[key].append((time.perf_counter() - t0) / args.updates)
+    print(f"cost per SAC update, paper grid (maps pooled to 50 x 50), T = 100, batch 256, "
+          f"torch threads {args.threads}, {args.blocks} rounds x {args.updates} updates")
+    print("| method | observation | map read by | median per update | vs state |")
+    print("| --- | --- | --- | ---: | ---: |")
+    for method, critics in (("hbrl_plus", "10 LayerNorm critics"), ("sac", "2 critics")):
+        base = statistics.median(times[(method, critics, "state", "auto")][1:])
+        for obs, extractor in OBSERVATION_CASES:
+            med = statistics.median(times[(method, critics, obs, extractor)][1:])
+            read = extractor if obs == "map" else "-"
+            print(f"| {method} ({critics}) | {obs} | {read} | {1e3 * med:.1f} ms | "
+                  f"{med / base:.2f}x |")
+
+
 def _time_sample(rb, ratio: float, batch: int, n: int = 2000) -> float:  # type: ignore[no-untyped-def]
     rb.demo_ratio = ratio
     t0 = time.perf_counter()
@@ -165,6 +215,8 @@ def main() -> None:
     ap.add_argument("--sweep", action="store_true", help="run the reward-scale experiment")
     ap.add_argument("--sampling", action="store_true",
                     help="extra cost per SAC update of the mixed (demo buffer) sampling")
+    ap.add_argument("--observations", action="store_true",
+                    help="cost per SAC update of each observation mode")
     ap.add_argument("--blocks", type=int, default=15, help="sampling: block pairs")
     ap.add_argument("--updates", type=int, default=40, help="sampling: updates per block")
     ap.add_argument("--threads", type=int, default=1, help="sampling: torch threads")
@@ -178,6 +230,8 @@ def main() -> None:
     args = ap.parse_args()
     if args.sampling:
         bench_sampling(args)
+    elif args.observations:
+        bench_observations(args)
     else:
         sweep(args) if args.sweep else bench(args)
 
