@@ -193,10 +193,13 @@ def paired_rows(runs: Sequence[Run], baseline: str, metric: str = "final_reward"
 
 
 def _norm(baseline: str) -> str:
-    """A baseline without the section of its field: ``explore.planner=x`` -> ``planner=x``."""
+    """A baseline without the section of its field and the TOML quotes of its value:
+    ``explore.planner="x"`` -> ``planner=x``."""
     if "=" not in baseline:
         return baseline
     field, value = baseline.split("=", 1)
+    if len(value) >= 2 and value[0] == value[-1] == '"':
+        value = value[1:-1]
     return f"{field.split('.', 1)[-1]}={value}"
 
 
@@ -347,6 +350,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(f"error: {ref}: no paired.csv to check against", file=sys.stderr)
             return 2
         compared, problems = check_against(all_rows, ref)
+        if not compared and not problems:
+            problems = [f"{ref}: no row matches these comparisons (nothing checked)"]
         print("\n".join(problems) if problems else
               f"\ncheck: {compared} rows of {ref} agree")
         return 1 if problems else 0

@@ -95,6 +95,7 @@ def test_numeric_grid_values_match(tmp_path: Path) -> None:
     ("warmstart-ablation-tuning", "sac"),
     ("warmstart-ablation-tuning-demonstrator", "explore.planner=pathmi"),
     ("planners-full", "planner=lawnmower"),
+    ("warmstart-ablation-tuning-observation", "observation=state"),  # a quoted string value
 ])
 def test_agrees_with_the_sweeps_paired_csv(folder: str, baseline: str) -> None:
     path = RAW / folder
@@ -104,7 +105,20 @@ def test_agrees_with_the_sweeps_paired_csv(folder: str, baseline: str) -> None:
     runs = pfr.load_runs(path)
     rows = [r for m in sorted(metrics) for r in pfr.paired_rows(runs, baseline, m)]
     compared, problems = pfr.check_against(rows, path / "paired.csv")
-    assert problems == [] and compared >= 2
+    assert problems == [] and compared >= 1
+
+
+def test_a_check_that_compares_nothing_fails(tmp_path: Path,
+                                             capsys: pytest.CaptureFixture[str]) -> None:
+    runs = {f"{m}-seed{s}.csv": [float(10 + s + (m == "a"))] * 20 for m in ("a", "sac")
+            for s in range(3)}
+    folder = _folder(tmp_path, runs)
+    from hbrl.sweep import write_rows
+
+    write_rows(folder / "paired.csv", pfr.paired_rows(pfr.load_runs(folder), "sac"))
+    assert pfr.main([str(folder), "--baseline", "sac", "--check"]) == 0
+    assert pfr.main([str(folder), "--baseline", "a", "--check"]) == 1  # no row vs "a" in the file
+    assert "nothing checked" in capsys.readouterr().out
 
 
 def test_check_reports_a_disagreement(tmp_path: Path) -> None:
