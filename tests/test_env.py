@@ -7,8 +7,6 @@ from pathlib import Path
 import gymnasium
 import numpy as np
 import pytest
-from hypothesis import given, settings
-from hypothesis import strategies as st
 
 import hbrl
 from hbrl.config import ConfigError, EnvConfig
@@ -123,38 +121,6 @@ def test_drift_stays_within_r_b_and_positions_in_subregions() -> None:
         lo, hi = env.grid.subregions[:, [0, 2]], env.grid.subregions[:, [1, 3]]
         assert (env.positions >= lo).all() and (env.positions <= hi).all()
         assert 0.0 <= env.rho_bar.min() and env.rho_bar.max() <= 1.0
-
-
-@given(seed=st.integers(0, 2**32 - 1), n=st.integers(1, 60), moves=st.integers(0, 3))
-@settings(max_examples=60, deadline=None)
-def test_rho_bar_at_from_some_profiles_equals_the_whole_axes_bit_for_bit(
-        seed: int, n: int, moves: int) -> None:
-    """The cells' density from the profiles of just their columns and rows (the first call after
-    a move) and from the cached whole axes (a second call) are the numbers of the whole axes
-    indexed at the cells, to the bit (what the sensing draws have always used), before and after
-    the hotspots drift; the whole field (a matrix product, another summation order) agrees to
-    rounding."""
-    from hbrl.grid import Grid
-
-    cfg = EnvConfig.preset("paper", sigma_h=20.0)
-    grid = Grid.build(cfg.Lx, cfg.Ly, cfg.delta, cfg.subregion_rects())
-    rng = np.random.default_rng(seed)
-    demand = GaussianHotspots(cfg, grid, rng)
-    demand.reset(rng)
-    for _ in range(moves):
-        demand.step(rng)
-    cells = np.unique(rng.integers(0, grid.gx * grid.gy, n))
-    px, py = demand._profiles()
-    ax, ay = px.mean(axis=2), py.mean(axis=2)
-    iy, ix = np.divmod(cells, grid.gx)
-    want = np.minimum((ay[:, iy] * ax[:, ix]).sum(axis=0) / demand.rho_max, 1.0)
-    first = demand.rho_bar_at(cells)
-    assert demand._axes is None  # the first call after a move built only some profiles
-    second = demand.rho_bar_at(cells[::-1].copy())
-    assert demand._axes is not None
-    np.testing.assert_array_equal(first, want)
-    np.testing.assert_array_equal(second[::-1], want)
-    np.testing.assert_allclose(demand.rho_bar.ravel()[cells], want, rtol=1e-12, atol=1e-300)
 
 
 @pytest.mark.parametrize(("level", "factor"), [("none", 0.0), ("partial", 0.25), ("high", 0.5)])

@@ -75,7 +75,6 @@ class GaussianHotspots(Demand):
         self.rho_max = 1.0
         self._rho_bar: NDArray[np.float64] | None = None  # the full field, made when asked for
         self._axes: tuple[NDArray[np.float64], NDArray[np.float64]] | None = None
-        self._asked = False  # rho_bar_at was called since the hotspots last moved
 
     @property
     def J(self) -> int:
@@ -103,27 +102,16 @@ class GaussianHotspots(Demand):
 
     def rho_bar_at(self, cells: NDArray[np.int64]) -> NDArray[np.float64]:
         """Eq. (cell_density) at some cells only: the separable factors (mean over the
-        sub-samples of each column and each row) multiplied at just those cells. The first call
-        after the hotspots move builds the factors of only the columns and rows it needs; a
-        second one caches them whole, ``(J, Gx)`` and ``(J, Gy)``, until the next move."""
+        sub-samples of each column and each row, ``(J, Gx)`` and ``(J, Gy)``, cached until the
+        hotspots move) multiplied at just those cells."""
         if self._rho_bar is not None or cells.size == 0:
             return self.rho_bar.ravel()[cells]
-        iy, ix = np.divmod(cells, self.grid.gx)
-        if self._axes is not None:
-            ax, ay = self._axes
-            return np.minimum((ay[:, iy] * ax[:, ix]).sum(axis=0) / self.rho_max, 1.0)
-        if self._asked:  # a second call before the hotspots move: cache the whole axes
+        if self._axes is None:
             px, py = self._profiles()
             self._axes = (px.mean(axis=2), py.mean(axis=2))
-            return self.rho_bar_at(cells)
-        # the first call after a move (each step when they drift): the profiles of just the
-        # columns and rows that hold the cells; elementwise the same numbers as the whole axes
-        self._asked = True
-        ucols, jx = np.unique(ix, return_inverse=True)
-        urows, jy = np.unique(iy, return_inverse=True)
-        px, py = self._profiles(ucols, urows)
-        ax, ay = px.mean(axis=2), py.mean(axis=2)  # (J, len(ucols)), (J, len(urows))
-        return np.minimum((ay[:, jy] * ax[:, jx]).sum(axis=0) / self.rho_max, 1.0)
+        ax, ay = self._axes
+        iy, ix = np.divmod(cells, self.grid.gx)
+        return np.minimum((ay[:, iy] * ax[:, ix]).sum(axis=0) / self.rho_max, 1.0)
 
     def reset(self, rng: np.random.Generator) -> None:
         pert = np.clip(rng.normal(0.0, self.r_b / 5.0, size=self.base.shape), -self.r_b, self.r_b)
@@ -137,7 +125,6 @@ class GaussianHotspots(Demand):
             self.rho_max = 1.0
         self._rho_bar = None
         self._axes = None
-        self._asked = False
 
     def step(self, rng: np.random.Generator) -> None:
         # eq. (hotspot_drift): bounded random walk, box clip to mu^(0) +- r_b
@@ -146,7 +133,6 @@ class GaussianHotspots(Demand):
                                self.base + self.r_b)
         self._rho_bar = None
         self._axes = None
-        self._asked = False
 
 
 class RasterDemand(Demand):
