@@ -350,6 +350,11 @@ def test_q_select_run_stores_the_planner_proposals(warm: Path, tmp_path: Path) -
     assert n == (K - K_W) * 50 and np.abs(stored).max() <= 1 and np.abs(stored).sum() > 0
     assert not stored[rb.dones[:n, 0] == 1].any()  # zeros after terminal steps
     assert 0 <= res.stats["planner_steps"] <= n
+    train_rows = [r for r in res.metrics if r["phase"] == "train"]
+    shares = [r["planner_share"] for r in train_rows]  # the per-episode record of the same count
+    assert all(0 <= x <= 1 for x in shares)
+    assert sum(shares) * 50 == pytest.approx(res.stats["planner_steps"])
+    assert all(math.isnan(r["planner_share"]) for r in res.metrics if r["phase"] == "explore")
 
 
 def test_roll_in_flies_the_planner_for_the_first_h_steps(warm: Path, tmp_path: Path) -> None:
@@ -358,6 +363,9 @@ def test_roll_in_flies_the_planner_for_the_first_h_steps(warm: Path, tmp_path: P
     cfg = plus(K=K_W + 2, planner_in_loop="roll_in", roll_in_steps=10, roll_in_decay_episodes=1)
     res = train(cfg, tmp_path / "r", warm_start=warm, seed=3)
     assert res.stats["planner_steps"] == 10 + 0
+    shares = [r["planner_share"] for r in read_metrics(tmp_path / "r" / "metrics.csv")
+              if r["phase"] == "train"]
+    assert shares == [10 / 50, 0.0]  # h = 10 of T = 50 steps, then 0
 
 
 # -- bad values: a clear line naming the field ------------------------------------------------------

@@ -94,7 +94,10 @@ def test_method_end_to_end(method: str, tmp_path: Path) -> None:
         assert len(buffer_io.load(out / "buffer.npz")) == K_W * 50
     learner = ("ent_coef", "actor_loss", "critic_loss")  # SAC's: NaN in planner episodes
     for r in rows:
-        assert all(math.isfinite(r[c]) for c in METRIC_COLUMNS if c not in ("phase", *learner))
+        in_loop = method == "hbrl_plus" and r["phase"] == "train"  # q_select by default
+        assert 0 <= r["planner_share"] <= 1 if in_loop else math.isnan(r["planner_share"])
+        assert all(math.isfinite(r[c]) for c in METRIC_COLUMNS
+                   if c not in ("phase", "planner_share", *learner))
         if r["phase"] == "train":
             assert all(math.isfinite(r[c]) for c in learner) and r["ent_coef"] > 0
         else:

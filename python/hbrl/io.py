@@ -20,15 +20,18 @@ from typing import IO, Any
 __all__ = ["METRIC_COLUMNS", "OPTIONAL_COLUMNS", "OutputError", "atomic_write", "read_metrics",
            "write_metrics"]
 
-#: Columns of every metrics CSV, in this order. The last three are SAC's per episode: its entropy
-#: coefficient (temperature) at the episode's end and the mean actor and critic losses of the
-#: episode's updates (NaN for planner episodes and episodes without an update).
+#: Columns of every metrics CSV, in this order. The last four are SAC's per episode: its entropy
+#: coefficient (temperature) at the episode's end, the mean actor and critic losses of the
+#: episode's updates (NaN for planner episodes and episodes without an update), and with the
+#: planner in the loop (hbrl_plus) the share of the episode's steps that flew the planner's
+#: action, in [0, 1] (NaN otherwise).
 METRIC_COLUMNS = (
     "episode", "phase", "reward", "reward_mean", "service", "explore", "overlap", "travel",
     "mean_var", "belief_corr", "coverage", "wall_s", "ent_coef", "actor_loss", "critic_loss",
+    "planner_share",
 )
 #: Columns that older metrics files lack: read as NaN when absent or empty.
-OPTIONAL_COLUMNS = frozenset({"ent_coef", "actor_loss", "critic_loss"})
+OPTIONAL_COLUMNS = frozenset({"ent_coef", "actor_loss", "critic_loss", "planner_share"})
 
 
 _UMASK = os.umask(0)

@@ -368,16 +368,19 @@ def _on_finished(rd: RunDir, config: Config, model: HbrlSAC, env: TrainEnv,
                  on_episode: OnEpisode) -> Callable[[dict[str, Any]], None]:
     """What happens after each SAC episode: its metrics row (with the temperature and the mean
     losses of its updates), TensorBoard, the demo-ratio schedule, periodic checkpoints."""
-    clock = {"t": time.perf_counter()}
+    clock = {"t": time.perf_counter(), "planner_steps": model.planner_steps}
     m = get_method(config.train.method)
+    in_loop = m.plus and config.train.planner_in_loop != "off"
 
     def finished(row: dict[str, Any]) -> None:
         counters["episodes_done"] += 1
         k = counters["episodes_done"]
         now = time.perf_counter()
+        flew = model.planner_steps - clock["planner_steps"]
         row = {"episode": K_w + k, "phase": "train", **row, "wall_s": now - clock["t"],
-               "ent_coef": model.ent_coef_value(), **model.episode_losses()}
-        clock["t"] = now
+               "ent_coef": model.ent_coef_value(), **model.episode_losses(),
+               "planner_share": flew / config.env.T if in_loop else math.nan}
+        clock["t"], clock["planner_steps"] = now, model.planner_steps
         rows.append(row)
         rd.write_metrics(rows)
         for key in ("reward", "mean_var", "coverage", "belief_corr"):
