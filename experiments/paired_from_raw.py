@@ -206,8 +206,9 @@ def _norm(baseline: str) -> str:
 def check_against(rows: Sequence[dict[str, Any]], path: Path, rel_tol: float = 1e-9
                   ) -> tuple[int, list[str]]:
     """Compare ``rows`` with a sweep's ``paired.csv``: every row of the file whose method,
-    baseline, metric and grid values match one of ``rows`` (grid fields ``section.field`` there,
-    ``field`` here; ``align`` only where the file has it), on every statistic both have.
+    baseline, metric and grid values match one of ``rows`` (grid fields ``section.field`` in a
+    sweep's file, ``field`` in one this script wrote, ``field`` here; ``align`` only where the
+    file has it), on every statistic both have.
     Returns the number of rows compared and one line per disagreement (or unmatched row)."""
     import csv
 
@@ -215,7 +216,8 @@ def check_against(rows: Sequence[dict[str, Any]], path: Path, rel_tol: float = 1
         table = list(csv.DictReader(fh))
     compared, problems = 0, []
     for ref in table:
-        grid = {k.split(".", 1)[1]: v for k, v in ref.items() if "." in k and v != ""}
+        grid = {k.split(".", 1)[-1]: v for k, v in ref.items()  # the sweep's env.N, or N (--csv)
+                if k not in _META_KEYS and k not in _STAT_KEYS and v not in ("", None)}
         if not any(_norm(r["baseline"]) == _norm(ref["baseline"]) for r in rows):
             continue
         match = [r for r in rows if r["method"] == ref["method"] and r["metric"] == ref["metric"]
@@ -278,7 +280,7 @@ def _label(row: dict[str, Any], fields: Sequence[str]) -> str:
 
 def markdown(rows: Sequence[dict[str, Any]]) -> str:
     """A Markdown table of `paired_rows`: the ratio first, then the difference in %."""
-    skip = {"method", "baseline", "metric", "align"}
+    skip = _META_KEYS
     fields = [k for k in dict.fromkeys(k for r in rows for k in r) if k not in skip
               and k not in _STAT_KEYS]
     lines = ["| comparison | vs | geometric-mean ratio [95% CI], wins, sign p | "
@@ -292,6 +294,7 @@ def markdown(rows: Sequence[dict[str, Any]]) -> str:
     return "\n".join(lines)
 
 
+_META_KEYS = frozenset({"method", "baseline", "metric", "align"})
 _STAT_KEYS = frozenset({"n", "baseline_mean", "diff", "diff_ci95", "rel_pct", "rel_ci95_pct",
                         "mde_pct", "ratio_pct", "ratio_ci_low_pct", "ratio_ci_high_pct",
                         "n_ratio", "n_nonpositive", "wins", "sign_p"})
