@@ -228,6 +228,25 @@ def test_map_extractor_cnn_where_the_maps_fit() -> None:
         assert first == [(256 if conv else 3 * 50 * 50) + 10 + 4] * 3  # CombinedExtractor: 256
 
 
+def test_hbrl_plus_trains_and_reloads_with_the_cnn_over_maps(tmp_path: Path) -> None:
+    """An 800 m map (40 x 40 cells, NatureCNN's minimum is 36): "auto" reads the maps with the CNN,
+    the run trains end to end and its saved policy reloads and acts."""
+    from stable_baselines3.common.torch_layers import NatureCNN
+
+    cfg = plus(offline_updates=5, K=K_W + 1).override(
+        {"env": {"Lx": 800.0, "Ly": 800.0, "T": 20, "observation": "map"}})
+    res = train(cfg, tmp_path / "r", seed=0)
+    extractor = res.model.policy.critic.features_extractor
+    assert isinstance(extractor.extractors["maps"], NatureCNN)
+    assert res.stats["n_updates"] == 5 + 20
+    _, policy = load_policy(tmp_path / "r")
+    env = MultiUAVEnv(cfg.env)
+    obs, _ = env.reset(seed=0)
+    assert obs["maps"].shape == (3, 40, 40)
+    action = policy(env, obs)
+    assert action.shape == (2 * cfg.env.N,) and np.isfinite(action).all()
+
+
 def test_map_extractor_cnn_on_too_small_maps_is_a_config_error(tmp_path: Path) -> None:
     with pytest.raises(ConfigError, match=r"train\.map_extractor: .*20 x 20"):
         plus(map_extractor="cnn").override({"env": {"observation": "map"}})
