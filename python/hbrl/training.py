@@ -370,7 +370,6 @@ def _on_finished(rd: RunDir, config: Config, model: HbrlSAC, env: TrainEnv,
     losses of its updates), TensorBoard, the demo-ratio schedule, periodic checkpoints."""
     clock = {"t": time.perf_counter(), "planner_steps": model.planner_steps}
     m = get_method(config.train.method)
-    in_loop = m.plus and config.train.planner_in_loop != "off"
 
     def finished(row: dict[str, Any]) -> None:
         counters["episodes_done"] += 1
@@ -379,7 +378,7 @@ def _on_finished(rd: RunDir, config: Config, model: HbrlSAC, env: TrainEnv,
         flew = model.planner_steps - clock["planner_steps"]
         row = {"episode": K_w + k, "phase": "train", **row, "wall_s": now - clock["t"],
                "ent_coef": model.ent_coef_value(), **model.episode_losses(),
-               "planner_share": flew / config.env.T if in_loop else math.nan}
+               "planner_share": flew / config.env.T if env.mode != "off" else math.nan}
         clock["t"], clock["planner_steps"] = now, model.planner_steps
         rows.append(row)
         rd.write_metrics(rows)
