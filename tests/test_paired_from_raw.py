@@ -105,7 +105,7 @@ def test_agrees_with_the_sweeps_paired_csv(folder: str, baseline: str) -> None:
     runs = pfr.load_runs(path)
     rows = [r for m in sorted(metrics) for r in pfr.paired_rows(runs, baseline, m)]
     compared, problems = pfr.check_against(rows, path / "paired.csv")
-    assert problems == [] and compared >= 1
+    assert problems == [] and compared >= 2
 
 
 def test_a_check_that_compares_nothing_fails(tmp_path: Path,
