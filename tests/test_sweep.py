@@ -101,6 +101,20 @@ def test_local_pool_runs_resumes_and_aggregates(tmp_path: Path) -> None:
                                                                       + final[("sac", 1)]))
 
 
+def test_runs_are_queued_seed_by_seed(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A sweep stopped part-way leaves whole pairs: every method of a seed runs before the next
+    seed, in the file's method order."""
+    f = tmp_path / "e.toml"
+    f.write_text('name = "e"\npreset = "small"\nmethods = ["sac", "lgcp", "hbrl"]\nseeds = 3\n')
+    exp = load_experiment(f)
+    queued: list[tuple[int, str]] = []
+    monkeypatch.setattr("hbrl.sweep._local", lambda todo, root, workers, done: queued.extend(
+        (s.seed, s.method) for s in todo))
+    run_sweep(exp, tmp_path / "s")
+    assert queued == [(k, m) for k in range(3) for m in ("sac", "lgcp", "hbrl")]
+    assert [s.method for s in exp.runs()][:3] == ["sac"] * 3  # the expansion itself is method-major
+
+
 def test_failed_runs_are_reported_and_retried(tmp_path: Path) -> None:
     f = tmp_path / "fail.toml"
     f.write_text('name = "fail"\npreset = "small"\nmethods = ["lgcp"]\nseeds = 1\nepisodes = 2\n'

@@ -159,6 +159,10 @@ def run_sweep(
             rd.clear_failure()
         todo.append(s)
 
+    # Seed by seed: every method of seed k is queued before any run of seed k+1, so a sweep
+    # stopped part-way leaves complete pairs (stable: the file's method order within a seed).
+    todo.sort(key=lambda s: s.seed)
+
     def done(result: dict[str, Any]) -> None:
         counts[result["status"]] = counts.get(result["status"], 0) + 1
         if on_done is not None:
