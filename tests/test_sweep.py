@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 
 from hbrl.config import ConfigError
-from hbrl.io import read_metrics
+from hbrl.io import OutputError, read_metrics
 from hbrl.sweep import aggregate, load_experiment, paired, run_status, run_sweep
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -211,3 +211,60 @@ def test_cli_sweep_paired_on_a_grid_axis_and_export(tmp_path: Path) -> None:
                           str(tmp_path / "o"), "--baseline", "env.L=7"], capture_output=True,
                          text=True, timeout=600)
     assert bad.returncode == 2 and "env.L=7" in bad.stderr and "values" in bad.stderr
+    again = subprocess.run([sys.executable, "-m", "hbrl.cli", "sweep", str(f), "--out",
+                            str(tmp_path / "fresh"), "--import", str(dest), "--no-report",
+                            "--baseline", "env.L=1"], capture_output=True, text=True, timeout=600)
+    assert again.returncode == 0, again.stderr
+    assert "imported 4 finished runs" in again.stdout and "4 already finished" in again.stdout
+    with (tmp_path / "fresh" / "paired.csv").open() as fh:
+        assert float(next(csv.DictReader(fh))["diff"]) == pytest.approx(want)
+    gone = subprocess.run([sys.executable, "-m", "hbrl.cli", "sweep", str(f), "--out",
+                           str(tmp_path / "x"), "--import", str(tmp_path / "nowhere")],
+                          capture_output=True, text=True, timeout=600)
+    assert gone.returncode == 2 and "runs.json: not found" in gone.stderr, gone.stderr
+    assert "Traceback" not in gone.stderr
+
+
+def test_export_then_import_continues_a_sweep_elsewhere(tmp_path: Path) -> None:
+    """A sweep continued in a fresh folder (another machine) with --import DIR runs only what the
+    export lacks; the imported runs aggregate to the same numbers, and the export merges."""
+    import csv
+
+    from hbrl.sweep import export, import_exported
+
+    f = tmp_path / "e.toml"
+    f.write_text('name = "e"\npreset = "small"\nmethods = ["lgcp"]\nseeds = 1\nepisodes = 2\n')
+    first = load_experiment(f)
+    run_sweep(first, tmp_path / "a")
+    dest = tmp_path / "export"
+    export(first, tmp_path / "a", dest)
+    manifest = json.loads((dest / "runs.json").read_text())
+    assert manifest["runs"]["lgcp-seed0.csv"]["run"] == first.runs()[0].name
+
+    more = load_experiment(f, seeds=2)  # the next stage, elsewhere: seed 0 is already done
+    assert import_exported(more, tmp_path / "b", dest) == 1
+    assert import_exported(more, tmp_path / "b", dest) == 0  # already complete here
+    d = tmp_path / "b" / "runs" / first.runs()[0].name
+    assert json.loads((d / "run.json").read_text())["status"] == "complete"
+    assert (d / "metrics.csv").read_bytes() == (dest / "lgcp-seed0.csv").read_bytes()
+    counts = run_sweep(more, tmp_path / "b")
+    assert counts["skipped"] == 1 and counts["complete"] == 1  # only seed 1 ran
+    a = aggregate(first, tmp_path / "a")
+    b = aggregate(load_experiment(f), tmp_path / "b")  # seed 0 only, from the imported run
+    assert b[0]["seeds"] == 1 and b[0]["final_reward"] == a[0]["final_reward"]
+    assert aggregate(more, tmp_path / "b")[0]["seeds"] == 2
+    export(more, tmp_path / "b", dest)
+    assert sorted(p.name for p in dest.glob("lgcp-*.csv")) == ["lgcp-seed0.csv", "lgcp-seed1.csv"]
+    assert set(json.loads((dest / "runs.json").read_text())["runs"]) == {
+        "lgcp-seed0.csv", "lgcp-seed1.csv"}
+    with (dest / "summary.csv").open() as fh:
+        assert [r["seeds"] for r in csv.DictReader(fh)] == ["2"]  # the summary covers both seeds
+
+    other = load_experiment(f, seeds=2, overrides=["env.T=20"])  # another config: no match
+    assert import_exported(other, tmp_path / "c", dest) == 0
+    (dest / "lgcp-seed1.csv").write_text("not,a,metrics,file\n")
+    with pytest.raises(OutputError, match=r"lgcp-seed1\.csv: cannot import"):
+        import_exported(more, tmp_path / "d", dest)
+    (dest / "runs.json").unlink()
+    with pytest.raises(OutputError, match=r"runs\.json: not found"):
+        import_exported(more, tmp_path / "e", dest)

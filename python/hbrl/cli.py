@@ -425,6 +425,10 @@ def sweep(
     export_dir: Annotated[Path | None, typer.Option(
         "--export", help="Copy each finished run's metrics CSV (readable names), summary.csv, "
         "paired.csv and the report's figures to this folder.")] = None,
+    import_dir: Annotated[Path | None, typer.Option(
+        "--import", help="First recreate the runs that this export folder (from --export) holds "
+        "as finished runs, matched by config, method and seed, so they are not run again (to "
+        "continue a sweep on another machine).")] = None,
     align: AlignOpt = "total",
     reference_episodes: ReferenceEpisodesOpt = 20,
 ) -> None:
@@ -450,6 +454,9 @@ def sweep(
         if dry_run:
             _dry_run_table(exp.name, specs, folder)
             return
+        if import_dir is not None:
+            n = sw.import_exported(exp, folder, import_dir)
+            out.print(f"imported {n} finished runs from {import_dir}")
         if not no_run:
             from hbrl.resources import check_sweep
 

@@ -19,6 +19,11 @@ Each run gets its own directory ``OUT/runs/<method>-<hash>`` where the hash is a
 its resolved config, method and seed; ``OUT/runs/<name>/spec.json`` says which grid point it is.
 A run is finished when its ``run.json`` says ``complete``; a failed run leaves ``error.txt`` and
 is retried only with ``--retry-failed``; an interrupted one is resumed from its last checkpoint.
+
+An export (``--export DIR``) also writes ``DIR/runs.json``, the run name behind each CSV. A sweep
+continued on another machine (a fresh checkout has no ``OUT/runs``) first imports the exported runs
+(``--import DIR``): every run whose name, so whose config, method and seed, is in the manifest is
+recreated from its CSV as a finished run (metrics only: no model or belief) and is not run again.
 """
 
 from __future__ import annotations
@@ -41,8 +46,9 @@ from hbrl.metrics import fmt_stat
 from hbrl.rundir import RunDir
 from hbrl.tables import paired_table, summary_table
 
-__all__ = ["AGG_METRICS", "Experiment", "RunSpec", "aggregate", "check_baseline", "export",
-           "finished_runs", "fmt_stat", "load_experiment", "paired", "paired_table",
+__all__ = ["AGG_METRICS", "MANIFEST", "Experiment", "RunSpec", "aggregate", "check_baseline",
+           "export", "finished_runs", "fmt_stat", "import_exported", "load_experiment", "paired",
+           "paired_table",
            "parse_override", "run_sweep", "summary_table"]
 
 
@@ -394,23 +400,80 @@ def export(exp: Experiment, out: Path, dest: Path, *, paired: bool = False,
     ``out/summary.csv``; with ``paired``, ``out/paired.csv``; with ``report``, the report's
     ``report.md`` and figures. Returns the files written."""
     root = out / "runs"
-    copies = []
+    copies: list[tuple[Path | bytes, str]] = []
+    manifest = _read_manifest(Path(dest)) if (Path(dest) / MANIFEST).is_file() else {}
     for s in exp.runs():
         rd = RunDir(root / s.name)
         if rd.status() != "complete":
             continue
         parts = [f"{k.split('.', 1)[1]}={v}" for k, v in sorted(s.overrides.items())]
-        copies.append((rd.metrics_path,
-                       "-".join([s.method, *parts, f"seed{s.seed}"]) + ".csv"))
+        csv = "-".join([s.method, *parts, f"seed{s.seed}"]) + ".csv"
+        copies.append((rd.metrics_path, csv))
+        manifest[csv] = {"run": s.name, "method": s.method, "seed": s.seed,
+                         "overrides": s.overrides}
     extra = ["summary.csv"] + (["paired.csv"] if paired else [])
     if report and (out / "report" / "report.md").is_file():
         extra += ["report/report.md",
                   *(str(f.relative_to(out)) for f in sorted((out / "report" / "figures").glob("*.png")))]
     copies += [(out / rel, rel) for rel in extra if (out / rel).is_file()]
+    body = {"experiment": exp.name, "runs": dict(sorted(manifest.items()))}
+    copies.append(((json.dumps(body, indent=1, sort_keys=True) + "\n").encode(), MANIFEST))
     return _replace_folder(dest, copies)
 
 
-def _replace_folder(dest: Path, copies: list[tuple[Path, str]]) -> list[Path]:
+#: The export's manifest: which run (name = digest of config, method and seed) each CSV is.
+MANIFEST = "runs.json"
+
+
+def _read_manifest(folder: Path) -> dict[str, dict[str, Any]]:
+    """``{csv name: {"run", "method", "seed", "overrides"}}`` of an export (errors name the file)."""
+    path = folder / MANIFEST
+    try:
+        runs = json.loads(path.read_text(encoding="utf-8"))["runs"]
+        if not isinstance(runs, dict) or not all(
+                isinstance(v, dict) and isinstance(v.get("run"), str) for v in runs.values()):
+            raise ValueError("runs: expected {csv: {run: name, ...}}")
+    except FileNotFoundError:
+        raise OutputError(f"{path}: not found (an export from `hbrl sweep --export` writes "
+                          f"it; older exports have none)") from None
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise OutputError(f"{path}: not a sweep manifest ({exc})") from None
+    return runs
+
+
+def import_exported(exp: Experiment, out: Path, src: Path) -> int:
+    """Recreate in ``out/runs`` the finished runs of ``exp`` that the export ``src`` holds, matched
+    by run name (so by config, method and seed: an export of another hbrl version whose configs
+    differ matches nothing). Each gets its config, its metrics CSV and a ``run.json`` saying
+    ``complete`` and ``imported_from``; runs already complete here are left alone. Returns how
+    many were imported. A listed CSV that is missing or unreadable is an error naming it."""
+    from hbrl.io import read_metrics
+
+    by_run = {e["run"]: csv for csv, e in _read_manifest(Path(src)).items()}
+    n = 0
+    for s in exp.runs():
+        rd = RunDir(out / "runs" / s.name)
+        if s.name not in by_run or rd.status() == "complete":
+            continue
+        csv = Path(src) / by_run[s.name]
+        try:
+            read_metrics(csv)  # checks the file before anything is written
+            data = csv.read_bytes()
+        except (OSError, ValueError) as exc:
+            raise OutputError(f"{csv}: cannot import ({getattr(exc, 'strerror', None) or exc})"
+                              ) from None
+        rd.path.mkdir(parents=True, exist_ok=True)
+        atomic_write(rd.config_path, s.config_toml)
+        atomic_write(rd.metrics_path, data)  # the exported bytes, unchanged
+        rd.write_spec({"name": s.name, "method": s.method, "seed": s.seed,
+                       "overrides": s.overrides, "experiment": exp.name})
+        rd.write_info({"method": s.method, "seed": s.seed, "imported_from": str(csv)},
+                      "complete")
+        n += 1
+    return n
+
+
+def _replace_folder(dest: Path, copies: list[tuple[Path | bytes, str]]) -> list[Path]:
     """Write ``copies`` (source, relative name) into ``dest`` as one change: the new export is
     built beside ``dest`` (the previous files, then the new ones) and swapped in by renames, so
     a failure (a full disk, say) leaves the previous export whole and no partial folder behind."""
@@ -425,7 +488,7 @@ def _replace_folder(dest: Path, copies: list[tuple[Path, str]]) -> list[Path]:
         if dest.is_dir():
             shutil.copytree(dest, tmp, dirs_exist_ok=True)
         for src, rel in copies:
-            atomic_write(tmp / rel, src.read_bytes())
+            atomic_write(tmp / rel, src if isinstance(src, bytes) else src.read_bytes())
         old = parent / f".{dest.name}.old-{os.getpid()}"
         had = dest.exists()
         if had:
