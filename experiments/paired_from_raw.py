@@ -21,14 +21,13 @@ from __future__ import annotations
 
 import argparse
 import math
-import re
 import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from hbrl.io import read_metrics
+from hbrl.io import parse_exported_name, read_metrics
 from hbrl.metrics import (
     ALIGNMENTS,
     align_rows,
@@ -40,9 +39,6 @@ from hbrl.metrics import (
     sac_target,
 )
 
-#: ``<method>[-<field>=<value>...]-seed<k>.csv``; a field name starts with a letter or ``_``.
-NAME = re.compile(r"^(?P<method>[^-=]+)(?P<axes>(?:-[A-Za-z_]\w*=.*?)*)-seed(?P<seed>\d+)\.csv$")
-AXIS_SPLIT = re.compile(r"-(?=[A-Za-z_]\w*=)")
 METRICS = ("final_reward", "final_service", "final_overlap", "convergence_episode",
            "episodes_to_sac_final", "mean_var", "belief_corr_final", "wall_s_per_episode")
 
@@ -62,13 +58,13 @@ class Run:
 
 
 def parse_name(name: str) -> tuple[str, tuple[tuple[str, str], ...], int] | None:
-    """``(method, point, seed)`` of an exported file name, None if it is not one."""
-    m = NAME.match(name)
-    if m is None:
+    """``(method, point, seed)`` of an exported file name (`hbrl.io.parse_exported_name`, the
+    point as sorted ``(field, value)`` pairs), None if it is not one."""
+    parsed = parse_exported_name(name)
+    if parsed is None:
         return None
-    axes = [a for a in AXIS_SPLIT.split(m["axes"]) if a]
-    point = tuple(sorted(tuple(a.split("=", 1)) for a in axes))
-    return m["method"], point, int(m["seed"])  # type: ignore[return-value]  # pairs by split
+    method, fields, seed = parsed
+    return method, tuple(sorted(fields.items())), seed
 
 
 def load_runs(folder: Path) -> list[Run]:

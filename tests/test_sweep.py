@@ -8,8 +8,11 @@ import os
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 
 import pytest
+from hypothesis import given
+from hypothesis import strategies as st
 
 from hbrl.config import ConfigError
 from hbrl.io import OutputError, read_metrics
@@ -268,3 +271,33 @@ def test_export_then_import_continues_a_sweep_elsewhere(tmp_path: Path) -> None:
     (dest / "runs.json").unlink()
     with pytest.raises(OutputError, match=r"runs\.json: not found"):
         import_exported(more, tmp_path / "e", dest)
+
+
+@given(method=st.sampled_from(["hbrl", "hbrl_plus", "sac", "lgcp"]),
+       fields=st.dictionaries(
+           st.from_regex(r"(env|train|explore)\.[a-z_][a-z0-9_]{0,8}", fullmatch=True),
+           st.one_of(st.integers(-5, 500), st.floats(-10, 10, allow_nan=False),
+                     st.from_regex(r"[a-z_]{1,8}", fullmatch=True)), max_size=3),
+       seed=st.integers(0, 2**32 - 1))
+def test_exported_names_read_back(method: str, fields: dict[str, Any], seed: int) -> None:
+    """An exported CSV's name gives back its method, grid fields (without their section) and
+    seed, negative values included; other names are not runs."""
+    from hbrl.io import exported_name, parse_exported_name
+
+    bare = {k.split(".", 1)[1]: v for k, v in fields.items()}
+    if len(bare) < len(fields):  # two sections with the same field: not a grid of one sweep
+        return
+    name = exported_name(method, fields, seed)
+    assert parse_exported_name(name) == (method, {k: str(v) for k, v in bare.items()}, seed)
+    assert parse_exported_name("summary.csv") is None and parse_exported_name("runs.json") is None
+
+
+def test_exported_run_with_a_negative_grid_value_loads(tmp_path: Path) -> None:
+    from hbrl.evaluation import load_exported
+    from hbrl.io import METRIC_COLUMNS, write_metrics
+
+    path = tmp_path / "lgcp-w2=-0.5-planner=ucb-seed3.csv"
+    row = {c: 0.0 for c in METRIC_COLUMNS} | {"episode": 0, "phase": "explore"}
+    write_metrics(path, [row])
+    run = load_exported(path)
+    assert (run.method, run.seed, run.fields) == ("lgcp", 3, {"w2": "-0.5", "planner": "ucb"})

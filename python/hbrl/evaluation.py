@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import re
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -23,7 +22,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from hbrl.config import Config, ConfigError
-from hbrl.io import atomic_write, read_metrics
+from hbrl.io import atomic_write, parse_exported_name, read_metrics
 from hbrl.methods import METHOD_ORDER, METHODS
 from hbrl.metrics import FINAL_WINDOW
 from hbrl.render import Snapshot
@@ -38,8 +37,6 @@ GIF_FRAMES = 10  #: about this many frames per animation (plus the last state), 
 _NOT_VARIANT = {"env.scenario_seed", "env.backend", "env.solver", "train.method",
                 "train.torch_threads", "train.checkpoint_every", "preset"}
 #: An exported run's file name: ``<method>[-<field>=<value>...]-seed<k>.csv``.
-_EXPORTED = re.compile(r"^(?P<method>[a-z_]+)(?P<fields>(-[A-Za-z0-9_]+=[^-]*)*)-seed(?P<seed>\d+)"
-                       r"\.csv$")
 
 
 class ReportError(ValueError):
@@ -123,15 +120,14 @@ def _read_rows(path: Path) -> list[dict[str, Any]]:
 def load_exported(path: Path) -> Run:
     """One CSV of an exported results folder (see the module docstring) as a `Run` without a
     config: method, grid fields and seed from its name; K its episodes, K_w its Phase-1 ones."""
-    m = _EXPORTED.match(path.name)
-    if m is None or m["method"] not in METHODS:
+    parsed = parse_exported_name(path.name)
+    if parsed is None or parsed[0] not in METHODS:
         raise ReportError(f"{path}: not an exported run (expected <method>[-<field>=<value>...]"
                           "-seed<k>.csv)")
+    method, fields, seed = parsed
     rows = _read_rows(path)
-    fields = dict(part.split("=", 1) for part in m["fields"].split("-") if part)
     n_explore = sum(r["phase"] == "explore" for r in rows)
-    return Run(path, m["method"], int(m["seed"]), "complete", len(rows), n_explore, None, rows,
-               fields=fields)
+    return Run(path, method, seed, "complete", len(rows), n_explore, None, rows, fields=fields)
 
 
 def load_runs(paths: Sequence[str | Path]) -> list[Run]:

@@ -12,13 +12,14 @@ import csv
 import io
 import math
 import os
+import re
 import tempfile
 from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
 from typing import IO, Any
 
-__all__ = ["METRIC_COLUMNS", "OPTIONAL_COLUMNS", "OutputError", "atomic_write", "read_metrics",
-           "write_metrics"]
+__all__ = ["METRIC_COLUMNS", "OPTIONAL_COLUMNS", "OutputError", "atomic_write", "exported_name",
+           "parse_exported_name", "read_metrics", "write_metrics"]
 
 #: Columns of every metrics CSV, in this order. The last four are SAC's per episode: its entropy
 #: coefficient (temperature) at the episode's end, the mean actor and critic losses of the
@@ -32,6 +33,31 @@ METRIC_COLUMNS = (
 )
 #: Columns that older metrics files lack: read as NaN when absent or empty.
 OPTIONAL_COLUMNS = frozenset({"ent_coef", "actor_loss", "critic_loss", "planner_share"})
+
+
+#: ``<method>[-<field>=<value>...]-seed<k>.csv``: a field name starts with a letter or ``_``; a
+#: value may hold a minus sign (``w2=-0.5``).
+_EXPORTED = re.compile(r"^(?P<method>[^-=]+)(?P<fields>(?:-[A-Za-z_]\w*=.*?)*)-seed(?P<seed>\d+)"
+                       r"\.csv$")
+_FIELD_SPLIT = re.compile(r"-(?=[A-Za-z_]\w*=)")
+
+
+def exported_name(method: str, fields: dict[str, Any], seed: int) -> str:
+    """The file name of one run's metrics CSV in an exported results folder:
+    ``<method>[-<field>=<value>...]-seed<k>.csv``, fields sorted, each without its section
+    (``env.L`` -> ``L``). `parse_exported_name` reads it back."""
+    parts = [f"{k.split('.', 1)[-1]}={v}" for k, v in sorted(fields.items())]
+    return "-".join([method, *parts, f"seed{seed}"]) + ".csv"
+
+
+def parse_exported_name(name: str) -> tuple[str, dict[str, str], int] | None:
+    """``(method, {field: value}, seed)`` of an exported CSV's file name (`exported_name`), or
+    None when the name is not one (``summary.csv``, ``paired.csv``)."""
+    m = _EXPORTED.match(name)
+    if m is None:
+        return None
+    fields = dict(part.split("=", 1) for part in _FIELD_SPLIT.split(m["fields"]) if part)
+    return m["method"], fields, int(m["seed"])
 
 
 _UMASK = os.umask(0)

@@ -41,7 +41,7 @@ from typing import Any
 
 from hbrl.config import ConfigError
 from hbrl.experiment import Experiment, RunSpec, check_baseline, load_experiment, parse_override
-from hbrl.io import OutputError, atomic_write
+from hbrl.io import OutputError, atomic_write, exported_name
 from hbrl.metrics import fmt_stat
 from hbrl.rundir import RunDir
 from hbrl.tables import paired_table, summary_table
@@ -406,8 +406,7 @@ def export(exp: Experiment, out: Path, dest: Path, *, paired: bool = False,
         rd = RunDir(root / s.name)
         if rd.status() != "complete":
             continue
-        parts = [f"{k.split('.', 1)[1]}={v}" for k, v in sorted(s.overrides.items())]
-        csv = "-".join([s.method, *parts, f"seed{s.seed}"]) + ".csv"
+        csv = exported_name(s.method, s.overrides, s.seed)
         copies.append((rd.metrics_path, csv))
         manifest[csv] = {"run": s.name, "method": s.method, "seed": s.seed,
                          "overrides": s.overrides}
