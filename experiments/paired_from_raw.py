@@ -14,7 +14,8 @@ ratio: geometric-mean change in % with its 95% interval, wins, sign test) and
 
 Prints a Markdown table per metric (the ratio first); ``--csv PATH`` also writes the rows with the
 column names of the sweep's ``paired.csv``. ``--summary`` adds, per method and grid point, the
-mean ± 95% CI and the median over seeds. Bad input: one line naming the problem, exit code 2.
+mean ± 95% CI and the median over seeds; ``--per-seed`` each seed's values and ratios. Bad
+input: one line naming the problem, exit code 2.
 """
 
 from __future__ import annotations
@@ -158,16 +159,17 @@ def comparisons(runs: Sequence[Run], field: str | None, base: str
     return out
 
 
-def paired_rows(runs: Sequence[Run], baseline: str, metric: str = "final_reward",
-                align: str = "total") -> list[dict[str, Any]]:
-    """The rows of the sweep's ``paired.csv`` for ``runs``: method, baseline, metric, align, the
-    grid fields, then `paired_stats` and `ratio_stats` of the seeds both sides have."""
+def seed_pairs(runs: Sequence[Run], baseline: str, metric: str = "final_reward",
+               align: str = "total") -> list[tuple[str, tuple[tuple[str, str], ...],
+                                                   list[tuple[int, float, float]]]]:
+    """For every comparison against ``baseline``: ``(method, point, [(seed, value, baseline
+    value), ...])`` over the seeds both sides have (in seed order), each side cut for its pair
+    (``align``)."""
     field, base = parse_baseline(baseline, runs)
     by = {(r.method, r.point, r.seed): r for r in runs}
-    rows = []
+    out = []
     for method, point, bmethod, bpoint in comparisons(runs, field, base):
-        a: list[float] = []
-        b: list[float] = []
+        per: list[tuple[int, float, float]] = []
         for seed in sorted({r.seed for r in runs}):
             ra, rb = by.get((method, point, seed)), by.get((bmethod, bpoint, seed))
             if ra is None or rb is None:
@@ -178,14 +180,49 @@ def paired_rows(runs: Sequence[Run], baseline: str, metric: str = "final_reward"
             vb = _metric(rb, rows_b, by.get(("sac", bpoint, seed)), align,
                          _sac_finals(runs, bpoint), metric)
             if va is not None and vb is not None:
-                a.append(va)
-                b.append(vb)
-        if a:
+                per.append((seed, va, vb))
+        out.append((method, point, per))
+    return out
+
+
+def paired_rows(runs: Sequence[Run], baseline: str, metric: str = "final_reward",
+                align: str = "total") -> list[dict[str, Any]]:
+    """The rows of the sweep's ``paired.csv`` for ``runs``: method, baseline, metric, align, the
+    grid fields, then `paired_stats` and `ratio_stats` of the seeds both sides have."""
+    rows = []
+    for method, point, per in seed_pairs(runs, baseline, metric, align):
+        if per:
+            a, b = [va for _, va, _ in per], [vb for _, _, vb in per]
             rows.append({"method": method, "baseline": baseline, "metric": metric,
                          "align": align, **dict(point),
                          **paired_stats([x - y for x, y in zip(a, b, strict=True)], b),
                          **ratio_stats(a, b)})
     return rows
+
+
+def per_seed_markdown(pairs: Sequence[tuple[str, tuple[tuple[str, str], ...],
+                                            list[tuple[int, float, float]]]],
+                      baseline: str) -> str:
+    """A Markdown table of `seed_pairs`, one row per seed: the baseline's value, then each
+    comparison's value and its ratio to the baseline (``x``; "–" when a side is not positive)."""
+    from hbrl.metrics import fmt_num
+
+    seeds = sorted({s for _, _, per in pairs for s, _, _ in per})
+    cols = [(" ".join([m, *(f"{f}={v}" for f, v in pt)]), {s: (a, b) for s, a, b in per})
+            for m, pt, per in pairs]
+    head = "| seed | " + baseline + " | " + " | ".join(f"{c} | ratio" for c, _ in cols) + " |"
+    lines = [head, "| ---: " * (2 + 2 * len(cols)) + "|"]
+    for seed in seeds:
+        base = next((v[1] for _, d in cols for k, v in d.items() if k == seed), math.nan)
+        cells = [str(seed), fmt_num(base)]
+        for _, d in cols:
+            if seed in d:
+                a, b = d[seed]
+                cells += [fmt_num(a), f"{a / b:.2f}x" if a > 0 and b > 0 else "–"]
+            else:
+                cells += ["", ""]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
 
 
 def _norm(baseline: str) -> str:
@@ -320,6 +357,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--align", default="total", choices=ALIGNMENTS)
     p.add_argument("--csv", type=Path, help="also write the rows here (paired.csv's columns)")
     p.add_argument("--summary", action="store_true", help="also mean ± CI and median per group")
+    p.add_argument("--per-seed", action="store_true",
+                   help="also a table per baseline: each seed's values and ratios")
     p.add_argument("--check", action="store_true",
                    help="compare with the folder's paired.csv; exit 1 if they disagree")
     args = p.parse_args(argv)
@@ -335,6 +374,10 @@ def main(argv: Sequence[str] | None = None) -> int:
                 rows = paired_rows(runs, baseline, metric, args.align)
                 print(f"\n{args.folder.name}: {metric} vs {baseline} (align {args.align})\n")
                 print(markdown(rows) if rows else "(no pair)")
+                if args.per_seed and rows:
+                    print(f"\n{args.folder.name}: {metric} per seed (align {args.align})\n")
+                    print(per_seed_markdown(seed_pairs(runs, baseline, metric, args.align),
+                                            baseline))
                 all_rows += rows
     except InputError as exc:
         print(f"error: {exc}", file=sys.stderr)

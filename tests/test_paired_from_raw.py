@@ -62,6 +62,22 @@ def test_method_baseline_pairs_by_seed(tmp_path: Path) -> None:
     assert rows[0]["wins"] == 2
 
 
+def test_per_seed_table_lists_each_pair(tmp_path: Path) -> None:
+    """--per-seed: one row per seed with the baseline's value, each method's and its ratio; a
+    seed a method lacks is left blank, a non-positive side has no ratio."""
+    runs = {"a-seed0.csv": [30.0] * 20, "a-seed1.csv": [50.0] * 20, "b-seed0.csv": [-5.0] * 20,
+            "sac-seed0.csv": [20.0] * 20, "sac-seed1.csv": [40.0] * 20}
+    loaded = pfr.load_runs(_folder(tmp_path, runs))
+    pairs = pfr.seed_pairs(loaded, "sac")
+    assert [(m, per) for m, _, per in pairs] == [("a", [(0, 30.0, 20.0), (1, 50.0, 40.0)]),
+                                                  ("b", [(0, -5.0, 20.0)])]
+    lines = pfr.per_seed_markdown(pairs, "sac").splitlines()
+    assert lines[0] == "| seed | sac | a | ratio | b | ratio |"
+    assert lines[2] == "| 0 | 20.0 | 30.0 | 1.50x | -5.000 | – |"
+    assert lines[3] == "| 1 | 40.0 | 50.0 | 1.25x |  |  |"
+    assert len(lines) == 4
+
+
 def test_grid_baseline_same_method_and_other_fields(tmp_path: Path) -> None:
     runs = {}
     for seed in range(3):
