@@ -18,6 +18,11 @@ kinds alternate and the median ratio of paired blocks is printed::
 
     PYTHONPATH=python python benchmarks/bench_train.py --sampling [--blocks 15 --updates 40]
 
+``--weight-grads``: the cost of one SAC update with and without the skip of the critics' weight
+gradients in the actor's loss (`hbrl.learner.skip_critic_weight_grads`), hbrl_plus and SAC::
+
+    PYTHONPATH=python python benchmarks/bench_train.py --weight-grads [--blocks 5 --updates 20]
+
 ``--observations``: the cost of one SAC update per observation mode (``state``, ``patch``, ``map``
 read by the CNN and flattened), hbrl_plus's networks (10 LayerNorm critics) and SAC's (2 plain
 critics), at reduced scale (paper grid, T = 100) on a filled replay ring; the modes take turns in
@@ -33,6 +38,7 @@ import statistics
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 from hbrl.config import Config
 from hbrl.training import train
@@ -73,7 +79,9 @@ def bench(args: argparse.Namespace) -> None:
     print(f"  other (SB3 acting, buffer, metrics, checkpoints) {other:6.1f} s")
 
 
-def bench_sampling(args: argparse.Namespace) -> None:
+def _filled_model(args: argparse.Namespace, method: str = "hbrl_plus") -> tuple[Any, Config]:
+    """A paper-preset SAC of ``method`` whose replay ring is full of random transitions, with
+    6,000 random demonstrations in hbrl_plus's demo buffer."""
     import numpy as np
     import torch as th
     from stable_baselines3.common.logger import configure
@@ -85,7 +93,7 @@ def bench_sampling(args: argparse.Namespace) -> None:
 
     th.set_num_threads(args.threads)
     cfg = Config.preset("paper").override({"env": {"backend": args.backend or backend()},
-                                           "train": {"method": "hbrl_plus", "demo_ratio": 0.5}})
+                                           "train": {"method": method, "demo_ratio": 0.5}})
     vec = DummyVecEnv([lambda: TrainEnv(MultiUAVEnv(cfg.env))])
     model = make_model(cfg, vec, seed=0)
     model.set_logger(configure(None, []))
@@ -100,7 +108,14 @@ def bench_sampling(args: argparse.Namespace) -> None:
         rewards=rng.random(M), next_obs=rng.random((M, S), dtype=np.float32),
         dones=np.arange(M) % cfg.env.T == cfg.env.T - 1, belief={}, episode_rewards=np.zeros(1),
         config=cfg)
-    seed_replay_buffer(rb, demos, 0.01, demo_buffer=True)
+    if method == "hbrl_plus":
+        seed_replay_buffer(rb, demos, 0.01, demo_buffer=True)
+    return model, cfg
+
+
+def bench_sampling(args: argparse.Namespace) -> None:
+    model, cfg = _filled_model(args)
+    rb = model.replay_buffer
 
     def block(ratio: float) -> float:
         rb.demo_ratio = ratio
@@ -124,6 +139,36 @@ def bench_sampling(args: argparse.Namespace) -> None:
     print(f"  median ratio mixed / plain per block pair: {statistics.median(ratios):.4f} "
           f"(min {min(ratios):.4f}, max {max(ratios):.4f})")
     print(f"  sample() alone: plain {1e6 * sample_plain:.0f} us, mixed {1e6 * sample_mixed:.0f} us")
+
+
+def bench_weight_grads(args: argparse.Namespace) -> None:
+    """Cost per update with and without `hbrl.learner.skip_critic_weight_grads` (the actor's loss
+    builds no gradient for the critics' weights), for hbrl_plus (10 LayerNorm critics, IBRL) and
+    SAC (2 critics); blocks of the two kinds alternate, medians and the median ratio of pairs."""
+    from hbrl.learner import skip_critic_weight_grads
+
+    for method in ("hbrl_plus", "sac"):
+        model, cfg = _filled_model(args, method)
+
+        def block(skip: bool, model: Any = model, cfg: Config = cfg) -> float:
+            for h in model.critic_hooks:
+                h.remove()
+            model.critic_hooks = skip_critic_weight_grads(model.critic) if skip else []
+            t0 = time.perf_counter()
+            for _ in range(args.updates):
+                model.train(1, cfg.train.batch_size)
+            return (time.perf_counter() - t0) / args.updates
+
+        block(True), block(False)  # warm-up
+        on, off = [], []
+        for _ in range(args.blocks):
+            off.append(block(False))
+            on.append(block(True))
+        ratios = [a / b for a, b in zip(on, off, strict=True)]
+        print(f"{method}: torch threads {args.threads}, {args.blocks} x {args.updates} updates "
+              f"per kind; weight gradients built {1e3 * statistics.median(off):.2f} ms/update, "
+              f"skipped {1e3 * statistics.median(on):.2f} ms/update; median ratio "
+              f"{statistics.median(ratios):.3f} (min {min(ratios):.3f}, max {max(ratios):.3f})")
 
 
 OBSERVATION_CASES = (("state", "auto"), ("patch", "auto"), ("map", "cnn"), ("map", "flatten"))
@@ -217,6 +262,8 @@ def main() -> None:
                     help="extra cost per SAC update of the mixed (demo buffer) sampling")
     ap.add_argument("--observations", action="store_true",
                     help="cost per SAC update of each observation mode")
+    ap.add_argument("--weight-grads", action="store_true",
+                    help="cost per SAC update with and without the critic weight-gradient skip")
     ap.add_argument("--blocks", type=int, default=15, help="sampling: block pairs")
     ap.add_argument("--updates", type=int, default=40, help="sampling: updates per block")
     ap.add_argument("--threads", type=int, default=1, help="sampling: torch threads")
@@ -232,6 +279,8 @@ def main() -> None:
         bench_sampling(args)
     elif args.observations:
         bench_observations(args)
+    elif args.weight_grads:
+        bench_weight_grads(args)
     else:
         sweep(args) if args.sweep else bench(args)
 

@@ -250,6 +250,50 @@ def test_same_seed_same_metrics(tmp_path: Path) -> None:
     assert (tmp_path / "a" / "buffer.npz").read_bytes() == (tmp_path / "b" / "buffer.npz").read_bytes()
 
 
+def test_actor_loss_builds_no_critic_weight_gradient() -> None:
+    """The critic's weights get no gradient from a pass on actions that require one (the actor's
+    loss) and keep requiring gradients; a pass on replayed actions (the critic's loss) does."""
+    from hbrl.learner import make_model
+
+    cfg = small().override({"train": {"method": "hbrl_plus"}})
+    model = make_model(cfg, DummyVecEnv([lambda: TrainEnv(MultiUAVEnv(cfg.env))]), seed=0)
+    obs = th.zeros((4, *model.observation_space.shape))  # type: ignore[misc]  # a Box space
+    acts = th.zeros((4, *model.action_space.shape), requires_grad=True)  # type: ignore[misc]  # a Box space
+    th.cat(model.critic(obs, acts), dim=1).sum().backward()
+    params = list(model.critic.parameters())
+    assert acts.grad is not None and float(acts.grad.abs().sum()) > 0
+    assert all(p.grad is None and p.requires_grad for p in params)
+    th.cat(model.critic(obs, acts.detach()), dim=1).sum().backward()
+    assert all(p.grad is not None for p in params)
+
+
+@pytest.mark.parametrize("method", ["sac", "hbrl_plus"])
+def test_skipping_critic_weight_gradients_keeps_every_bit(method: str, tmp_path: Path,
+                                                          monkeypatch: pytest.MonkeyPatch) -> None:
+    """Training with and without the skip gives the same metrics and the same saved model."""
+    import hbrl.learner as learner
+
+    cfg = small().override({"train": {"K": 5, "torch_threads": 1}, "explore": {"K_w": 2}})
+    a = train(cfg, tmp_path / "a", method=method, seed=3)
+    monkeypatch.setattr(learner, "skip_critic_weight_grads", lambda critic: [])
+    b = train(cfg, tmp_path / "b", method=method, seed=3)
+    assert same_rows(a.metrics, b.metrics)
+    sa = th.load(tmp_path / "a" / "model.pt", weights_only=False)
+    sb = th.load(tmp_path / "b" / "model.pt", weights_only=False)
+
+    def flat(x: Any, pre: str = "") -> dict[str, Any]:
+        if isinstance(x, dict):
+            return {k: v for key, val in x.items() for k, v in flat(val, f"{pre}/{key}").items()}
+        if isinstance(x, list | tuple):
+            return {k: v for i, val in enumerate(x) for k, v in flat(val, f"{pre}[{i}]").items()}
+        return {pre: x}
+
+    fa, fb = flat(sa), flat(sb)
+    tensors = [k for k, v in fa.items() if isinstance(v, th.Tensor)]
+    assert fa.keys() == fb.keys() and len(tensors) > 10
+    assert all(th.equal(fa[k], fb[k]) for k in tensors)
+
+
 class Stop:
     def __init__(self, at: int) -> None:
         self.at = at

@@ -128,6 +128,7 @@ class HbrlSAC(SAC):
         self.stages: list[dict[str, int | str]] = []  #: warm-up stages in the order they ran
         self.loss_sums = {"actor_loss": 0.0, "critic_loss": 0.0, "n": 0}
         self.planner_steps = 0  #: steps on which the planner's action was executed
+        self.critic_hooks: list[Any] = []  #: `skip_critic_weight_grads`'s handles
 
     def _sample_action(self, learning_starts: int, action_noise: Any = None, n_envs: int = 1):
         action, buffer_action = super()._sample_action(
@@ -183,6 +184,36 @@ class HbrlSAC(SAC):
         return {k: s[k] / n if n else math.nan for k in ("actor_loss", "critic_loss")}
 
 
+def skip_critic_weight_grads(critic: th.nn.Module) -> list[Any]:
+    """Let the actor's loss build no gradient for the critic's weights.
+
+    SAC's actor loss runs the critics on the actor's actions; its backward pass needs the
+    gradient with respect to those actions only, but the critics' weights require gradients, so
+    autograd also computes theirs (one matmul per layer and critic), which nobody reads: the next
+    critic update sets them to None first. Hooks on ``critic`` turn the weights'
+    ``requires_grad`` off for the forward passes whose actions require a gradient while
+    gradients are enabled (the actor's loss; the critic's own loss runs on replayed actions, the
+    targets and the planner's Q-selection without gradients) and back on after, so those graphs
+    carry no weight gradients. The values and the actor's gradients are the same operations, so
+    training gives the same bits, about 1/7 less work per update (1/8 with IBRL's two target
+    passes). Returns the hooks' handles (``handle.remove()`` undoes it)."""
+
+    def freeze(module: th.nn.Module, args: tuple[Any, ...]) -> None:
+        actions = args[1] if len(args) > 1 else None
+        if th.is_grad_enabled() and isinstance(actions, th.Tensor) and actions.requires_grad:
+            frozen = [p for p in module.parameters() if p.requires_grad]
+            for p in frozen:
+                p.requires_grad_(False)
+            module._hbrl_frozen = frozen  # type: ignore[assignment]  # a plain attribute for the pair of hooks
+
+    def thaw(module: th.nn.Module, args: tuple[Any, ...], output: Any) -> None:
+        for p in getattr(module, "_hbrl_frozen", ()):
+            p.requires_grad_(True)
+        module._hbrl_frozen = ()  # type: ignore[assignment]  # as above
+
+    return [critic.register_forward_pre_hook(freeze), critic.register_forward_hook(thaw)]
+
+
 def stage(name: str, model: HbrlSAC) -> dict[str, int | str]:
     """A warm-up stage's record: updates so far, ring and demo-buffer sizes, env steps."""
     rb: Any = model.replay_buffer
@@ -225,6 +256,7 @@ def make_model(config: Config, vec_env: DummyVecEnv, *, seed: int, method: str |
     )
     model._init_extras()
     model.random_warmup, model.ibrl = warmup, ibrl
+    model.critic_hooks = skip_critic_weight_grads(model.critic)
     return model
 
 
