@@ -139,3 +139,14 @@ def test_bad_input_exits_2_with_one_line(tmp_path: Path) -> None:
         assert len(lines) == 1 and needle in lines[0], (args, r.stderr)
         assert "Traceback" not in r.stderr
     assert not (tmp_path / "x.npz").exists()
+
+
+def test_the_rust_path_starts_without_scipy() -> None:
+    """SciPy serves the NumPy reference only: the CLI, Phase 1 and the env on the Rust backend
+    import without it (it costs about 0.15 s of every command's start)."""
+    code = ("import sys, hbrl.cli, hbrl.explore, hbrl.env, hbrl.planners, hbrl.buffer\n"
+            "from hbrl.belief import LGCPBelief\n"
+            "print(sorted(m for m in sys.modules if m.split('.')[0] == 'scipy'))")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip() == "[]"

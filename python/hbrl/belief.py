@@ -25,12 +25,13 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
-import scipy.sparse as sp
-import scipy.sparse.linalg as spla
 from numpy.typing import NDArray
+
+if TYPE_CHECKING:  # SciPy is imported where the NumPy reference needs it: the Rust backend and
+    import scipy.sparse as sp  # the CLI start without it (about 0.15 s)
 
 __all__ = ["U_BOUND", "BeliefParams", "LGCPBelief", "NumpyBelief", "precision_matrix"]
 
@@ -99,6 +100,8 @@ def precision_matrix(mask: NDArray[np.bool_], tau: float, beta: float) -> sp.csr
     within G). Rows and columns follow the cells of G in ascending flat (row-major) index.
     Returns an ``(n_G, n_G)`` CSR matrix.
     """
+    import scipy.sparse as sp
+
     gy, gx = mask.shape
     index = -np.ones(gy * gx, dtype=np.int64)
     active = np.flatnonzero(mask.ravel())
@@ -233,6 +236,9 @@ class NumpyBelief:
     def _solve(self, w: NDArray[np.float64], g: NDArray[np.float64]) -> NDArray[np.float64]:
         """Solve ``(diag(w) + Q) d = g``."""
         if self.solver == "cholesky":
+            import scipy.sparse as sp
+            import scipy.sparse.linalg as spla
+
             H = (self._Q + sp.diags(w)).tocsc()
             return np.asarray(spla.spsolve(H, g), dtype=float)
         Q = self._Q
