@@ -264,7 +264,9 @@ def test_export_then_import_continues_a_sweep_elsewhere(tmp_path: Path) -> None:
         assert [r["seeds"] for r in csv.DictReader(fh)] == ["2"]  # the summary covers both seeds
 
     other = load_experiment(f, seeds=2, overrides=["env.T=20"])  # another config: no match
-    assert import_exported(other, tmp_path / "c", dest) == 0
+    with pytest.raises(OutputError, match="none of its 2 runs is a run of this experiment"):
+        import_exported(other, tmp_path / "c", dest)
+    assert not (tmp_path / "c").exists()
     (dest / "lgcp-seed1.csv").write_text("not,a,metrics,file\n")
     with pytest.raises(OutputError, match=r"lgcp-seed1\.csv: cannot import"):
         import_exported(more, tmp_path / "d", dest)

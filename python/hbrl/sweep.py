@@ -443,14 +443,23 @@ def _read_manifest(folder: Path) -> dict[str, dict[str, Any]]:
 def import_exported(exp: Experiment, out: Path, src: Path) -> int:
     """Recreate in ``out/runs`` the finished runs of ``exp`` that the export ``src`` holds, matched
     by run name (so by config, method and seed: an export of another hbrl version whose configs
-    differ matches nothing). Each gets its config, its metrics CSV and a ``run.json`` saying
-    ``complete`` and ``imported_from``; runs already complete here are left alone. Returns how
-    many were imported. A listed CSV that is missing or unreadable is an error naming it."""
+    differ matches nothing, which is an error: the sweep would run them all again). Each gets
+    its config, its metrics CSV and a ``run.json`` saying ``complete`` and ``imported_from``; runs
+    already complete here are left alone. Returns how many were imported. A listed CSV that is
+    missing or unreadable is an error naming it."""
     from hbrl.io import read_metrics
 
-    by_run = {e["run"]: csv for csv, e in _read_manifest(Path(src)).items()}
+    manifest = _read_manifest(Path(src))
+    by_run = {e["run"]: csv for csv, e in manifest.items()}
+    specs = exp.runs()
+    if manifest and not by_run.keys() & {s.name for s in specs}:
+        raise OutputError(
+            f"{Path(src) / MANIFEST}: none of its {len(manifest)} runs is a run of this "
+            f"experiment as configured now (other configs: another preset, --set, --episodes or "
+            f"hbrl version); nothing to import. Continue with the options and version that "
+            f"made it, or drop --import to run everything")
     n = 0
-    for s in exp.runs():
+    for s in specs:
         rd = RunDir(out / "runs" / s.name)
         if s.name not in by_run or rd.status() == "complete":
             continue
