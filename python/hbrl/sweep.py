@@ -41,7 +41,7 @@ from typing import Any
 
 from hbrl.config import ConfigError
 from hbrl.experiment import Experiment, RunSpec, check_baseline, load_experiment, parse_override
-from hbrl.io import OutputError, atomic_write, exported_name
+from hbrl.io import OutputError, atomic_write, exported_name, read_metrics
 from hbrl.metrics import fmt_stat
 from hbrl.rundir import RunDir
 from hbrl.tables import paired_table, summary_table
@@ -135,6 +135,12 @@ def _ray(specs: list[RunSpec], root: Path, workers: int, address: str | None,
             ray.shutdown()
 
 
+def _spec_record(exp: Experiment, s: RunSpec) -> dict[str, Any]:
+    """What ``spec.json`` says of a run: its name, method, seed, grid point and experiment."""
+    return {"name": s.name, "method": s.method, "seed": s.seed, "overrides": s.overrides,
+            "experiment": exp.name}
+
+
 def run_sweep(
     exp: Experiment,
     out: Path,
@@ -153,8 +159,7 @@ def run_sweep(
     for s in specs:
         rd = RunDir(root / s.name)
         status = rd.status()
-        rd.write_spec({"name": s.name, "method": s.method, "seed": s.seed,
-                       "overrides": s.overrides, "experiment": exp.name})
+        rd.write_spec(_spec_record(exp, s))
         if status == "complete":
             counts["skipped"] += 1
             continue
@@ -447,8 +452,6 @@ def import_exported(exp: Experiment, out: Path, src: Path) -> int:
     its config, its metrics CSV and a ``run.json`` saying ``complete`` and ``imported_from``; runs
     already complete here are left alone. Returns how many were imported. A listed CSV that is
     missing or unreadable is an error naming it."""
-    from hbrl.io import read_metrics
-
     manifest = _read_manifest(Path(src))
     by_run = {e["run"]: csv for csv, e in manifest.items()}
     specs = exp.runs()
@@ -473,8 +476,7 @@ def import_exported(exp: Experiment, out: Path, src: Path) -> int:
         rd.path.mkdir(parents=True, exist_ok=True)
         atomic_write(rd.config_path, s.config_toml)
         atomic_write(rd.metrics_path, data)  # the exported bytes, unchanged
-        rd.write_spec({"name": s.name, "method": s.method, "seed": s.seed,
-                       "overrides": s.overrides, "experiment": exp.name})
+        rd.write_spec(_spec_record(exp, s))
         rd.write_info({"method": s.method, "seed": s.seed, "imported_from": str(csv)},
                       "complete")
         n += 1
