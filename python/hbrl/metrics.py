@@ -214,6 +214,59 @@ def ratio_stats(a: Sequence[float], b: Sequence[float], confidence: float = CONF
             "n_nonpositive": len(a) - stat.n, "wins": wins, "sign_p": sign_test_p(wins, untied)}
 
 
+def pairs_for_power(sd: float, effect: float = math.log(1.1), power: float = 0.8,
+                    confidence: float = CONFIDENCE, n_min: int = 2, n_max: int = 100_000) -> int:
+    """Pairs a paired t-test needs for ``power`` against a true mean ``effect`` of the per-pair
+    values whose standard deviation is ``sd``: the smallest ``n >= n_min`` with
+    ``n >= ((t_{(1+c)/2, n-1} + t_{power, n-1}) sd / effect)^2`` (the usual formula with the
+    t quantiles at the planned ``n``'s own degrees of freedom). Capped at ``n_max``."""
+    if not (sd >= 0.0 and effect > 0.0 and math.isfinite(sd)):
+        raise ValueError(f"pairs_for_power: sd must be finite and >= 0, effect > 0 "
+                         f"(got sd={sd}, effect={effect})")
+    from scipy.stats import norm
+
+    # the normal quantiles give a lower bound (t > z), so the scan starts there
+    z = float(norm.ppf(0.5 + confidence / 2) + norm.ppf(power))
+    n = max(n_min, math.ceil((z * sd / effect) ** 2))
+    while n < n_max:
+        need = ((t_quantile(0.5 + confidence / 2, n - 1) + t_quantile(power, n - 1))
+                * sd / effect) ** 2
+        if n >= need:
+            return n
+        n += 1
+    return n_max
+
+
+def stopping_decision(a: Sequence[float], b: Sequence[float], *, look: int = 20,
+                      margin_pct: float = 10.0, confidence: float = CONFIDENCE
+                      ) -> dict[str, Any]:
+    """The staged headline's pre-registered rule on paired values (method ``a``, baseline ``b``).
+
+    Before ``look`` pairs: ``decision = "wait"``. From ``look`` pairs on, with the per-seed log
+    ratios' 95% interval back-transformed to % (`ratio_stats`): ``"effect"`` if it excludes 0,
+    ``"no effect"`` if it lies within ``±margin_pct``, else ``"extend"`` with ``n_needed``, the
+    pairs for 80% power against a ``margin_pct`` change at the measured spread (`pairs_for_power`
+    with ``sd`` of the log ratios and ``effect = log(1 + margin_pct / 100)``). ``n_needed`` is
+    given at every look with at least 2 ratios (NaN-free); keys also hold `ratio_stats`."""
+    stats = ratio_stats(a, b, confidence)
+    logs = [math.log(x / y) for x, y in zip(a, b, strict=True) if x > 0 and y > 0]
+    n_needed = None
+    if len(logs) >= 2:
+        n_needed = pairs_for_power(float(np.std(logs, ddof=1)), math.log1p(margin_pct / 100.0),
+                                   confidence=confidence)
+    lo, hi = stats["ratio_ci_low_pct"], stats["ratio_ci_high_pct"]
+    if len(a) < look or not (math.isfinite(lo) and math.isfinite(hi)):
+        decision = "wait"
+    elif lo > 0.0 or hi < 0.0:
+        decision = "effect"
+    elif -margin_pct < lo and hi < margin_pct:
+        decision = "no effect"
+    else:
+        decision = "extend"
+    return {**stats, "n_pairs": len(a), "look": look, "decision": decision,
+            "n_needed": n_needed}
+
+
 def normalized_score(reward: float | None, random: float, oracle: float) -> float | None:
     """``(R - R_random) / (R_oracle - R_random)``: 0 at the random planner, 1 at the oracle, on
     the same seed and scenario. None when ``reward`` is None or the two references coincide."""

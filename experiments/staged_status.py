@@ -1,0 +1,159 @@
+"""Where a staged, paired run stands: the tables of its exported folder and its stopping rule.
+
+A staged run (the paper-scale headline, ``experiments/methods_paper.toml``) is exported sitting by
+sitting to one folder. This script reads that folder and prints, as Markdown:
+
+- which seeds each method has (and any seed left out of ``0, 1, 2, ...``);
+- the final reward per seed and its ratio to the baseline;
+- the paired comparisons against the baseline at equal total episodes, at equal SAC episodes,
+  and in episodes to reach the baseline's final level (`paired_from_raw`);
+- the pre-registered stopping rule per comparison (`hbrl.metrics.stopping_decision`): ``wait``
+  before the look, then ``effect``, ``no effect`` or ``extend`` with the pairs for 80% power;
+- each method's wall time per run (the sum of its episodes' ``wall_s``) and the seeds and machine
+  time still needed for the look.
+
+``--write DOC`` puts that block between the lines ``<!-- staged-status:begin -->`` and
+``<!-- staged-status:end -->`` of ``DOC`` (atomically) instead of printing it; the prose around the
+markers is the author's.
+
+    python3 experiments/staged_status.py docs/results/raw/methods-paper --baseline sac
+    python3 experiments/staged_status.py docs/results/raw/methods-paper --baseline sac \\
+        --write docs/results.md
+
+Bad input: one line naming the problem, exit code 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import statistics
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import paired_from_raw as pfr  # the script beside this one
+
+from hbrl.metrics import stopping_decision
+
+BEGIN = "<!-- staged-status:begin -->"
+END = "<!-- staged-status:end -->"
+
+
+def _seed_text(seeds: Sequence[int]) -> str:
+    """``0-4`` for a run of seeds, ``0-3, 5`` with gaps."""
+    spans: list[list[int]] = []
+    for s in sorted(seeds):
+        if spans and spans[-1][1] == s - 1:
+            spans[-1][1] = s
+        else:
+            spans.append([s, s])
+    return ", ".join(f"{a}" if a == b else f"{a}-{b}" for a, b in spans)
+
+
+def run_minutes(run: pfr.Run) -> float:
+    """The run's wall time in minutes: the sum of its episodes' ``wall_s``."""
+    return sum(float(r["wall_s"]) for r in run.rows if math.isfinite(float(r["wall_s"]))) / 60.0
+
+
+def status(folder: Path, baseline: str, look: int, workers: int,
+           margin_pct: float = 10.0) -> str:
+    """The Markdown block (see the module's docstring)."""
+    runs = pfr.load_runs(folder)
+    if any(r.point for r in runs):
+        raise pfr.InputError(f"{folder}: runs with grid values; a staged run compares methods")
+    methods = list(dict.fromkeys(r.method for r in runs))
+    if baseline not in methods:
+        raise pfr.InputError(f"{folder}: no run of the baseline {baseline!r}")
+    methods = [baseline, *(m for m in methods if m != baseline)]
+    seeds = {m: sorted(r.seed for r in runs if r.method == m) for m in methods}
+    lines = ["Exported: " + "; ".join(
+        f"`{m}` on {len(seeds[m])} seed(s) ({_seed_text(seeds[m])})" for m in methods) + "."]
+    gaps = {m: sorted(set(range(max(s) + 1)) - set(s)) for m, s in seeds.items() if s}
+    if any(gaps.values()):
+        lines.append("Seeds left out so far: " + "; ".join(
+            f"`{m}` {_seed_text(g)}" for m, g in gaps.items() if g) + ".")
+    pairs = pfr.seed_pairs(runs, baseline, "final_reward", "total")
+    lines += ["", "Final reward (mean of the last 20 episodes) per seed:", "",
+              pfr.per_seed_markdown(pairs, baseline)]
+    for title, metric, align in (
+            ("Against `{b}`, paired by seed, at equal total episodes (the primary metric):",
+             "final_reward", "total"),
+            ("At equal SAC episodes (`--align sac`, the last 20 of the SAC episodes both runs "
+             "have):", "final_reward", "sac"),
+            ("Episodes to reach `{b}`'s final level on the same seed, counted from Phase 1's "
+             "first episode (lower is faster, so here \"wins\" counts the seeds on which the "
+             "method needed more episodes; a pair in which either run never reaches that level "
+             "is left out):", "episodes_to_sac_final", "total")):
+        rows = pfr.paired_rows(runs, baseline, metric, align)
+        lines += ["", title.format(b=baseline), "", pfr.markdown(rows) if rows else "(no pair)"]
+    lines += ["", f"The stopping rule (first look at {look} pairs; a change within "
+              f"±{margin_pct:g}% counts as no effect):", "",
+              "| comparison | pairs | ratio [95% CI] | decision | pairs for 80% power "
+              "at this spread |", "| --- | ---: | --- | --- | ---: |"]
+    for method, _, per in pairs:
+        a, b = [x for _, x, _ in per], [y for _, _, y in per]
+        d = stopping_decision(a, b, look=look, margin_pct=margin_pct)
+        ci = (f"{pfr._pct(d['ratio_pct'])}% [{pfr._pct(d['ratio_ci_low_pct'])}, "
+              f"{pfr._pct(d['ratio_ci_high_pct'])}]")
+        lines.append(f"| {method} vs {baseline} | {d['n_pairs']} | {ci} | {d['decision']} | "
+                     f"{'–' if d['n_needed'] is None else d['n_needed']} |")
+    minutes = {m: [run_minutes(r) for r in runs if r.method == m] for m in methods}
+    lines += ["", "Wall time per run (the sum of its episodes' `wall_s`, minutes): " + "; ".join(
+        f"`{m}` {min(v):.0f} to {max(v):.0f} (median {statistics.median(v):.0f})"
+        for m, v in minutes.items()) + "."]
+    missing = {m: max(0, look - len(seeds[m])) for m in methods}
+    hours = sum(missing[m] * statistics.median(minutes[m]) for m in methods) / 60.0
+    if any(missing.values()):
+        lines.append(f"Still to run for the first look ({look} pairs): " + ", ".join(
+            f"{missing[m]} seed(s) of `{m}`" for m in methods) +
+            f"; at the median times above, about {hours:.1f} hours of one worker, "
+            f"{hours / workers:.1f} hours with {workers} workers.")
+    else:
+        lines.append(f"Every method has the {look} seeds of the first look.")
+    return "\n".join(lines)
+
+
+def write_between(doc: Path, block: str) -> None:
+    """Replace the text between the markers of ``doc`` with ``block`` (temp file, rename)."""
+    from hbrl.io import atomic_write
+
+    try:
+        text = doc.read_text()
+    except OSError as exc:
+        raise pfr.InputError(f"{doc}: cannot read ({exc.strerror})") from exc
+    if text.count(BEGIN) != 1 or text.count(END) != 1 or text.index(BEGIN) > text.index(END):
+        raise pfr.InputError(f"{doc}: needs one {BEGIN} line and, after it, one {END} line")
+    head, rest = text.split(BEGIN, 1)
+    _, tail = rest.split(END, 1)
+    atomic_write(doc, f"{head}{BEGIN}\n{block}\n{END}{tail}")
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("folder", type=Path, help="exported results folder (docs/results/raw/<name>)")
+    p.add_argument("--baseline", default="sac", help="the method compared against (sac)")
+    p.add_argument("--look", type=int, default=20, help="pairs at the rule's first look (20)")
+    p.add_argument("--workers", type=int, default=2, help="workers for the time estimate (2)")
+    p.add_argument("--write", type=Path, metavar="DOC",
+                   help="write the block between the markers of DOC instead of printing it")
+    args = p.parse_args(argv)
+    if args.look < 2 or args.workers < 1:
+        print("error: --look must be >= 2 and --workers >= 1", file=sys.stderr)
+        return 2
+    try:
+        block = status(args.folder, args.baseline, args.look, args.workers)
+        if args.write is None:
+            print(block)
+        else:
+            write_between(args.write, block)
+    except pfr.InputError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

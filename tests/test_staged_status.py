@@ -1,0 +1,141 @@
+"""The staged run's stopping rule (`hbrl.metrics.stopping_decision`, `pairs_for_power`) and
+experiments/staged_status.py: its tables against the sweep's committed paired.csv, the seeds it
+counts, the block it writes between markers, and bad input."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Any
+
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from conftest import load_script
+from hbrl.io import write_metrics
+from hbrl.metrics import pairs_for_power, stopping_decision, t_quantile
+
+ROOT = Path(__file__).resolve().parents[1]
+PAPER = ROOT / "docs" / "results" / "raw" / "methods-paper"
+
+ss = load_script("staged_status")
+
+
+def _need(n: int, sd: float, effect: float) -> float:
+    return ((t_quantile(0.975, n - 1) + t_quantile(0.8, n - 1)) * sd / effect) ** 2
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.floats(0.01, 1.5), st.floats(0.02, 0.5))
+def test_pairs_for_power_is_the_smallest_n_that_suffices(sd: float, effect: float) -> None:
+    n = pairs_for_power(sd, effect)
+    assert n >= _need(n, sd, effect)
+    if n > 2:
+        assert n - 1 < _need(n - 1, sd, effect)
+
+
+def test_pairs_for_power_known_values() -> None:
+    # sd 0.4 of the log ratios against log(1.1): the normal formula gives 138.3, t adds ~2
+    assert pairs_for_power(0.4) == 141
+    assert pairs_for_power(0.0) == 2
+    assert pairs_for_power(0.4) < pairs_for_power(0.5)
+    with pytest.raises(ValueError, match="sd must be finite"):
+        pairs_for_power(math.nan)
+
+
+def _pairs(ratios: list[float]) -> tuple[list[float], list[float]]:
+    base = [100.0 + i for i in range(len(ratios))]
+    return [r * b for r, b in zip(ratios, base, strict=True)], base
+
+
+def test_stopping_decision_each_outcome() -> None:
+    spread = [1.0 + 0.01 * ((i % 5) - 2) for i in range(20)]  # +-2%, mean 1
+    a, b = _pairs([1.3 * s for s in spread])
+    assert stopping_decision(a, b)["decision"] == "effect"
+    a, b = _pairs(spread)
+    d = stopping_decision(a, b)
+    assert d["decision"] == "no effect"
+    assert -10 < d["ratio_ci_low_pct"] < 0 < d["ratio_ci_high_pct"] < 10
+    wide = [0.6, 1.6] * 10
+    a, b = _pairs(wide)
+    d = stopping_decision(a, b)
+    assert d["decision"] == "extend"
+    assert d["n_pairs"] == 20 and d["n_needed"] > 20
+    assert stopping_decision(a[:19], b[:19])["decision"] == "wait"
+    # the pairs needed come from the spread of the log ratios
+    logs = [math.log(x) for x in wide]
+    sd = (sum((v - sum(logs) / 20) ** 2 for v in logs) / 19) ** 0.5
+    assert d["n_needed"] == pairs_for_power(sd, math.log(1.1))
+
+
+def test_status_of_the_committed_staged_run_matches_its_paired_csv() -> None:
+    block = ss.status(PAPER, "sac", look=20, workers=2)
+    runs = ss.pfr.load_runs(PAPER)
+    n_sac = sum(r.method == "sac" for r in runs)
+    assert f"`sac` on {n_sac} seed(s) (0-{n_sac - 1})" in block
+    for metric, align in (("final_reward", "total"), ("final_reward", "sac"),
+                          ("episodes_to_sac_final", "total")):
+        rows = ss.pfr.paired_rows(runs, "sac", metric, align)
+        assert ss.pfr.markdown(rows) in block
+    compared, problems = ss.pfr.check_against(
+        ss.pfr.paired_rows(runs, "sac", "final_reward", "total"), PAPER / "paired.csv")
+    assert compared and not problems
+    assert "| hbrl vs sac |" in block and "| hbrl_plus vs sac |" in block
+    assert "wait" in block  # fewer than 20 pairs so far
+
+
+def _rows(rewards: list[float], wall: float = 60.0) -> list[dict[str, Any]]:
+    return [{"episode": i + 1, "phase": "train", "reward": r, "reward_mean": r / 100,
+             "service": r / 5, "explore": 1.0, "overlap": 0.0, "travel": 1.0, "mean_var": 0.5,
+             "belief_corr": 0.8, "coverage": 0.5, "wall_s": wall, "ent_coef": math.nan,
+             "actor_loss": math.nan, "critic_loss": math.nan} for i, r in enumerate(rewards)]
+
+
+def test_gaps_minutes_and_what_is_left(tmp_path: Path) -> None:
+    for seed in (0, 1, 3):
+        write_metrics(tmp_path / f"sac-seed{seed}.csv", _rows([10.0 + seed] * 30, wall=20.0))
+    for seed in (0, 1):
+        write_metrics(tmp_path / f"hbrl-seed{seed}.csv", _rows([12.0] * 30, wall=40.0))
+    block = ss.status(tmp_path, "sac", look=4, workers=2)
+    assert "`sac` on 3 seed(s) (0-1, 3)" in block
+    assert "Seeds left out so far: `sac` 2; `hbrl` " not in block
+    assert "`sac` 2" in block
+    # 30 episodes of 20 s = 10 min; 30 of 40 s = 20 min
+    assert "`sac` 10 to 10 (median 10)" in block and "`hbrl` 20 to 20 (median 20)" in block
+    # 1 sac seed (10 min) and 2 hbrl seeds (40 min) are missing: 50 min, 25 with 2 workers
+    assert "1 seed(s) of `sac`, 2 seed(s) of `hbrl`" in block
+    assert "about 0.8 hours of one worker, 0.4 hours with 2 workers" in block
+
+
+def test_write_between_markers_keeps_the_prose(tmp_path: Path) -> None:
+    for seed in (0, 1):
+        write_metrics(tmp_path / f"sac-seed{seed}.csv", _rows([10.0] * 30))
+        write_metrics(tmp_path / f"hbrl-seed{seed}.csv", _rows([12.0] * 30))
+    doc = tmp_path / "doc.md"
+    doc.write_text(f"intro\n{ss.BEGIN}\nold block\n{ss.END}\noutro\n")
+    assert ss.main([str(tmp_path), "--write", str(doc), "--look", "2"]) == 0
+    text = doc.read_text()
+    assert text.startswith(f"intro\n{ss.BEGIN}\nExported: ") and text.endswith(f"{ss.END}\noutro\n")
+    assert "old block" not in text
+    assert "| hbrl vs sac | 2 | +20.0% [+20.0, +20.0] | effect |" in text
+    # twice gives the same file
+    assert ss.main([str(tmp_path), "--write", str(doc), "--look", "2"]) == 0
+    assert doc.read_text() == text
+
+
+def test_bad_input_one_line_exit_2(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    write_metrics(tmp_path / "sac-seed0.csv", _rows([10.0] * 30))
+    doc = tmp_path / "doc.md"
+    doc.write_text("no markers here\n")
+    assert ss.main([str(tmp_path), "--write", str(doc)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "doc.md: needs one <!-- staged-status:begin -->" in err
+    assert doc.read_text() == "no markers here\n"
+    assert ss.main([str(tmp_path), "--baseline", "lgcp"]) == 2
+    assert "no run of the baseline 'lgcp'" in capsys.readouterr().err
+    assert ss.main([str(tmp_path / "missing")]) == 2
+    assert "not a folder" in capsys.readouterr().err
+    write_metrics(tmp_path / "sac-decay=0.9-seed0.csv", _rows([10.0] * 30))
+    assert ss.main([str(tmp_path)]) == 2
+    assert "grid values" in capsys.readouterr().err
