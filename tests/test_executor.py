@@ -35,14 +35,56 @@ def fake_run(spec: Spec, run_dir: str, threads: int) -> dict[str, Any]:
         os._exit(3)
     if spec.action == "slow":
         time.sleep(1.0)
+    if spec.action == "sleep":  # until SIGINT: KeyboardInterrupt, reported as interrupted
+        time.sleep(60.0)
+    if spec.action == "die_on_int":  # SIGINT kills it before it can report
+        signal.signal(signal.SIGINT, signal.SIG_DFL)
+        time.sleep(60.0)
     RunDir(d).write_info({"threads": threads}, "complete")
     return {"name": spec.name, "status": "complete", "error": ""}
 
 
-def _run(specs: list[Spec], root: Path, workers: int = 2) -> dict[str, dict[str, Any]]:
+def _run(specs: list[Spec], root: Path, workers: int = 2, **kw: Any
+         ) -> dict[str, dict[str, Any]]:
     results: dict[str, dict[str, Any]] = {}
-    run_local(specs, root, workers, 1, fake_run, lambda r: results.setdefault(r["name"], r))
+    run_local(specs, root, workers, 1, fake_run, lambda r: results.setdefault(r["name"], r), **kw)
     return results
+
+
+def test_a_deadline_starts_only_the_runs_that_fit(tmp_path: Path) -> None:
+    """The queue's order is kept among the runs that fit; a run whose estimate ends after the
+    deadline is deferred and never started; a run with no estimate starts."""
+    est = {"long": 3600.0, "short1": 0.5, "short2": 0.5, "unknown": None, "later": 3600.0}
+    specs = [Spec("long", "ok"), Spec("short1", "ok"), Spec("unknown", "ok"),
+             Spec("later", "ok"), Spec("short2", "ok")]
+    results = _run(specs, tmp_path, workers=1, deadline=time.time() + 120.0,
+                   estimate=lambda s: est[s.name])
+    assert {k: v["status"] for k, v in results.items()} == {
+        "short1": "complete", "unknown": "complete", "short2": "complete",
+        "long": "deferred", "later": "deferred"}
+    assert not (tmp_path / "long").exists() and not (tmp_path / "later").exists()
+    assert "before the deadline" in results["long"]["error"]
+
+
+def test_a_passed_deadline_starts_nothing(tmp_path: Path) -> None:
+    results = _run([Spec("a", "ok"), Spec("b", "ok")], tmp_path, deadline=time.time() - 1.0)
+    assert {k: v["status"] for k, v in results.items()} == {"a": "deferred", "b": "deferred"}
+    assert not any(tmp_path.iterdir())
+
+
+def test_at_the_deadline_running_workers_are_interrupted(tmp_path: Path) -> None:
+    """SIGINT at the deadline: a run that catches it reports interrupted, one that dies of it
+    counts as interrupted as well (no error.txt: it is resumable), and the call returns."""
+    t0 = time.monotonic()
+    results = _run([Spec("a", "sleep"), Spec("b", "die_on_int"), Spec("c", "ok")], tmp_path,
+                   workers=2, deadline=time.time() + 8.0, estimate=lambda s: None)
+    assert time.monotonic() - t0 < 50.0  # well before the 60 s sleeps end
+    assert {k: v["status"] for k, v in results.items()} == {
+        "a": "interrupted", "b": "interrupted", "c": "deferred"}
+    for name in "ab":
+        assert (tmp_path / name / "starts.log").is_file()  # they did start
+        assert not (tmp_path / name / "error.txt").exists()
+        assert RunDir(tmp_path / name).status() != "failed"
 
 
 def test_a_killed_worker_fails_only_its_own_run(tmp_path: Path) -> None:

@@ -111,7 +111,7 @@ def test_runs_are_queued_seed_by_seed(tmp_path: Path, monkeypatch: pytest.Monkey
     f.write_text('name = "e"\npreset = "small"\nmethods = ["sac", "lgcp", "hbrl"]\nseeds = 3\n')
     exp = load_experiment(f)
     queued: list[tuple[int, str]] = []
-    monkeypatch.setattr("hbrl.sweep._local", lambda todo, root, workers, done: queued.extend(
+    monkeypatch.setattr("hbrl.sweep._local", lambda todo, root, workers, done, *rest: queued.extend(
         (s.seed, s.method) for s in todo))
     run_sweep(exp, tmp_path / "s")
     assert queued == [(k, m) for k in range(3) for m in ("sac", "lgcp", "hbrl")]
@@ -303,3 +303,84 @@ def test_exported_run_with_a_negative_grid_value_loads(tmp_path: Path) -> None:
     write_metrics(path, [row])
     run = load_exported(path)
     assert (run.method, run.seed, run.fields) == ("lgcp", 3, {"w2": "-0.5", "planner": "ucb"})
+
+
+def test_parse_deadline_forms_and_errors() -> None:
+    import datetime as dt
+
+    from hbrl.sweep import parse_deadline
+
+    now = dt.datetime(2026, 12, 18, 9, 15, 30, tzinfo=dt.UTC)
+    assert parse_deadline("+90m", now) == (now + dt.timedelta(minutes=90)).timestamp()
+    assert parse_deadline("+1h30m", now) == parse_deadline("+90m", now)
+    assert parse_deadline("+45s", now) == now.timestamp() + 45
+    assert parse_deadline("17:30", now) == dt.datetime(
+        2026, 12, 18, 17, 30, tzinfo=dt.UTC).timestamp()
+    assert parse_deadline("2026-12-19T08:00", now) == dt.datetime(
+        2026, 12, 19, 8, 0, tzinfo=dt.UTC).timestamp()
+    assert parse_deadline("2026-12-19T08:00+01:00", now) == dt.datetime(
+        2026, 12, 19, 7, 0, tzinfo=dt.UTC).timestamp()
+    for bad, needle in (("09:00", "has passed"), ("2026-12-18T09:15", "has passed"),
+                        ("+0m", "has passed"), ("25:00", "not a time of day"),
+                        ("soon", "expected HH:MM"), ("+", "expected HH:MM"),
+                        ("+2d", "expected HH:MM")):
+        with pytest.raises(ConfigError, match=needle):
+            parse_deadline(bad, now)
+
+
+def test_run_estimates_from_finished_runs(tmp_path: Path) -> None:
+    """The median wall time of the finished runs of the method (grid point first), scaled by the
+    episodes a started run still has to go; None for a method with no finished run."""
+    from hbrl.io import write_metrics
+    from hbrl.rundir import RunDir
+    from hbrl.sweep import run_estimates
+
+    f = tmp_path / "e.toml"
+    f.write_text('name = "e"\npreset = "small"\nmethods = ["sac", "lgcp"]\nseeds = 4\n'
+                 'episodes = 10\n')
+    exp = load_experiment(f)
+    root = tmp_path / "runs"
+    sac = [s for s in exp.runs() if s.method == "sac"]
+    lgcp = [s for s in exp.runs() if s.method == "lgcp"]
+
+    def rows(n: int, wall: float) -> list[dict[str, Any]]:
+        return [{"episode": i + 1, "phase": "train", "reward": 1.0, "reward_mean": 0.1,
+                 "service": 1.0, "explore": 0.0, "overlap": 0.0, "travel": 0.0,
+                 "mean_var": 0.5, "belief_corr": 0.5, "coverage": 0.5, "wall_s": wall}
+                for i in range(n)]
+
+    for s, wall in zip(sac[:3], (1.0, 2.0, 6.0), strict=True):  # 10, 20 and 60 s
+        rd = RunDir(root / s.name)
+        rd.path.mkdir(parents=True)
+        write_metrics(rd.metrics_path, rows(10, wall))
+        rd.write_info({}, "complete")
+    started = RunDir(root / sac[3].name)
+    started.path.mkdir(parents=True)
+    write_metrics(started.metrics_path, rows(4, 2.0))  # 4 of 10 episodes done
+    est = run_estimates(exp.runs(), root)
+    assert est(sac[3]) == pytest.approx(20.0 * 0.6)
+    assert est(lgcp[0]) is None
+
+
+def test_cli_sweep_deadline(tmp_path: Path) -> None:
+    """A deadline that has passed is one line and exit 2; one reached while a run is going
+    checkpoints it (resumable: the same command continues it) and the sweep ends normally."""
+    f = tmp_path / "d.toml"
+    f.write_text('name = "d"\npreset = "small"\nmethods = ["sac"]\nseeds = 1\n'
+                 'episodes = 5000\n')  # far more than the deadline allows
+    out = tmp_path / "o"
+    args = [sys.executable, "-m", "hbrl.cli", "sweep", str(f), "--out", str(out), "--no-report"]
+    bad = subprocess.run([*args, "--deadline", "2000-01-01T00:00"], capture_output=True,
+                         text=True, timeout=600)
+    assert bad.returncode == 2 and bad.stderr.count("\n") == 1
+    assert "--deadline 2000-01-01T00:00: that time has passed" in bad.stderr
+    assert not out.exists()
+    r = subprocess.run([*args, "--deadline", "+20s"], capture_output=True, text=True,
+                       timeout=600)
+    assert r.returncode == 0, r.stderr
+    assert "1 runs were checkpointed at the deadline" in r.stdout
+    (name,) = [s.name for s in load_experiment(f).runs()]
+    run = out / "runs" / name
+    assert run_status(run) == "partial"
+    assert json.loads((run / "run.json").read_text())["status"] == "interrupted"
+    assert not (run / "error.txt").exists()

@@ -429,6 +429,11 @@ def sweep(
         "--import", help="First recreate the runs that this export folder (from --export) holds "
         "as finished runs, matched by config, method and seed, so they are not run again (to "
         "continue a sweep on another machine).")] = None,
+    deadline: Annotated[str | None, typer.Option(
+        "--deadline", help="Stop by this time: HH:MM (today), an ISO date and time, or +90m / "
+        "+1h30m from now. Runs expected to end later are not started (a shorter one is, where "
+        "one fits); runs still going then are checkpointed; then aggregate and export as usual.")
+    ] = None,
     align: AlignOpt = "total",
     reference_episodes: ReferenceEpisodesOpt = 20,
 ) -> None:
@@ -450,6 +455,9 @@ def sweep(
             sw.check_baseline(exp, b)
         if align not in ("total", "sac"):
             raise ConfigError(f"--align {align}: expected total or sac")
+        stop_by = sw.parse_deadline(deadline) if deadline is not None else None
+        if stop_by is not None and (ray or ray_address):
+            raise ConfigError("--deadline: works with the local executor only (not with --ray)")
         specs = exp.runs()
         if dry_run:
             _dry_run_table(exp.name, specs, folder)
@@ -482,7 +490,7 @@ def sweep(
                 else:
                     counts = sw.run_sweep(exp, folder, workers=workers, use_ray=ray,
                                           ray_address=ray_address, retry_failed=retry_failed,
-                                          on_done=tick)
+                                          on_done=tick, deadline=stop_by)
             except KeyboardInterrupt:
                 raise Interrupted(f"sweep interrupted; finished runs are kept in {folder}/runs. "
                                   f"Run the same command again to continue.") from None
@@ -501,6 +509,12 @@ def sweep(
                   f"summary in {folder / 'summary.csv'}")
         if counts.get("not_run"):
             out.print(f"--no-run: {counts['not_run']} unfinished runs were left out")
+        if counts.get("interrupted") and stop_by is not None:
+            out.print(f"--deadline: {counts['interrupted']} runs were checkpointed at the "
+                      f"deadline; the same command resumes them")
+        if counts.get("deferred"):
+            out.print(f"--deadline: {counts['deferred']} runs were not started (expected to end "
+                      f"after the deadline); the same command runs them")
         if counts.get("claimed"):
             out.print(f"{counts['claimed']} runs were skipped: another sweep process on "
                       f"{folder} is running them")

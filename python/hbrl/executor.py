@@ -13,6 +13,12 @@ inherited torch or rayon thread state). It is built for faults:
   its holder exits, however it exits, so a claim never outlives a dead sweep.
 * **Ctrl-C** reaches the workers too (same process group); each checkpoints its run and reports
   ``interrupted``; `run_local` waits for them, then raises `KeyboardInterrupt`.
+* **A deadline** (``deadline``, a `time.time` value, with ``estimate(spec)``, the seconds a run
+  is expected to take, or None when unknown): a run whose estimate would end after the deadline
+  is not started (the next one in the queue that fits is), and is reported ``deferred``; at the
+  deadline the running workers get SIGINT, checkpoint and report ``interrupted`` (a worker that
+  was still starting up and dies of it counts as interrupted too: nothing of its run is lost),
+  and `run_local` returns normally.
 """
 
 from __future__ import annotations
@@ -22,6 +28,7 @@ import fcntl
 import multiprocessing as mp
 import os
 import signal
+import time
 import traceback
 from collections.abc import Callable, Iterator, Sequence
 from multiprocessing.connection import Connection, wait
@@ -112,18 +119,32 @@ def _claims() -> Iterator[dict[str, Claim]]:
 
 
 def run_local(specs: Sequence[Any], root: Path, workers: int, threads: int, fn: RunFn,
-              on_done: Callable[[dict[str, Any]], None]) -> None:
+              on_done: Callable[[dict[str, Any]], None], *, deadline: float | None = None,
+              estimate: Callable[[Any], float | None] | None = None) -> None:
     """Run ``fn(spec, str(root / spec.name), threads)`` for every spec, ``workers`` at a time,
-    each in its own process; ``on_done(result)`` for each, also for runs skipped as ``claimed``
-    and for workers that died (``failed``)."""
+    each in its own process; ``on_done(result)`` for each, also for runs skipped as ``claimed``,
+    for workers that died (``failed``) and, with a ``deadline``, for runs not started
+    (``deferred``)."""
     ctx = mp.get_context("spawn")
     queue = list(specs)
     running: dict[Any, tuple[Any, Any, Connection, Path]] = {}  # sentinel -> (spec, proc, conn, dir)
+    stopped: set[str] = set()  # runs this process sent SIGINT at the deadline
+
+    def fits(spec: Any) -> bool:
+        if deadline is None:
+            return True
+        now = time.time()
+        est = estimate(spec) if estimate is not None else None
+        return now < deadline and (est is None or now + est <= deadline)
+
     with _claims() as held:
         try:
             while queue or running:
                 while queue and len(running) < max(workers, 1):
-                    spec = queue.pop(0)
+                    spec = next((s for s in queue if fits(s)), None)
+                    if spec is None:
+                        break
+                    queue.remove(spec)
                     run_dir = Path(root) / spec.name
                     claim = claim_run(run_dir)
                     if claim is None:
@@ -140,16 +161,36 @@ def run_local(specs: Sequence[Any], root: Path, workers: int, threads: int, fn: 
                     proc.start()
                     child.close()
                     running[proc.sentinel] = (spec, proc, parent, run_dir)
-                _collect(running, held, on_done, block=True)
-        except KeyboardInterrupt:
-            _drain(running, held, on_done)
+                if not running:
+                    break  # what is left does not fit before the deadline
+                if deadline is None:
+                    _collect(running, held, on_done, block=True)
+                    continue
+                left = deadline - time.time()
+                if left > 0:
+                    _collect(running, held, on_done, block=True, timeout=left)
+                else:
+                    for spec, proc, _, _ in running.values():
+                        stopped.add(spec.name)
+                        with contextlib.suppress(ProcessLookupError):
+                            os.kill(proc.pid, signal.SIGINT)
+                    _drain(running, held, on_done, stopped)
+                    break
+        except KeyboardInterrupt:  # the workers got the SIGINT too (same process group)
+            stopped.update(spec.name for spec, _, _, _ in running.values())
+            _drain(running, held, on_done, stopped)
             raise
+    for spec in queue:
+        on_done({"name": spec.name, "status": "deferred",
+                 "error": "would not finish before the deadline"})
 
 
 def _collect(running: dict[Any, tuple[Any, Any, Connection, Path]], held: dict[str, Claim],
-             on_done: Callable[[dict[str, Any]], None], block: bool, timeout: float | None = None
-             ) -> None:
-    """Reap the workers that have finished (waiting for one if ``block``)."""
+             on_done: Callable[[dict[str, Any]], None], block: bool, timeout: float | None = None,
+             stopped: frozenset[str] | set[str] = frozenset()) -> None:
+    """Reap the workers that have finished (waiting for one if ``block``, at most ``timeout``
+    seconds). A worker in ``stopped`` (sent SIGINT) that dies without a result was interrupted,
+    not failed."""
     if not running:
         return
     ready = wait(list(running), timeout=None if block and timeout is None else (timeout or 0))
@@ -161,7 +202,9 @@ def _collect(running: dict[Any, tuple[Any, Any, Connection, Path]], held: dict[s
                 result = conn.recv()
         conn.close()
         proc.join()
-        if result is None:
+        if result is None and spec.name in stopped:
+            result = {"name": spec.name, "status": "interrupted", "error": ""}
+        elif result is None:
             result = _killed(spec.name, proc.exitcode, run_dir)
         claim = held.pop(spec.name, None)
         if claim is not None:
@@ -170,14 +213,13 @@ def _collect(running: dict[Any, tuple[Any, Any, Connection, Path]], held: dict[s
 
 
 def _drain(running: dict[Any, tuple[Any, Any, Connection, Path]], held: dict[str, Claim],
-           on_done: Callable[[dict[str, Any]], None]) -> None:
-    """After Ctrl-C: let the workers checkpoint and report, then stop the ones that hang."""
-    import time
-
-    deadline = time.monotonic() + INTERRUPT_GRACE_S
-    while running and time.monotonic() < deadline:
+           on_done: Callable[[dict[str, Any]], None], stopped: set[str]) -> None:
+    """After Ctrl-C or the deadline's SIGINT: let the workers checkpoint and report, then stop
+    the ones that hang."""
+    grace_end = time.monotonic() + INTERRUPT_GRACE_S
+    while running and time.monotonic() < grace_end:
         with contextlib.suppress(KeyboardInterrupt):
-            _collect(running, held, on_done, block=True, timeout=1.0)
+            _collect(running, held, on_done, block=True, timeout=1.0, stopped=stopped)
     for spec, proc, conn, _ in list(running.values()):
         proc.kill()
         proc.join()

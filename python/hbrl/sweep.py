@@ -24,14 +24,23 @@ An export (``--export DIR``) also writes ``DIR/runs.json``, the run name behind 
 continued on another machine (a fresh checkout has no ``OUT/runs``) first imports the exported runs
 (``--import DIR``): every run whose name, so whose config, method and seed, is in the manifest is
 recreated from its CSV as a finished run (metrics only: no model or belief) and is not run again.
+
+A sweep with a deadline (``--deadline 17:30``, `parse_deadline`) starts a run only if it is
+expected to end before then (`run_estimates`: the median wall time of the finished runs of the
+same method), starts a shorter one instead where one fits, and at the deadline checkpoints the
+runs still going (``interrupted``: the next sweep resumes them) and finishes normally, so its
+aggregation and export still run (for batch jobs with a time limit, and sittings of a long sweep).
 """
 
 from __future__ import annotations
 
+import datetime as dt
 import json
 import math
 import os
+import re
 import shutil
+import statistics
 import tempfile
 import traceback
 from collections.abc import Callable
@@ -95,14 +104,91 @@ def _unpack(result: dict[str, Any], run_dir: Path) -> None:
 
 # -- executors ----------------------------------------------------------------------------------
 
-def _local(specs: list[RunSpec], root: Path, workers: int, on_done: Callable[[dict[str, Any]], None]
+def _local(specs: list[RunSpec], root: Path, workers: int, on_done: Callable[[dict[str, Any]], None],
+           deadline: float | None = None, estimate: Callable[[Any], float | None] | None = None
            ) -> None:
     """One process per run (`hbrl.executor`): a killed worker fails only its run, and a run
     claimed by another sweep process on the same folder is skipped."""
     from hbrl.executor import run_local
     from hbrl.threads import split_for_workers
 
-    run_local(specs, root, workers, split_for_workers(workers), execute_run, on_done)
+    run_local(specs, root, workers, split_for_workers(workers), execute_run, on_done,
+              deadline=deadline, estimate=estimate)
+
+
+def parse_deadline(text: str, now: dt.datetime | None = None) -> float:
+    """A deadline as a `time.time` value, from ``HH:MM`` (today, local time), an ISO date and
+    time (``2026-12-18T17:30``) or a duration from now (``+90m``, ``+2h``, ``+1h30m``, ``+45s``).
+    A time that has passed is a `ConfigError`."""
+    now = now or dt.datetime.now().astimezone()
+    t = text.strip()
+    when: dt.datetime | None = None
+    m = re.fullmatch(r"\+(?:(\d+)h)?(?:(\d+)m)?(?:(\d+)s)?", t)
+    if m and t != "+":
+        h, mi, sec = (int(g) if g else 0 for g in m.groups())
+        when = now + dt.timedelta(hours=h, minutes=mi, seconds=sec)
+    elif re.fullmatch(r"\d{1,2}:\d{2}", t):
+        hh, mm = (int(x) for x in t.split(":"))
+        if hh > 23 or mm > 59:
+            raise ConfigError(f"--deadline {text}: not a time of day (HH:MM)")
+        when = now.replace(hour=hh, minute=mm, second=0, microsecond=0)
+    else:
+        try:
+            when = dt.datetime.fromisoformat(t)
+        except ValueError:
+            raise ConfigError(f"--deadline {text}: expected HH:MM, an ISO date and time "
+                              f"(2026-12-18T17:30) or a duration such as +90m or +1h30m") from None
+        if when.tzinfo is None:
+            when = when.replace(tzinfo=now.tzinfo)
+    if when <= now:
+        raise ConfigError(f"--deadline {text}: that time has passed ({when:%Y-%m-%d %H:%M})")
+    return when.timestamp()
+
+
+def run_wall_s(rows: list[dict[str, Any]]) -> float:
+    """A run's wall time in seconds: the sum of its episodes' ``wall_s`` (NaN rows left out)."""
+    total = 0.0
+    for r in rows:
+        w = float(r.get("wall_s", math.nan))
+        if math.isfinite(w):
+            total += w
+    return total
+
+
+def run_estimates(specs: list[RunSpec], root: Path) -> Callable[[RunSpec], float | None]:
+    """``estimate(spec)``: the seconds the run is expected to take, for a sweep's deadline.
+
+    The median wall time (`run_wall_s`) of the finished runs of ``specs`` with the same method
+    and grid point, else of the same method; ``None`` when there are none. A started run counts
+    only the share of its ``train.K`` episodes that its metrics.csv does not hold yet."""
+    by_point: dict[tuple[str, str], list[float]] = {}
+    by_method: dict[str, list[float]] = {}
+    for s in specs:
+        rd = RunDir(root / s.name)
+        if rd.status() == "complete":
+            try:
+                wall = run_wall_s(rd.read_metrics())
+            except (OSError, ValueError):
+                continue
+            by_point.setdefault((s.method, _key(s.overrides)), []).append(wall)
+            by_method.setdefault(s.method, []).append(wall)
+
+    def estimate(spec: RunSpec) -> float | None:
+        walls = by_point.get((spec.method, _key(spec.overrides))) or by_method.get(spec.method)
+        if not walls:
+            return None
+        full = statistics.median(walls)
+        rd = RunDir(root / spec.name)
+        done = 0
+        if rd.metrics_path.is_file():
+            try:
+                done = len(rd.read_metrics())
+            except (OSError, ValueError):
+                done = 0
+        k = spec.config.train.K
+        return full * max(0.0, 1.0 - done / k) if k > 0 else full
+
+    return estimate
 
 
 def _ray(specs: list[RunSpec], root: Path, workers: int, address: str | None,
@@ -150,12 +236,18 @@ def run_sweep(
     ray_address: str | None = None,
     retry_failed: bool = False,
     on_done: Callable[[dict[str, Any]], None] | None = None,
+    deadline: float | None = None,
 ) -> dict[str, Any]:
-    """Run every unfinished run of ``exp`` into ``out/runs``; returns counts by status."""
+    """Run every unfinished run of ``exp`` into ``out/runs``; returns counts by status. With a
+    ``deadline`` (a `time.time` value, local executor only) runs that would end after it are
+    ``deferred`` and the runs still going at it are checkpointed (``interrupted``)."""
+    if deadline is not None and (use_ray or ray_address):
+        raise ConfigError("--deadline: works with the local executor only (not with --ray)")
     root = out / "runs"
     root.mkdir(parents=True, exist_ok=True)
     specs = exp.runs()
-    todo, counts = [], {"skipped": 0, "complete": 0, "failed": 0, "interrupted": 0}
+    todo, counts = [], {"skipped": 0, "complete": 0, "failed": 0, "interrupted": 0,
+                        "deferred": 0}
     for s in specs:
         rd = RunDir(root / s.name)
         status = rd.status()
@@ -183,7 +275,8 @@ def run_sweep(
         if use_ray or ray_address:
             _ray(todo, root, workers, ray_address, done)
         else:
-            _local(todo, root, workers, done)
+            _local(todo, root, workers, done, deadline,
+                   run_estimates(specs, root) if deadline is not None else None)
     counts["total"] = len(specs)
     return counts
 
