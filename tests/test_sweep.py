@@ -153,11 +153,19 @@ def test_cli_sweep_end_to_end(tmp_path: Path) -> None:
     dry = subprocess.run([*args, "--dry-run"], capture_output=True, text=True, timeout=600)
     assert dry.returncode == 0, dry.stderr
     assert "2 new (nothing was run)" in dry.stdout and not (tmp_path / "o").exists()
+    assert "2 run(s) not estimated: no finished run of their method yet" in dry.stdout
+    assert "h of runs left" not in dry.stdout
     r = subprocess.run(args, capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr
     assert "2 runs" in r.stdout and (tmp_path / "o" / "summary.csv").is_file()
     dry = subprocess.run([*args, "--dry-run"], capture_output=True, text=True, timeout=600)
-    assert "2 complete (nothing was run)" in dry.stdout
+    assert "2 complete (nothing was run)" in dry.stdout and "h of runs left" not in dry.stdout
+    # a third seed is estimated from the two finished runs of its method
+    dry = subprocess.run([*args, "--dry-run", "--seeds", "3", "--workers", "2"],
+                         capture_output=True, text=True, timeout=600)
+    assert "2 complete, 1 new (nothing was run)" in dry.stdout
+    assert "h of runs left" in dry.stdout and "with 2 worker(s)" in dry.stdout
+    assert "not estimated" not in dry.stdout
 
 
 def test_cli_sweep_paired_on_a_grid_axis_and_export(tmp_path: Path) -> None:

@@ -460,7 +460,7 @@ def sweep(
             raise ConfigError("--deadline: works with the local executor only (not with --ray)")
         specs = exp.runs()
         if dry_run:
-            _dry_run_table(exp.name, specs, folder)
+            _dry_run_table(exp.name, specs, folder, workers)
             return
         if import_dir is not None:
             n = sw.import_exported(exp, folder, import_dir)
@@ -538,20 +538,36 @@ def sweep(
             raise typer.Exit(1)
 
 
-def _dry_run_table(name: str, specs: list[Any], folder: Path) -> None:
-    from hbrl.sweep import run_status
+def _dry_run_table(name: str, specs: list[Any], folder: Path, workers: int) -> None:
+    from hbrl.sweep import run_estimates, run_status
 
+    estimate = run_estimates(specs, folder / "runs")
     t = Table(title=f"{name}: {len(specs)} runs in {folder}")
-    for col in ("run", "method", "seed", "grid point", "status"):
-        t.add_column(col)
+    for col in ("run", "method", "seed", "grid point", "status", "min left"):
+        t.add_column(col, justify="right" if col == "min left" else "left")
     counts: dict[str, int] = {}
+    left, unknown = 0.0, 0
     for s in specs:
         status = run_status(folder / "runs" / s.name)
         counts[status] = counts.get(status, 0) + 1
         point = ", ".join(f"{k}={v}" for k, v in s.overrides.items())
-        t.add_row(s.name, s.method, str(s.seed), escape(point), status)
+        est = None if status in ("complete", "failed") else estimate(s)
+        if status not in ("complete", "failed"):
+            if est is None:
+                unknown += 1
+            else:
+                left += est
+        t.add_row(s.name, s.method, str(s.seed), escape(point), status,
+                  "" if est is None else f"{est / 60:.0f}")
     out.print(t)
     out.print(", ".join(f"{n} {k}" for k, n in sorted(counts.items())) + " (nothing was run)")
+    if left > 0:
+        out.print(f"about {left / 3600:.1f} h of runs left, {left / 3600 / workers:.1f} h with "
+                  f"{workers} worker(s) (from the median wall time of the finished runs of each "
+                  f"method)", soft_wrap=True)
+    if unknown:
+        out.print(f"{unknown} run(s) not estimated: no finished run of their method yet",
+                  soft_wrap=True)
 
 
 def _paired_table(rows: list[dict[str, Any]]) -> None:
