@@ -105,6 +105,49 @@ def test_a_killed_worker_fails_only_its_own_run(tmp_path: Path) -> None:
         assert json.loads((tmp_path / name / "run.json").read_text())["threads"] == 1
 
 
+def test_sigint_while_a_worker_starts_or_exits_prints_no_traceback(tmp_path: Path) -> None:
+    """A worker starts with SIGINT blocked and blocks it again once its run is over: a SIGINT in
+    its start-up (the deadline's, here, a fraction of a second after the start) arrives when the
+    run begins and is reported as interrupted; one at its exit (sent right after a short run has
+    reported) does nothing. Neither prints a traceback."""
+    code = ("import sys, time; sys.path.insert(0, sys.argv[2]);"
+            "from pathlib import Path; from test_executor import Spec, fake_run;"
+            "from hbrl.executor import run_local;"
+            "res = {};"
+            "run_local([Spec('a', 'sleep')], Path(sys.argv[1]), 1, 1, fake_run,"
+            " lambda r: res.setdefault(r['name'], r['status']), deadline=time.time() + 0.05,"
+            " estimate=lambda s: None);"
+            "run_local([Spec('b', 'ok')], Path(sys.argv[1]), 1, 1, fake_run,"
+            " lambda r: res.setdefault(r['name'], r['status']));"
+            "print(res)")
+    r = subprocess.run([sys.executable, "-c", code, str(tmp_path), str(Path(__file__).parent)],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert "'a': 'interrupted'" in r.stdout and "'b': 'complete'" in r.stdout
+    assert "Traceback" not in r.stderr and "KeyboardInterrupt" not in r.stderr, r.stderr
+    assert not (tmp_path / "a" / "starts.log").exists()  # interrupted before its run began
+
+
+def test_a_sigint_at_a_workers_exit_is_ignored(tmp_path: Path) -> None:
+    """The race of a Ctrl-C just as a run ends: the worker, its result sent, blocks SIGINT, so a
+    SIGINT in its exit path neither kills it nor prints a traceback."""
+    import multiprocessing as mp
+
+    from hbrl import executor
+
+    ctx = mp.get_context("spawn")
+    parent, child = ctx.Pipe(duplex=False)
+    proc = ctx.Process(target=executor._child, args=(child, fake_run, Spec("x", "ok"),
+                                                    str(tmp_path / "x"), 1))
+    (tmp_path / "x").mkdir()
+    executor._start(proc)
+    child.close()
+    assert parent.recv()["status"] == "complete"
+    os.kill(proc.pid, signal.SIGINT)  # the run has reported: SIGINT is blocked by now
+    proc.join(60)
+    assert proc.exitcode == 0
+
+
 def test_a_claimed_run_is_skipped(tmp_path: Path) -> None:
     claim = claim_run(tmp_path / "a")
     assert claim is not None

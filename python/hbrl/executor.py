@@ -12,7 +12,10 @@ inherited torch or rayon thread state). It is built for faults:
   finished after this one listed it is skipped with the status ``skipped``. The kernel drops the lock when
   its holder exits, however it exits, so a claim never outlives a dead sweep.
 * **Ctrl-C** reaches the workers too (same process group); each checkpoints its run and reports
-  ``interrupted``; `run_local` waits for them, then raises `KeyboardInterrupt`.
+  ``interrupted``; `run_local` waits for them, then raises `KeyboardInterrupt`. A worker takes
+  SIGINT only while its run runs (`_child`): one that arrives while the worker's interpreter
+  starts is held until the run begins (and interrupts it there), one that arrives after the run
+  has reported is ignored, so no Ctrl-C prints a traceback from a worker's start or exit.
 * **A deadline** (``deadline``, a `time.time` value, with ``estimate(spec)``, the seconds a run
   is expected to take, or None when unknown): a run whose estimate would end after the deadline
   is not started (the next one in the queue that fits is), and is reported ``deferred``; at the
@@ -81,10 +84,19 @@ def claim_run(run_dir: Path) -> Claim | None:
 RunFn = Callable[[Any, str, int], dict[str, Any]]
 
 
+_SIGINT = {signal.SIGINT}
+
+
 def _child(conn: Connection, fn: RunFn, spec: Any, run_dir: str, threads: int) -> None:
-    """Worker body: run one spec and send its result dict back."""
+    """Worker body: run one spec and send its result dict back.
+
+    The process starts with SIGINT blocked (`_start`), so a Ctrl-C while the interpreter starts
+    up stays pending; it is delivered when the run begins, inside the ``try``, and the run is
+    reported ``interrupted`` instead of the start-up printing a traceback. Once the run is over
+    SIGINT is blocked again: there is nothing left to stop, and the exit must not break."""
     name = getattr(spec, "name", run_dir)
     try:
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, _SIGINT)
         result = fn(spec, run_dir, threads)
     except KeyboardInterrupt:
         result = {"name": name, "status": "interrupted", "error": ""}
@@ -92,9 +104,27 @@ def _child(conn: Connection, fn: RunFn, spec: Any, run_dir: str, threads: int) -
         with contextlib.suppress(OSError):
             RunDir(run_dir).write_error(traceback.format_exc())
         result = {"name": name, "status": "failed", "error": f"{type(exc).__name__}: {exc}"}
+    signal.pthread_sigmask(signal.SIG_BLOCK, _SIGINT)
     with contextlib.suppress(OSError, BrokenPipeError):
         conn.send(result)
     conn.close()
+
+
+def _start(proc: Any) -> None:
+    """``proc.start()`` with SIGINT blocked in this thread, so the new process inherits the
+    blocked signal (the mask survives fork and exec) and `_child` decides when it arrives.
+
+    multiprocessing's resource tracker is started first: starting it inside ``proc.start()``
+    would unblock SIGINT in this thread (it blocks and unblocks SIGINT around its own start)
+    before the worker is spawned."""
+    from multiprocessing import resource_tracker
+
+    resource_tracker.ensure_running()
+    old = signal.pthread_sigmask(signal.SIG_BLOCK, _SIGINT)
+    try:
+        proc.start()
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, old)
 
 
 def _killed(name: str, exitcode: int | None, run_dir: Path) -> dict[str, Any]:
@@ -158,7 +188,7 @@ def run_local(specs: Sequence[Any], root: Path, workers: int, threads: int, fn: 
                     held[spec.name] = claim
                     parent, child = ctx.Pipe(duplex=False)
                     proc = ctx.Process(target=_child, args=(child, fn, spec, str(run_dir), threads))
-                    proc.start()
+                    _start(proc)
                     child.close()
                     running[proc.sentinel] = (spec, proc, parent, run_dir)
                 if not running:
