@@ -258,8 +258,22 @@ def test_export_then_import_continues_a_sweep_elsewhere(tmp_path: Path) -> None:
     d = tmp_path / "b" / "runs" / first.runs()[0].name
     assert json.loads((d / "run.json").read_text())["status"] == "complete"
     assert (d / "metrics.csv").read_bytes() == (dest / "lgcp-seed0.csv").read_bytes()
+    # the imported run's config is the one its training wrote ("auto" fields resolved, the
+    # scenario seed set), apart from the worker's torch threads
+    def lines(path: Path) -> list[str]:
+        return [x for x in path.read_text().splitlines() if not x.startswith("torch_threads")]
+
+    trained = tmp_path / "a" / "runs" / first.runs()[0].name / "config.toml"
+    assert lines(d / "config.toml") == lines(trained)
+    assert 'planner = "auto"' not in (d / "config.toml").read_text()
     counts = run_sweep(more, tmp_path / "b")
     assert counts["skipped"] == 1 and counts["complete"] == 1  # only seed 1 ran
+    # so the report puts the imported and the trained run of a method in one group
+    from hbrl.report import evaluate
+
+    summary = evaluate([tmp_path / "b" / "runs" / r.name for r in more.runs()],
+                       out=tmp_path / "rep", episodes=0, baseline="lgcp")
+    assert [g["label"] for g in summary["groups"]] == ["lgcp"]
     a = aggregate(first, tmp_path / "a")
     b = aggregate(load_experiment(f), tmp_path / "b")  # seed 0 only, from the imported run
     assert b[0]["seeds"] == 1 and b[0]["final_reward"] == a[0]["final_reward"]

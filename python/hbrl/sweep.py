@@ -48,7 +48,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from hbrl.config import ConfigError
+from hbrl.config import Config, ConfigError
 from hbrl.experiment import Experiment, RunSpec, check_baseline, load_experiment, parse_override
 from hbrl.io import OutputError, atomic_write, exported_name, read_metrics
 from hbrl.metrics import fmt_stat
@@ -538,6 +538,16 @@ def _read_manifest(folder: Path) -> dict[str, dict[str, Any]]:
     return runs
 
 
+def imported_config(spec: RunSpec) -> Config:
+    """The config an imported run is given: the one its training wrote (`hbrl.training` without
+    a warm-start file): the method's values of the ``"auto"`` fields and, for scenario seed -1,
+    the run's seed. So the report groups imported and trained runs of one method together."""
+    cfg = spec.config.resolved()
+    if cfg.env.scenario_seed == -1:
+        cfg = cfg.override({"env": {"scenario_seed": spec.seed}})
+    return cfg
+
+
 def import_exported(exp: Experiment, out: Path, src: Path) -> int:
     """Recreate in ``out/runs`` the finished runs of ``exp`` that the export ``src`` holds, matched
     by run name (so by config, method and seed: an export of another hbrl version whose configs
@@ -567,7 +577,7 @@ def import_exported(exp: Experiment, out: Path, src: Path) -> int:
             raise OutputError(f"{csv}: cannot import ({getattr(exc, 'strerror', None) or exc})"
                               ) from None
         rd.path.mkdir(parents=True, exist_ok=True)
-        atomic_write(rd.config_path, s.config_toml)
+        atomic_write(rd.config_path, imported_config(s).to_toml())
         atomic_write(rd.metrics_path, data)  # the exported bytes, unchanged
         rd.write_spec(_spec_record(exp, s))
         rd.write_info({"method": s.method, "seed": s.seed, "imported_from": str(csv)},
