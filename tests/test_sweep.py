@@ -382,6 +382,12 @@ def test_run_estimates_from_finished_runs(tmp_path: Path) -> None:
     est = run_estimates(exp.runs(), root)
     assert est(sac[3]) == pytest.approx(20.0 * 0.6)
     assert est(lgcp[0]) is None
+    # a run that finishes later counts at the next call
+    rd = RunDir(root / lgcp[0].name)
+    rd.path.mkdir(parents=True)
+    write_metrics(rd.metrics_path, rows(10, 3.0))
+    rd.write_info({}, "complete")
+    assert est(lgcp[1]) == pytest.approx(30.0)
 
 
 def test_cli_sweep_deadline(tmp_path: Path) -> None:

@@ -160,24 +160,31 @@ def run_estimates(specs: list[RunSpec], root: Path) -> Callable[[RunSpec], float
 
     The median wall time (`run_wall_s`) of the finished runs of ``specs`` with the same method
     and grid point, else of the same method; ``None`` when there are none. A started run counts
-    only the share of its ``train.K`` episodes that its metrics.csv does not hold yet."""
-    by_point: dict[tuple[str, str], list[float]] = {}
-    by_method: dict[str, list[float]] = {}
-    for s in specs:
-        rd = RunDir(root / s.name)
-        if rd.status() == "complete":
-            try:
-                wall = run_wall_s(rd.read_metrics())
-            except (OSError, ValueError):
-                continue
-            by_point.setdefault((s.method, _key(s.overrides)), []).append(wall)
-            by_method.setdefault(s.method, []).append(wall)
+    only the share of its ``train.K`` episodes that its metrics.csv does not hold yet. Each call
+    looks again at which runs are finished, so the runs a sweep finishes refine its estimates
+    (a finished run's wall time is read once)."""
+    walls: dict[str, float] = {}  # run name -> wall time of a finished run
+
+    def finished() -> list[tuple[RunSpec, float]]:
+        out = []
+        for s in specs:
+            if s.name not in walls and RunDir(root / s.name).status() == "complete":
+                try:
+                    walls[s.name] = run_wall_s(RunDir(root / s.name).read_metrics())
+                except (OSError, ValueError):
+                    continue
+            if s.name in walls:
+                out.append((s, walls[s.name]))
+        return out
 
     def estimate(spec: RunSpec) -> float | None:
-        walls = by_point.get((spec.method, _key(spec.overrides))) or by_method.get(spec.method)
-        if not walls:
+        done_runs = finished()
+        point = [w for s, w in done_runs
+                 if s.method == spec.method and _key(s.overrides) == _key(spec.overrides)]
+        same = point or [w for s, w in done_runs if s.method == spec.method]
+        if not same:
             return None
-        full = statistics.median(walls)
+        full = statistics.median(same)
         rd = RunDir(root / spec.name)
         done = 0
         if rd.metrics_path.is_file():
