@@ -355,7 +355,7 @@ def test_run_estimates_from_finished_runs(tmp_path: Path) -> None:
     episodes a started run still has to go; None for a method with no finished run."""
     from hbrl.io import write_metrics
     from hbrl.rundir import RunDir
-    from hbrl.sweep import run_estimates
+    from hbrl.sweep import DEADLINE_QUANTILE, run_estimates
 
     f = tmp_path / "e.toml"
     f.write_text('name = "e"\npreset = "small"\nmethods = ["sac", "lgcp"]\nseeds = 4\n'
@@ -382,6 +382,8 @@ def test_run_estimates_from_finished_runs(tmp_path: Path) -> None:
     est = run_estimates(exp.runs(), root)
     assert est(sac[3]) == pytest.approx(20.0 * 0.6)
     assert est(lgcp[0]) is None
+    # the deadline's upper quartile of 10, 20 and 60 s is 40 s
+    assert run_estimates(exp.runs(), root, DEADLINE_QUANTILE)(sac[3]) == pytest.approx(40 * 0.6)
     # a run that finishes later counts at the next call
     rd = RunDir(root / lgcp[0].name)
     rd.path.mkdir(parents=True)

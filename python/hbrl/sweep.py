@@ -40,13 +40,14 @@ import math
 import os
 import re
 import shutil
-import statistics
 import tempfile
 import traceback
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 from hbrl.config import Config, ConfigError
 from hbrl.experiment import Experiment, RunSpec, check_baseline, load_experiment, parse_override
@@ -116,6 +117,12 @@ def _local(specs: list[RunSpec], root: Path, workers: int, on_done: Callable[[di
               deadline=deadline, estimate=estimate)
 
 
+#: The quantile of the finished runs' wall times that a run must fit before a sweep's deadline:
+#: the upper quartile, so that most runs that start also finish (a run cut off at the deadline
+#: is checkpointed, but its checkpoint stays on the machine that made it).
+DEADLINE_QUANTILE = 0.75
+
+
 def parse_deadline(text: str, now: dt.datetime | None = None) -> float:
     """A deadline as a `time.time` value, from ``HH:MM`` (today, local time), an ISO date and
     time (``2026-12-18T17:30``) or a duration from now (``+90m``, ``+2h``, ``+1h30m``, ``+45s``).
@@ -155,12 +162,15 @@ def run_wall_s(rows: list[dict[str, Any]]) -> float:
     return total
 
 
-def run_estimates(specs: list[RunSpec], root: Path) -> Callable[[RunSpec], float | None]:
-    """``estimate(spec)``: the seconds the run is expected to take, for a sweep's deadline.
+def run_estimates(specs: list[RunSpec], root: Path, quantile: float = 0.5
+                  ) -> Callable[[RunSpec], float | None]:
+    """``estimate(spec)``: the seconds the run is expected to take.
 
-    The median wall time (`run_wall_s`) of the finished runs of ``specs`` with the same method
-    and grid point, else of the same method; ``None`` when there are none. A started run counts
-    only the share of its ``train.K`` episodes that its metrics.csv does not hold yet. Each call
+    The ``quantile`` (the median by default, for totals; a sweep's deadline uses
+    `DEADLINE_QUANTILE`) of the wall times (`run_wall_s`) of the finished runs of ``specs``
+    with the same method and grid point, else of the same method; ``None`` when there are none.
+    A started run counts only the share of its ``train.K`` episodes that its metrics.csv does not
+    hold yet. Each call
     looks again at which runs are finished, so the runs a sweep finishes refine its estimates
     (a finished run's wall time is read once)."""
     walls: dict[str, float] = {}  # run name -> wall time of a finished run
@@ -184,7 +194,7 @@ def run_estimates(specs: list[RunSpec], root: Path) -> Callable[[RunSpec], float
         same = point or [w for s, w in done_runs if s.method == spec.method]
         if not same:
             return None
-        full = statistics.median(same)
+        full = float(np.quantile(same, quantile))
         rd = RunDir(root / spec.name)
         done = 0
         if rd.metrics_path.is_file():
@@ -283,7 +293,8 @@ def run_sweep(
             _ray(todo, root, workers, ray_address, done)
         else:
             _local(todo, root, workers, done, deadline,
-                   run_estimates(specs, root) if deadline is not None else None)
+                   run_estimates(specs, root, DEADLINE_QUANTILE) if deadline is not None
+                   else None)
     counts["total"] = len(specs)
     return counts
 
