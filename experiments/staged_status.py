@@ -26,7 +26,6 @@ Bad input: one line naming the problem, exit code 2.
 from __future__ import annotations
 
 import argparse
-import math
 import statistics
 import sys
 from collections.abc import Sequence
@@ -37,6 +36,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import paired_from_raw as pfr  # the script beside this one
 
 from hbrl.metrics import stopping_decision
+from hbrl.sweep import run_wall_s
 
 BEGIN = "<!-- staged-status:begin -->"
 END = "<!-- staged-status:end -->"
@@ -54,8 +54,9 @@ def _seed_text(seeds: Sequence[int]) -> str:
 
 
 def run_minutes(run: pfr.Run) -> float:
-    """The run's wall time in minutes: the sum of its episodes' ``wall_s``."""
-    return sum(float(r["wall_s"]) for r in run.rows if math.isfinite(float(r["wall_s"]))) / 60.0
+    """The run's wall time in minutes (`hbrl.sweep.run_wall_s`: the sum of its episodes'
+    ``wall_s``)."""
+    return run_wall_s(run.rows) / 60.0
 
 
 def status(folder: Path, baseline: str, look: int, workers: int,

@@ -552,11 +552,10 @@ def _dry_run_table(name: str, specs: list[Any], folder: Path, workers: int) -> N
         counts[status] = counts.get(status, 0) + 1
         point = ", ".join(f"{k}={v}" for k, v in s.overrides.items())
         est = None if status in ("complete", "failed") else estimate(s)
-        if status not in ("complete", "failed"):
-            if est is None:
-                unknown += 1
-            else:
-                left += est
+        if est is not None:
+            left += est
+        elif status not in ("complete", "failed"):
+            unknown += 1
         t.add_row(s.name, s.method, str(s.seed), escape(point), status,
                   "" if est is None else f"{est / 60:.0f}")
     out.print(t)

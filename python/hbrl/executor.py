@@ -158,7 +158,7 @@ def run_local(specs: Sequence[Any], root: Path, workers: int, threads: int, fn: 
     ctx = mp.get_context("spawn")
     queue = list(specs)
     running: dict[Any, tuple[Any, Any, Connection, Path]] = {}  # sentinel -> (spec, proc, conn, dir)
-    stopped: set[str] = set()  # runs this process sent SIGINT at the deadline
+    stopped: set[str] = set()  # runs whose worker got SIGINT (the deadline's or Ctrl-C)
 
     def fits(spec: Any) -> bool:
         if deadline is None:

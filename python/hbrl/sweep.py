@@ -26,10 +26,11 @@ continued on another machine (a fresh checkout has no ``OUT/runs``) first import
 recreated from its CSV as a finished run (metrics only: no model or belief) and is not run again.
 
 A sweep with a deadline (``--deadline 17:30``, `parse_deadline`) starts a run only if it is
-expected to end before then (`run_estimates`: the median wall time of the finished runs of the
-same method), starts a shorter one instead where one fits, and at the deadline checkpoints the
-runs still going (``interrupted``: the next sweep resumes them) and finishes normally, so its
-aggregation and export still run (for batch jobs with a time limit, and sittings of a long sweep).
+expected to end before then (`run_estimates`: the upper quartile of the wall times of the
+finished runs of the same method), starts a shorter one instead where one fits, and at the
+deadline checkpoints the runs still going (``interrupted``: the next sweep resumes them) and
+finishes normally, so its aggregation and export still run (for batch jobs with a time limit,
+and sittings of a long sweep).
 """
 
 from __future__ import annotations
@@ -170,9 +171,8 @@ def run_estimates(specs: list[RunSpec], root: Path, quantile: float = 0.5
     `DEADLINE_QUANTILE`) of the wall times (`run_wall_s`) of the finished runs of ``specs``
     with the same method and grid point, else of the same method; ``None`` when there are none.
     A started run counts only the share of its ``train.K`` episodes that its metrics.csv does not
-    hold yet. Each call
-    looks again at which runs are finished, so the runs a sweep finishes refine its estimates
-    (a finished run's wall time is read once)."""
+    hold yet. Each call looks again at which runs are finished, so the runs a sweep finishes
+    refine its estimates (a finished run's wall time is read once)."""
     walls: dict[str, float] = {}  # run name -> wall time of a finished run
 
     def finished() -> list[tuple[RunSpec, float]]:
