@@ -16,6 +16,7 @@ from hypothesis import strategies as st
 
 from hbrl.config import ConfigError
 from hbrl.io import OutputError, read_metrics
+from hbrl.machine import machine_info
 from hbrl.sweep import aggregate, load_experiment, paired, run_status, run_sweep
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -251,12 +252,15 @@ def test_export_then_import_continues_a_sweep_elsewhere(tmp_path: Path) -> None:
     export(first, tmp_path / "a", dest)
     manifest = json.loads((dest / "runs.json").read_text())
     assert manifest["runs"]["lgcp-seed0.csv"]["run"] == first.runs()[0].name
+    here = [machine_info()]  # the machine the run ran on goes from run.json into the manifest
+    assert manifest["runs"]["lgcp-seed0.csv"]["machines"] == here
 
     more = load_experiment(f, seeds=2)  # the next stage, elsewhere: seed 0 is already done
     assert import_exported(more, tmp_path / "b", dest) == 1
     assert import_exported(more, tmp_path / "b", dest) == 0  # already complete here
     d = tmp_path / "b" / "runs" / first.runs()[0].name
-    assert json.loads((d / "run.json").read_text())["status"] == "complete"
+    imported = json.loads((d / "run.json").read_text())
+    assert imported["status"] == "complete" and imported["machines"] == here  # carried over
     assert (d / "metrics.csv").read_bytes() == (dest / "lgcp-seed0.csv").read_bytes()
     # the imported run's config is the one its training wrote ("auto" fields resolved, the
     # scenario seed set), apart from the worker's torch threads
@@ -280,8 +284,9 @@ def test_export_then_import_continues_a_sweep_elsewhere(tmp_path: Path) -> None:
     assert aggregate(more, tmp_path / "b")[0]["seeds"] == 2
     export(more, tmp_path / "b", dest)
     assert sorted(p.name for p in dest.glob("lgcp-*.csv")) == ["lgcp-seed0.csv", "lgcp-seed1.csv"]
-    assert set(json.loads((dest / "runs.json").read_text())["runs"]) == {
-        "lgcp-seed0.csv", "lgcp-seed1.csv"}
+    runs = json.loads((dest / "runs.json").read_text())["runs"]
+    assert set(runs) == {"lgcp-seed0.csv", "lgcp-seed1.csv"}
+    assert runs["lgcp-seed0.csv"]["machines"] == runs["lgcp-seed1.csv"]["machines"] == here
     with (dest / "summary.csv").open() as fh:
         assert [r["seeds"] for r in csv.DictReader(fh)] == ["2"]  # the summary covers both seeds
 

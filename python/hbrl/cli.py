@@ -191,20 +191,22 @@ def _sidecar(path: Path, suffix: str) -> Path:
 
 @app.command()
 def info() -> None:
-    """Print the version, the Rust core's instruction set and the thread counts."""
+    """Print the version, the CPU, the Rust core's and torch's instruction sets and the thread counts."""
     with _errors():
         from hbrl import __version__
+        from hbrl.machine import machine_info
         from hbrl.threads import cpu_count, rust_threads, torch_threads_for
 
-        try:
-            from hbrl import _core
-
-            simd = str(_core.simd_level()) if hasattr(_core, "simd_level") else "unknown"
-            core = f"Rust core, instruction set {simd}"
-        except ImportError:
-            core = "no Rust core (NumPy reference backend)"
+        m = machine_info()
+        core = ("no Rust core (NumPy reference backend)" if m["core_isa"] == "numpy"
+                else f"Rust core, instruction set {m['core_isa']}")
         out.print(f"hbrl {__version__}", highlight=False)
-        out.print(f"core: {core}", highlight=False)
+        out.print(f"cpu: {m['cpu']}", highlight=False)
+        out.print(f"core: {core} (Phase 1 gives the same bits on every instruction set)",
+                  highlight=False)
+        out.print(f"torch: {m['torch']}, CPU kernels {m['torch_cpu']} (SAC's floating point "
+                  f"follows them: bit-reproducible on this machine, not across CPU models)",
+                  highlight=False)
         out.print(f"threads: {rust_threads()} in the core's pool, torch "
                   f"{torch_threads_for(0)} by default (train.torch_threads = 0), "
                   f"{cpu_count()} cores available", highlight=False)

@@ -20,7 +20,8 @@ its resolved config, method and seed; ``OUT/runs/<name>/spec.json`` says which g
 A run is finished when its ``run.json`` says ``complete``; a failed run leaves ``error.txt`` and
 is retried only with ``--retry-failed``; an interrupted one is resumed from its last checkpoint.
 
-An export (``--export DIR``) also writes ``DIR/runs.json``, the run name behind each CSV. A sweep
+An export (``--export DIR``) also writes ``DIR/runs.json``, the run name behind each CSV (and the
+machines it ran on, `hbrl.machine`, which an import carries over). A sweep
 continued on another machine (a fresh checkout has no ``OUT/runs``) first imports the exported runs
 (``--import DIR``): every run whose name, so whose config, method and seed, is in the manifest is
 recreated from its CSV as a finished run (metrics only: no model or belief) and is not run again.
@@ -524,8 +525,9 @@ def export(exp: Experiment, out: Path, dest: Path, *, paired: bool = False,
             continue
         csv = exported_name(s.method, s.overrides, s.seed)
         copies.append((rd.metrics_path, csv))
-        manifest[csv] = {"run": s.name, "method": s.method, "seed": s.seed,
-                         "overrides": s.overrides}
+        entry = {"run": s.name, "method": s.method, "seed": s.seed, "overrides": s.overrides}
+        machines = _machines(rd, manifest.get(csv, {}))
+        manifest[csv] = {**entry, "machines": machines} if machines else entry
     extra = ["summary.csv"] + (["paired.csv"] if paired else [])
     if report and (out / "report" / "report.md").is_file():
         extra += ["report/report.md",
@@ -598,10 +600,23 @@ def import_exported(exp: Experiment, out: Path, src: Path) -> int:
         atomic_write(rd.config_path, imported_config(s).to_toml())
         atomic_write(rd.metrics_path, data)  # the exported bytes, unchanged
         rd.write_spec(_spec_record(exp, s))
-        rd.write_info({"method": s.method, "seed": s.seed, "imported_from": str(csv)},
-                      "complete")
+        info: dict[str, Any] = {"method": s.method, "seed": s.seed, "imported_from": str(csv)}
+        machines = manifest[by_run[s.name]].get("machines")
+        rd.write_info({**info, "machines": machines} if machines else info, "complete")
         n += 1
     return n
+
+
+def _machines(rd: RunDir, entry: dict[str, Any]) -> list[dict[str, Any]]:
+    """The machines a run ran on (`hbrl.machine`): its ``run.json``'s, else those of its entry
+    in an earlier export's manifest (runs made before the record was kept have none)."""
+    try:
+        machines = rd.read_info().get("machines")
+    except (OSError, ValueError):
+        machines = None
+    if not machines:
+        machines = entry.get("machines")
+    return [m for m in machines if isinstance(m, dict)] if isinstance(machines, list) else []
 
 
 def _replace_folder(dest: Path, copies: list[tuple[Path | bytes, str]]) -> list[Path]:

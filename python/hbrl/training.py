@@ -39,6 +39,7 @@ from hbrl.env import MultiUAVEnv
 from hbrl.explore import explore, planner_policy, run_episode
 from hbrl.io import METRIC_COLUMNS, atomic_write, read_metrics, write_metrics
 from hbrl.learner import HbrlSAC, TrainEnv, make_model, stage
+from hbrl.machine import machine_info
 from hbrl.methods import Method, get_method, resolve_method
 from hbrl.planners import make_planner
 from hbrl.replay import ThinnedReplayBuffer, seed_replay_buffer
@@ -191,7 +192,8 @@ def train(
     rd.write_config(config)
     used = str(Path(warm_start).resolve()) if warm_start is not None and buf is not None else None
     info = {"method": m.name, "seed": seed, "K": config.train.K,
-            "K_w": config.explore.K_w if m.needs_buffer else 0, "warm_start": used}
+            "K_w": config.explore.K_w if m.needs_buffer else 0, "warm_start": used,
+            "machines": [machine_info()]}
     rd.write_info(info, "running")
     return _run(rd, config, info, buf, None, on_episode)
 
@@ -204,7 +206,11 @@ def _resume(rd: RunDir, on_episode: OnEpisode) -> TrainResult:
         raise FileNotFoundError(f"{rd.path}: no run to resume ({RunDir.CONFIG} or "
                                 f"{RunDir.INFO} missing)") from None
     status = info.get("status")
+    # the machines the run has run on, this one added: SAC's bits follow the CPU (hbrl.machine)
+    here = machine_info()
+    machines = [x for x in info.get("machines", []) if isinstance(x, dict)]
     info = {k: info[k] for k in ("method", "seed", "K", "K_w", "warm_start")}
+    info["machines"] = machines + ([here] if here not in machines else [])
     m = get_method(info["method"])
     if status == "complete" and (not m.learns or rd.model_path.is_file()):
         return TrainResult(rd.path, m.name, config, rd.read_metrics(), None,
