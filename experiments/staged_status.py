@@ -10,7 +10,9 @@ sitting to one folder. This script reads that folder and prints, as Markdown:
 - the pre-registered stopping rule per comparison (`hbrl.metrics.stopping_decision`): ``wait``
   before the look, then ``effect``, ``no effect`` or ``extend`` with the pairs for 80% power;
 - each method's wall time per run (the sum of its episodes' ``wall_s``) and the seeds and machine
-  time still needed for the look.
+  time still needed for the look;
+- the machines that ran each method's seeds, from the export's ``runs.json`` (`hbrl.machine`:
+  SAC's bits follow the CPU), where the runs recorded them.
 
 ``--write DOC`` puts that block between the lines ``<!-- staged-status:begin -->`` and
 ``<!-- staged-status:end -->`` of ``DOC`` (atomically) instead of printing it; the prose around the
@@ -26,6 +28,7 @@ Bad input: one line naming the problem, exit code 2.
 from __future__ import annotations
 
 import argparse
+import json
 import statistics
 import sys
 from collections.abc import Sequence
@@ -57,6 +60,36 @@ def run_minutes(run: pfr.Run) -> float:
     """The run's wall time in minutes (`hbrl.sweep.run_wall_s`: the sum of its episodes'
     ``wall_s``)."""
     return run_wall_s(run.rows) / 60.0
+
+
+def _machine_text(machines: Sequence[dict[str, str]]) -> str:
+    """``cpu (core <isa>, torch <isa>)`` per machine, ``then`` between those of a resumed run."""
+    return " then ".join(f"{m.get('cpu', '?')} (core {m.get('core_isa', '?')}, torch "
+                         f"{m.get('torch_cpu', '?')})" for m in machines)
+
+
+def machines_line(folder: Path, methods: Sequence[str]) -> str:
+    """Which machines ran which seeds of each method, from ``folder/runs.json`` (an export's
+    manifest); "" when the folder has none. Runs made before the record was kept are listed as
+    "not recorded"."""
+    path = folder / "runs.json"
+    if not path.is_file():
+        return ""
+    try:
+        runs = json.loads(path.read_text(encoding="utf-8"))["runs"]
+        entries = [(str(e["method"]), int(e["seed"]), e.get("machines") or [])
+                   for e in runs.values()]
+    except (OSError, ValueError, KeyError, TypeError, AttributeError) as exc:
+        raise pfr.InputError(f"{path}: not a sweep manifest ({exc})") from None
+    by_label: dict[str, dict[str, list[int]]] = {}
+    for method, seed, machines in entries:
+        label = _machine_text(machines) if machines else "not recorded"
+        by_label.setdefault(label, {}).setdefault(method, []).append(seed)
+    order = sorted(by_label, key=lambda x: (x == "not recorded", x))
+    return "Machines (`runs.json`): " + "; ".join(
+        f"{label}: " + ", ".join(f"`{m}` {_seed_text(by_label[label][m])}"
+                                 for m in methods if m in by_label[label])
+        for label in order) + "."
 
 
 def status(folder: Path, baseline: str, look: int, workers: int,
@@ -114,7 +147,8 @@ def status(folder: Path, baseline: str, look: int, workers: int,
             f"{hours / workers:.1f} hours with {workers} workers.")
     else:
         lines.append(f"Every method has the {look} seeds of the first look.")
-    return "\n".join(lines)
+    machines = machines_line(folder, methods)
+    return "\n".join([*lines, machines] if machines else lines)
 
 
 def write_between(doc: Path, block: str) -> None:

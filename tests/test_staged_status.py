@@ -4,6 +4,7 @@ counts, the block it writes between markers, and bad input."""
 
 from __future__ import annotations
 
+import json
 import math
 from pathlib import Path
 from typing import Any
@@ -106,6 +107,28 @@ def test_gaps_minutes_and_what_is_left(tmp_path: Path) -> None:
     # 1 sac seed (10 min) and 2 hbrl seeds (40 min) are missing: 50 min, 25 with 2 workers
     assert "1 seed(s) of `sac`, 2 seed(s) of `hbrl`" in block
     assert "about 0.8 hours of one worker, 0.4 hours with 2 workers" in block
+
+
+def test_machines_of_each_method_from_the_manifest(tmp_path: Path) -> None:
+    amd = {"cpu": "AMD EPYC 7B13", "core_isa": "avx2", "torch": "2.15.0", "torch_cpu": "AVX2"}
+    xeon = {"cpu": "Intel Xeon", "core_isa": "avx512", "torch": "2.15.0", "torch_cpu": "AVX512"}
+    runs: dict[str, Any] = {}
+    for method, seed, machines in (("sac", 0, [amd]), ("sac", 1, [amd]), ("sac", 2, [xeon]),
+                                   ("hbrl", 0, [amd, xeon]), ("hbrl", 1, []), ("hbrl", 2, None)):
+        name = f"{method}-seed{seed}.csv"
+        write_metrics(tmp_path / name, _rows([10.0] * 30))
+        runs[name] = {"run": f"{method}-x{seed}", "method": method, "seed": seed,
+                      **({} if machines is None else {"machines": machines})}
+    assert ss.machines_line(tmp_path, ["sac", "hbrl"]) == ""  # no manifest: no line
+    (tmp_path / "runs.json").write_text(json.dumps({"experiment": "e", "runs": runs}))
+    line = ss.status(tmp_path, "sac", look=4, workers=2).splitlines()[-1]
+    assert line == (
+        "Machines (`runs.json`): AMD EPYC 7B13 (core avx2, torch AVX2): `sac` 0-1; "
+        "AMD EPYC 7B13 (core avx2, torch AVX2) then Intel Xeon (core avx512, torch AVX512): "
+        "`hbrl` 0; Intel Xeon (core avx512, torch AVX512): `sac` 2; not recorded: `hbrl` 1-2.")
+    (tmp_path / "runs.json").write_text(json.dumps({"runs": {"sac-seed0.csv": {"run": "x"}}}))
+    with pytest.raises(ss.pfr.InputError, match=r"runs\.json: not a sweep manifest"):
+        ss.machines_line(tmp_path, ["sac"])
 
 
 def test_write_between_markers_keeps_the_prose(tmp_path: Path) -> None:
