@@ -601,7 +601,7 @@ def import_exported(exp: Experiment, out: Path, src: Path) -> int:
         atomic_write(rd.metrics_path, data)  # the exported bytes, unchanged
         rd.write_spec(_spec_record(exp, s))
         info: dict[str, Any] = {"method": s.method, "seed": s.seed, "imported_from": str(csv)}
-        machines = manifest[by_run[s.name]].get("machines")
+        machines = _machine_list(manifest[by_run[s.name]].get("machines"))
         rd.write_info({**info, "machines": machines} if machines else info, "complete")
         n += 1
     return n
@@ -614,9 +614,12 @@ def _machines(rd: RunDir, entry: dict[str, Any]) -> list[dict[str, Any]]:
         machines = rd.read_info().get("machines")
     except (OSError, ValueError):
         machines = None
-    if not machines:
-        machines = entry.get("machines")
-    return [m for m in machines if isinstance(m, dict)] if isinstance(machines, list) else []
+    return _machine_list(machines) or _machine_list(entry.get("machines"))
+
+
+def _machine_list(value: Any) -> list[dict[str, Any]]:
+    """The machine records of a ``machines`` value as read from JSON (anything else: none)."""
+    return [m for m in value if isinstance(m, dict)] if isinstance(value, list) else []
 
 
 def _replace_folder(dest: Path, copies: list[tuple[Path | bytes, str]]) -> list[Path]:
