@@ -7,6 +7,7 @@ import json
 import os
 import subprocess
 import sys
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -79,6 +80,27 @@ def test_run_json_lists_each_machine_a_run_ran_on(tmp_path: Path,
         train(cfg, tmp_path / "r2", method="lgcp", seed=2, on_episode=Stop(2))
     train(cfg, tmp_path / "r2", method="lgcp", resume=True)  # the same machine is listed once
     assert json.loads((tmp_path / "r2" / "run.json").read_text())["machines"] == [here]
+
+
+def test_a_sac_run_resumed_on_another_machine_says_so(tmp_path: Path,
+                                                      monkeypatch: pytest.MonkeyPatch) -> None:
+    cfg = Config.preset("small").override({"train": {"K": 3, "checkpoint_every": 1}})
+    for name, other in (("same", False), ("moved", True)):
+        out = tmp_path / name
+        with pytest.raises(TrainInterrupted):
+            train(cfg, out, method="sac", seed=1, on_episode=Stop(2))
+        here = machine_info()
+        elsewhere = {**here, "cpu": "AMD EPYC 7B13", "torch_cpu": "AVX2"}
+        monkeypatch.setattr(hbrl.training, "machine_info", lambda e=elsewhere if other else here: e)
+        with warnings.catch_warnings(record=True) as seen:
+            warnings.simplefilter("always")
+            train(cfg, out, method="sac", resume=True)
+        said = [str(w.message) for w in seen if "resumed on another machine" in str(w.message)]
+        assert said == ([f"{out}: resumed on another machine (AMD EPYC 7B13, torch AVX2) than it "
+                         f"last ran on ({here['cpu']}, torch {here['torch_cpu']}): it continues "
+                         f"correctly, not bit-identically (docs/training.md, "
+                         f"\"Reproducibility\")"] if other else [])
+        monkeypatch.undo()
 
 
 def test_an_export_made_before_the_record_imports_and_exports_without_it(

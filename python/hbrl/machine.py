@@ -13,8 +13,9 @@ from __future__ import annotations
 
 import platform
 from pathlib import Path
+from typing import Any
 
-__all__ = ["cpu_model", "machine_info"]
+__all__ = ["cpu_model", "machine_info", "machine_list"]
 
 
 def cpu_model(cpuinfo: Path = Path("/proc/cpuinfo")) -> str:
@@ -47,3 +48,9 @@ def machine_info() -> dict[str, str]:
         torch_cpu = "unknown"
     return {"cpu": cpu_model(), "core_isa": core_isa, "torch": str(torch.__version__),
             "torch_cpu": torch_cpu}
+
+
+def machine_list(value: Any) -> list[dict[str, Any]]:
+    """The machine records of a ``machines`` value as read from JSON (``run.json``, an export's
+    ``runs.json``); anything that is not a list of records gives none."""
+    return [m for m in value if isinstance(m, dict)] if isinstance(value, list) else []

@@ -54,6 +54,7 @@ import numpy as np
 from hbrl.config import Config, ConfigError
 from hbrl.experiment import Experiment, RunSpec, check_baseline, load_experiment, parse_override
 from hbrl.io import OutputError, atomic_write, exported_name, read_metrics
+from hbrl.machine import machine_list
 from hbrl.metrics import fmt_stat
 from hbrl.rundir import RunDir
 from hbrl.tables import paired_table, summary_table
@@ -601,7 +602,7 @@ def import_exported(exp: Experiment, out: Path, src: Path) -> int:
         atomic_write(rd.metrics_path, data)  # the exported bytes, unchanged
         rd.write_spec(_spec_record(exp, s))
         info: dict[str, Any] = {"method": s.method, "seed": s.seed, "imported_from": str(csv)}
-        machines = _machine_list(manifest[by_run[s.name]].get("machines"))
+        machines = machine_list(manifest[by_run[s.name]].get("machines"))
         rd.write_info({**info, "machines": machines} if machines else info, "complete")
         n += 1
     return n
@@ -614,12 +615,7 @@ def _machines(rd: RunDir, entry: dict[str, Any]) -> list[dict[str, Any]]:
         machines = rd.read_info().get("machines")
     except (OSError, ValueError):
         machines = None
-    return _machine_list(machines) or _machine_list(entry.get("machines"))
-
-
-def _machine_list(value: Any) -> list[dict[str, Any]]:
-    """The machine records of a ``machines`` value as read from JSON (anything else: none)."""
-    return [m for m in value if isinstance(m, dict)] if isinstance(value, list) else []
+    return machine_list(machines) or machine_list(entry.get("machines"))
 
 
 def _replace_folder(dest: Path, copies: list[tuple[Path | bytes, str]]) -> list[Path]:

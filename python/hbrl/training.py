@@ -39,7 +39,7 @@ from hbrl.env import MultiUAVEnv
 from hbrl.explore import explore, planner_policy, run_episode
 from hbrl.io import METRIC_COLUMNS, atomic_write, read_metrics, write_metrics
 from hbrl.learner import HbrlSAC, TrainEnv, make_model, stage
-from hbrl.machine import machine_info
+from hbrl.machine import machine_info, machine_list
 from hbrl.methods import Method, get_method, resolve_method
 from hbrl.planners import make_planner
 from hbrl.replay import ThinnedReplayBuffer, seed_replay_buffer
@@ -208,13 +208,18 @@ def _resume(rd: RunDir, on_episode: OnEpisode) -> TrainResult:
     status = info.get("status")
     # the machines the run has run on, this one added: SAC's bits follow the CPU (hbrl.machine)
     here = machine_info()
-    machines = [x for x in info.get("machines", []) if isinstance(x, dict)]
+    machines = machine_list(info.get("machines"))
     info = {k: info[k] for k in ("method", "seed", "K", "K_w", "warm_start")}
     info["machines"] = machines + ([here] if here not in machines else [])
     m = get_method(info["method"])
     if status == "complete" and (not m.learns or rd.model_path.is_file()):
         return TrainResult(rd.path, m.name, config, rd.read_metrics(), None,
                            "complete")  # nothing left to do
+    if m.learns and machines and here != machines[-1]:
+        warnings.warn(f"{rd.path}: resumed on another machine ({here['cpu']}, torch "
+                      f"{here['torch_cpu']}) than it last ran on ({machines[-1].get('cpu')}, "
+                      f"torch {machines[-1].get('torch_cpu')}): it continues correctly, not "
+                      f"bit-identically (docs/training.md, \"Reproducibility\")", stacklevel=3)
     buf = None
     if m.needs_buffer:
         src = Path(info["warm_start"]) if info["warm_start"] else rd.buffer_path
