@@ -7,6 +7,7 @@ import os
 import sys
 from pathlib import Path
 from types import ModuleType
+from typing import Any
 
 import numpy as np
 
@@ -42,3 +43,15 @@ def load_script(name: str) -> ModuleType:
     sys.modules[name] = mod
     spec.loader.exec_module(mod)
     return mod
+
+
+class Stop:
+    """An ``on_episode`` callback of `hbrl.training.train` that presses Ctrl-C (raises
+    ``KeyboardInterrupt``) once episode ``at`` is recorded."""
+
+    def __init__(self, at: int) -> None:
+        self.at = at
+
+    def __call__(self, row: dict[str, Any]) -> None:
+        if row["episode"] == self.at:
+            raise KeyboardInterrupt

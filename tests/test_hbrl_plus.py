@@ -18,7 +18,7 @@ from gymnasium import spaces
 from stable_baselines3.common.vec_env import DummyVecEnv
 from typer.testing import CliRunner
 
-from conftest import BACKEND
+from conftest import BACKEND, Stop
 from hbrl import buffer as buffer_io
 from hbrl.config import Config, ConfigError
 from hbrl.env import MultiUAVEnv
@@ -152,15 +152,6 @@ def test_no_bc_and_no_offline_updates(warm: Path, tmp_path: Path) -> None:
 
 
 # -- resume keeps the demo buffer -----------------------------------------------------------------
-
-class Stop:
-    def __init__(self, at: int) -> None:
-        self.at = at
-
-    def __call__(self, row: dict[str, Any]) -> None:
-        if row["episode"] == self.at:
-            raise KeyboardInterrupt
-
 
 @pytest.mark.parametrize("loop", ["q_select", "roll_in"])
 def test_resume_keeps_the_demo_buffer_and_continues_exactly(warm: Path, tmp_path: Path,

@@ -9,12 +9,12 @@ import subprocess
 import sys
 import warnings
 from pathlib import Path
-from typing import Any
 
 import pytest
 import torch
 
 import hbrl.training
+from conftest import Stop
 from hbrl import _core
 from hbrl.config import Config
 from hbrl.machine import cpu_model, machine_info
@@ -49,15 +49,6 @@ def test_hbrl_info_prints_the_machine() -> None:
     assert f"cpu: {m['cpu']}" in lines
     assert any(x.startswith(f"core: Rust core, instruction set {m['core_isa']} ") for x in lines)
     assert any(x.startswith(f"torch: {m['torch']}, CPU kernels {m['torch_cpu']} ") for x in lines)
-
-
-class Stop:
-    def __init__(self, at: int) -> None:
-        self.at = at
-
-    def __call__(self, row: dict[str, Any]) -> None:
-        if row["episode"] == self.at:
-            raise KeyboardInterrupt
 
 
 def test_run_json_lists_each_machine_a_run_ran_on(tmp_path: Path,

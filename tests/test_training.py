@@ -13,7 +13,7 @@ import pytest
 import torch as th
 from stable_baselines3.common.vec_env import DummyVecEnv
 
-from conftest import BACKEND
+from conftest import BACKEND, Stop
 from hbrl import buffer as buffer_io
 from hbrl.config import Config, ConfigError
 from hbrl.env import MultiUAVEnv
@@ -292,15 +292,6 @@ def test_skipping_critic_weight_gradients_keeps_every_bit(method: str, tmp_path:
     tensors = [k for k, v in fa.items() if isinstance(v, th.Tensor)]
     assert fa.keys() == fb.keys() and len(tensors) > 10
     assert all(th.equal(fa[k], fb[k]) for k in tensors)
-
-
-class Stop:
-    def __init__(self, at: int) -> None:
-        self.at = at
-
-    def __call__(self, row: dict[str, Any]) -> None:
-        if row["episode"] == self.at:
-            raise KeyboardInterrupt
 
 
 def test_resume_after_interrupt_continues_exactly(warm: Path, tmp_path: Path) -> None:
