@@ -5,8 +5,8 @@ dispatches to (tested by hashing explore buffers on AVX2 and AVX-512 machines). 
 PyTorch picks its CPU kernels (and MKL its GEMM code path) by the CPU at run time, so SAC's
 floating point, bit-reproducible on one machine, differs between CPU models from the first
 updates on and the runs drift apart (docs/training.md, "Reproducibility"). `machine_info` is the
-record of what decides this; ``run.json`` keeps one per machine a run ran on (``machines``), a
-sweep's export copies it into ``runs.json``, and ``hbrl info`` prints it.
+record of what decides this; ``run.json`` keeps one per stretch of the run on one machine, in
+order (``machines``), a sweep's export copies it into ``runs.json``, and ``hbrl info`` prints it.
 """
 
 from __future__ import annotations

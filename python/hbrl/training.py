@@ -206,16 +206,18 @@ def _resume(rd: RunDir, on_episode: OnEpisode) -> TrainResult:
         raise FileNotFoundError(f"{rd.path}: no run to resume ({RunDir.CONFIG} or "
                                 f"{RunDir.INFO} missing)") from None
     status = info.get("status")
-    # the machines the run has run on, this one added: SAC's bits follow the CPU (hbrl.machine)
+    # the machines the run has run on, in order, this one added if it moved: SAC's bits follow
+    # the CPU (hbrl.machine)
     here = machine_info()
     machines = machine_list(info.get("machines"))
+    moved = bool(machines) and here != machines[-1]
     info = {k: info[k] for k in ("method", "seed", "K", "K_w", "warm_start")}
-    info["machines"] = machines + ([here] if here not in machines else [])
+    info["machines"] = machines + ([here] if moved or not machines else [])
     m = get_method(info["method"])
     if status == "complete" and (not m.learns or rd.model_path.is_file()):
         return TrainResult(rd.path, m.name, config, rd.read_metrics(), None,
                            "complete")  # nothing left to do
-    if m.learns and machines and here != machines[-1]:
+    if m.learns and moved:
         warnings.warn(f"{rd.path}: resumed on another machine ({here['cpu']}, torch "
                       f"{here['torch_cpu']}) than it last ran on ({machines[-1].get('cpu')}, "
                       f"torch {machines[-1].get('torch_cpu')}): it continues correctly, not "
