@@ -36,7 +36,11 @@ def fake_run(spec: Spec, run_dir: str, threads: int) -> dict[str, Any]:
     if spec.action == "slow":
         time.sleep(1.0)
     if spec.action == "sleep":  # until SIGINT: KeyboardInterrupt, reported as interrupted
-        time.sleep(60.0)
+        try:
+            time.sleep(60.0)
+        except KeyboardInterrupt:  # where a real run checkpoints
+            (d / "stopped.txt").write_text("checkpointed\n")
+            raise
     if spec.action == "die_on_int":  # SIGINT kills it before it can report
         signal.signal(signal.SIGINT, signal.SIG_DFL)
         time.sleep(60.0)
@@ -85,6 +89,74 @@ def test_at_the_deadline_running_workers_are_interrupted(tmp_path: Path) -> None
         assert (tmp_path / name / "starts.log").is_file()  # they did start
         assert not (tmp_path / name / "error.txt").exists()
         assert RunDir(tmp_path / name).status() != "failed"
+
+
+def test_the_deadline_stops_workers_of_a_sweep_started_in_the_background(tmp_path: Path) -> None:
+    """A background job of a shell starts with SIGINT ignored (``nohup hbrl sweep ... &``). Its
+    workers still take the deadline's SIGINT as KeyboardInterrupt and checkpoint: the run is
+    stopped by its own handler within seconds, not killed after the grace period."""
+    code = ("import sys, time; sys.path.insert(0, sys.argv[2]);"
+            "from pathlib import Path; from test_executor import Spec, fake_run;"
+            "from hbrl.executor import run_local;"
+            "res = {};"
+            "run_local([Spec('a', 'sleep')], Path(sys.argv[1]), 1, 1, fake_run,"
+            " lambda r: res.setdefault(r['name'], r['status']), deadline=time.time() + 4.0,"
+            " estimate=lambda s: None);"
+            "print(res)")
+    t0 = time.monotonic()
+    r = subprocess.run([sys.executable, "-c", code, str(tmp_path), str(Path(__file__).parent)],
+                       capture_output=True, text=True, timeout=300,
+                       preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
+    assert r.returncode == 0, r.stderr
+    assert "'a': 'interrupted'" in r.stdout, r.stdout
+    assert (tmp_path / "a" / "stopped.txt").read_text() == "checkpointed\n"
+    assert time.monotonic() - t0 < 50.0  # the worker's handler, not the 120 s grace's kill
+    assert "Traceback" not in r.stderr, r.stderr
+
+
+def test_sigterm_to_the_sweep_process_stops_its_workers(tmp_path: Path) -> None:
+    """SIGTERM reaches only the process it is sent to; `run_local` sends it on to the running
+    worker, which checkpoints and reports ``interrupted``, then raises KeyboardInterrupt."""
+    code = ("import sys, time; sys.path.insert(0, sys.argv[2]);"
+            "from pathlib import Path; from test_executor import Spec, fake_run;"
+            "from hbrl.executor import run_local;"
+            "res = {};\n"
+            "try:\n"
+            " run_local([Spec('a', 'sleep'), Spec('b', 'ok')], Path(sys.argv[1]), 1, 1, fake_run,"
+            " lambda r: res.setdefault(r['name'], r['status']))\n"
+            "except KeyboardInterrupt:\n"
+            " print('stopped', res)")
+    proc = subprocess.Popen([sys.executable, "-c", code, str(tmp_path),
+                             str(Path(__file__).parent)], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    t0 = time.monotonic()
+    while not (tmp_path / "a" / "starts.log").is_file() and time.monotonic() - t0 < 120:
+        time.sleep(0.1)
+    time.sleep(0.5)  # the worker is in its run's sleep
+    proc.send_signal(signal.SIGTERM)
+    stdout, stderr = proc.communicate(timeout=120)
+    assert proc.returncode == 0, stderr
+    assert "stopped {'a': 'interrupted'}" in stdout, stdout  # b never started
+    assert (tmp_path / "a" / "stopped.txt").read_text() == "checkpointed\n"
+    assert time.monotonic() - t0 < 50.0 and "Traceback" not in stderr, stderr
+
+
+def test_a_worker_takes_the_first_stop_signal_and_ignores_later_ones() -> None:
+    """In a worker the first SIGINT or SIGTERM raises KeyboardInterrupt; later ones (the group's
+    Ctrl-C and the parent's forwarded SIGTERM, or a second Ctrl-C) are ignored, so they cannot
+    break the checkpoint the first one started."""
+    code = ("import os, signal, time; from hbrl import interrupts;"
+            "signal.signal(signal.SIGINT, signal.SIG_IGN);"  # as a background job inherits it
+            "interrupts.take_once_in_worker();\n"
+            "try:\n"
+            " os.kill(os.getpid(), signal.SIGTERM); time.sleep(30)\n"
+            "except KeyboardInterrupt:\n"
+            " print('first', interrupts.exit_code())\n"
+            "os.kill(os.getpid(), signal.SIGINT); os.kill(os.getpid(), signal.SIGTERM);"
+            "time.sleep(0.2); print('still here')")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.split("\n")[:2] == ["first 143", "still here"], r.stdout
 
 
 def test_a_killed_worker_fails_only_its_own_run(tmp_path: Path) -> None:

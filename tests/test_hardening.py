@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
@@ -160,15 +161,26 @@ def test_debug_shows_the_traceback(tmp_path: Path) -> None:
     assert r.returncode != 0 and "Traceback" in r.stderr
 
 
-def test_sigint_in_explore_keeps_finished_episodes(tmp_path: Path) -> None:
+def _like_a_terminal() -> None:
+    """Start the command as a terminal's foreground job starts it: with SIGINT's default action.
+    A test run launched as a background job inherits SIGINT ignored, and Python then leaves it
+    ignored in the command, as it should for a background job."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
+@pytest.mark.parametrize(("sig", "code"), [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
+def test_a_stop_signal_in_explore_keeps_finished_episodes(tmp_path: Path, sig: int,
+                                                          code: int) -> None:
+    """Ctrl-C and SIGTERM both stop explore after its last finished episode, which is saved;
+    the exit code is 128 + the signal."""
     out = tmp_path / "b.npz"
     proc = subprocess.Popen([sys.executable, "-m", "hbrl.cli", "explore", "--preset", "small",
                              "--episodes", "2000", "--out", str(out)], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
+                            stderr=subprocess.PIPE, text=True, preexec_fn=_like_a_terminal)
     time.sleep(6.0)
-    proc.send_signal(signal.SIGINT)
+    proc.send_signal(sig)
     _, stderr = proc.communicate(timeout=120)
-    assert proc.returncode == 130, stderr
+    assert proc.returncode == code, stderr
     assert "interrupted after" in stderr and "Traceback" not in stderr
     buf = buffer.load(out)
     k = len(buf.episode_rewards)
@@ -290,6 +302,35 @@ def test_kill_9_during_train_then_resume(tmp_path: Path) -> None:
     assert (run / "model.pt").is_file()
 
 
+def test_sigterm_during_train_checkpoints_then_resumes(tmp_path: Path) -> None:
+    """SIGTERM (a scheduler's time limit, ``kill``) stops training as Ctrl-C does: a checkpoint
+    of the last finished episode, the resume command on stderr, exit 143; --resume finishes
+    with every episode exactly once."""
+    from hbrl.io import read_metrics
+
+    run = tmp_path / "run"
+    cfg = tmp_path / "c.toml"
+    cfg.write_text('preset = "small"\n[train]\nK = 14\ncheckpoint_every = 50\n')
+    proc = subprocess.Popen([sys.executable, "-m", "hbrl.cli", "train", "--config", str(cfg),
+                             "--out", str(run)], stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 240
+    while time.time() < deadline and not (
+            (run / "metrics.csv").is_file() and len(read_metrics(run / "metrics.csv")) >= 3):
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGTERM)
+    _, stderr = proc.communicate(timeout=120)
+    assert proc.returncode == 143, stderr
+    assert "training interrupted" in stderr and "--resume" in stderr, stderr
+    assert "Traceback" not in stderr
+    assert json.loads((run / "run.json").read_text())["status"] == "interrupted"
+    done = len(read_metrics(run / "metrics.csv"))
+    assert 3 <= done < 14  # checkpoint_every = 50: only the interrupt wrote this checkpoint
+    r = hbrl("train", "--resume", "--out", str(run))
+    assert r.returncode == 0, r.stderr
+    assert [row["episode"] for row in read_metrics(run / "metrics.csv")] == list(range(1, 15))
+
+
 def test_long_run_memory_stays_flat() -> None:
     """3 x 10^4 env steps: the resident set does not grow (the soak benchmark runs 10^5 at paper
     scale and reports time per block; timing is never asserted in tests)."""
@@ -313,9 +354,13 @@ def test_long_run_memory_stays_flat() -> None:
     assert samples[-1] - samples[1] < 8 * 1024, samples  # < 8 MiB growth after warm-up
 
 
-def test_ctrl_c_in_sweep_keeps_finished_runs_and_resumes(tmp_path: Path) -> None:
-    """Ctrl-C (SIGINT to the whole process group, as a terminal sends it) stops the sweep; finished
-    runs stay complete, interrupted ones are not marked failed, and the next call finishes."""
+@pytest.mark.parametrize(("sig", "group", "code"),
+                         [(signal.SIGINT, True, 130), (signal.SIGTERM, False, 143)])
+def test_a_stop_signal_in_sweep_keeps_finished_runs_and_resumes(tmp_path: Path, sig: int,
+                                                                group: bool, code: int) -> None:
+    """Ctrl-C (SIGINT to the whole process group, as a terminal sends it) or SIGTERM (to the
+    sweep process alone, as ``kill`` sends it) stops the sweep; finished runs stay complete,
+    interrupted ones are not marked failed, and the next call finishes."""
     from hbrl.sweep import load_experiment, run_status
 
     f = tmp_path / "e.toml"
@@ -323,15 +368,18 @@ def test_ctrl_c_in_sweep_keeps_finished_runs_and_resumes(tmp_path: Path) -> None
     out = tmp_path / "o"
     proc = subprocess.Popen([sys.executable, "-m", "hbrl.cli", "sweep", str(f), "--out", str(out),
                              "--no-report"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True, start_new_session=True)
+                            text=True, start_new_session=True, preexec_fn=_like_a_terminal)
     exp = load_experiment(f)
     deadline = time.time() + 180
     while time.time() < deadline and not any(
             run_status(out / "runs" / r.name) == "complete" for r in exp.runs()):
         time.sleep(0.2)
-    os.killpg(proc.pid, signal.SIGINT)
+    if group:
+        os.killpg(proc.pid, sig)
+    else:
+        proc.send_signal(sig)
     _, stderr = proc.communicate(timeout=180)
-    assert proc.returncode == 130, stderr
+    assert proc.returncode == code, stderr
     assert "interrupted" in stderr and "Traceback" not in stderr
     statuses = [run_status(out / "runs" / r.name) for r in exp.runs()]
     assert "complete" in statuses and "failed" not in statuses

@@ -4,7 +4,8 @@ Each command resolves a `Config` (``--preset``, then ``--config FILE.toml`` fiel
 one library function (`hbrl.explore.explore`, `hbrl.training.train`, `hbrl.report.evaluate`) and
 shows progress with rich. Exit codes: 0 success, 2 bad input (usage, config, file: one line on
 stderr naming the field or file), 1 internal error (``--debug`` shows the traceback), 130 after
-Ctrl-C. Outputs are written atomically, so a failed command leaves no partial file.
+Ctrl-C, 143 after SIGTERM (both save what is finished first: `hbrl.interrupts`). Outputs are
+written atomically, so a failed command leaves no partial file.
 
 The module is longer than the others (about 600 lines) because Typer declares every option in the
 command's signature; the commands themselves only resolve the config and call the library.
@@ -33,6 +34,7 @@ from rich.progress import (
 )
 from rich.table import Table
 
+from hbrl import interrupts
 from hbrl.config import PRESETS, Config, ConfigError
 from hbrl.methods import METHODS
 
@@ -57,7 +59,8 @@ class Interrupted(Exception):
 
 @contextlib.contextmanager
 def _errors() -> Iterator[None]:
-    """Map failures to one stderr line and an exit code (2 bad input, 1 internal, 130 Ctrl-C)."""
+    """Map failures to one stderr line and an exit code (2 bad input, 1 internal, 130 Ctrl-C,
+    143 SIGTERM)."""
     from hbrl.buffer import BufferError
     from hbrl.io import OutputError
 
@@ -86,7 +89,7 @@ def _errors() -> Iterator[None]:
     except _interrupt_errors() as exc:
         msg = str(exc) or "interrupted"
         err.print(f"[yellow]{escape(msg)}[/]", highlight=False, soft_wrap=True)
-        raise typer.Exit(130) from None
+        raise typer.Exit(interrupts.exit_code()) from None
     except Exception as exc:
         if _state["debug"]:
             raise
@@ -625,6 +628,7 @@ def main(argv: list[str] | None = None) -> None:
     """Entry point of the ``hbrl`` script: usage errors become one line on stderr, exit 2."""
     # typer >= 0.29 vendors click; `typer.TyperException` is the public base of its errors:
     # usage errors (exit code 2) carry the context of the command they concern
+    interrupts.take_sigterm()  # SIGTERM stops a command as Ctrl-C does (exit 143)
     try:
         code = app(args=argv, prog_name="hbrl", standalone_mode=False)
     except typer.TyperException as exc:
@@ -641,7 +645,7 @@ def main(argv: list[str] | None = None) -> None:
         sys.exit(2)
     except typer.Abort:
         err.print("[yellow]interrupted[/]")
-        sys.exit(130)
+        sys.exit(interrupts.exit_code())
     sys.exit(code if isinstance(code, int) else 0)
 
 

@@ -16,12 +16,17 @@ inherited torch or rayon thread state). It is built for faults:
   SIGINT only while its run runs (`_child`): one that arrives while the worker's interpreter
   starts is held until the run begins (and interrupts it there), one that arrives after the run
   has reported is ignored, so no Ctrl-C prints a traceback from a worker's start or exit.
+* **SIGTERM** (``kill <pid>``, a batch scheduler's time limit) to the sweep process is sent on to
+  the running workers, which stop as after Ctrl-C; a worker takes the first of either signal
+  and ignores later ones, so a signal sent twice (to the group and by the parent) cannot break
+  the checkpoint the first one started (`hbrl.interrupts`).
 * **A deadline** (``deadline``, a `time.time` value, with ``estimate(spec)``, the seconds a run
   is expected to take, or None when unknown): a run whose estimate would end after the deadline
   is not started (the next one in the queue that fits is), and is reported ``deferred``; at the
   deadline the running workers get SIGINT, checkpoint and report ``interrupted`` (a worker that
   was still starting up and dies of it counts as interrupted too: nothing of its run is lost),
-  and `run_local` returns normally.
+  and `run_local` returns normally. This holds for a sweep started in the background, whose shell
+  made it ignore SIGINT: the workers take SIGINT all the same.
 """
 
 from __future__ import annotations
@@ -38,6 +43,7 @@ from multiprocessing.connection import Connection, wait
 from pathlib import Path
 from typing import Any
 
+from hbrl import interrupts
 from hbrl.rundir import RunDir
 
 __all__ = ["Claim", "claim_run", "run_local"]
@@ -84,19 +90,25 @@ def claim_run(run_dir: Path) -> Claim | None:
 RunFn = Callable[[Any, str, int], dict[str, Any]]
 
 
-_SIGINT = {signal.SIGINT}
+_STOP = {signal.SIGINT, signal.SIGTERM}  #: what stops a run: Ctrl-C, the deadline, SIGTERM
 
 
 def _child(conn: Connection, fn: RunFn, spec: Any, run_dir: str, threads: int) -> None:
     """Worker body: run one spec and send its result dict back.
 
-    The process starts with SIGINT blocked (`_start`), so a Ctrl-C while the interpreter starts
-    up stays pending; it is delivered when the run begins, inside the ``try``, and the run is
-    reported ``interrupted`` instead of the start-up printing a traceback. Once the run is over
-    SIGINT is blocked again: there is nothing left to stop, and the exit must not break."""
+    The process starts with SIGINT and SIGTERM blocked (`_start`), so a Ctrl-C while the
+    interpreter starts up stays pending; it is delivered when the run begins, inside the
+    ``try``, and the run is reported ``interrupted`` instead of the start-up printing a
+    traceback. Once the run is over both are blocked again: there is nothing left to stop, and
+    the exit must not break.
+
+    The worker raises `KeyboardInterrupt` on the first of them whatever it inherited: a sweep
+    started as a background job (``nohup hbrl sweep ... &``) starts with SIGINT ignored, and its
+    workers with it, yet the deadline's SIGINT must still make them checkpoint."""
     name = getattr(spec, "name", run_dir)
+    interrupts.take_once_in_worker()  # both still blocked: nothing arrives yet
     try:
-        signal.pthread_sigmask(signal.SIG_UNBLOCK, _SIGINT)
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, _STOP)
         result = fn(spec, run_dir, threads)
     except KeyboardInterrupt:
         result = {"name": name, "status": "interrupted", "error": ""}
@@ -104,15 +116,16 @@ def _child(conn: Connection, fn: RunFn, spec: Any, run_dir: str, threads: int) -
         with contextlib.suppress(OSError):
             RunDir(run_dir).write_error(traceback.format_exc())
         result = {"name": name, "status": "failed", "error": f"{type(exc).__name__}: {exc}"}
-    signal.pthread_sigmask(signal.SIG_BLOCK, _SIGINT)
+    signal.pthread_sigmask(signal.SIG_BLOCK, _STOP)
     with contextlib.suppress(OSError, BrokenPipeError):
         conn.send(result)
     conn.close()
 
 
 def _start(proc: Any) -> None:
-    """``proc.start()`` with SIGINT blocked in this thread, so the new process inherits the
-    blocked signal (the mask survives fork and exec) and `_child` decides when it arrives.
+    """``proc.start()`` with SIGINT and SIGTERM blocked in this thread, so the new process
+    inherits them blocked (the mask survives fork and exec) and `_child` decides when they
+    arrive.
 
     multiprocessing's resource tracker is started first: starting it inside ``proc.start()``
     would unblock SIGINT in this thread (it blocks and unblocks SIGINT around its own start)
@@ -120,7 +133,7 @@ def _start(proc: Any) -> None:
     from multiprocessing import resource_tracker
 
     resource_tracker.ensure_running()
-    old = signal.pthread_sigmask(signal.SIG_BLOCK, _SIGINT)
+    old = signal.pthread_sigmask(signal.SIG_BLOCK, _STOP)
     try:
         proc.start()
     finally:
@@ -167,7 +180,8 @@ def run_local(specs: Sequence[Any], root: Path, workers: int, threads: int, fn: 
         est = estimate(spec) if estimate is not None else None
         return now < deadline and (est is None or now + est <= deadline)
 
-    with _claims() as held:
+    with _claims() as held, interrupts.forward_sigterm(
+            lambda: [proc.pid for _, proc, _, _ in running.values() if proc.pid]):
         try:
             while queue or running:
                 while queue and len(running) < max(workers, 1):
@@ -206,7 +220,7 @@ def run_local(specs: Sequence[Any], root: Path, workers: int, threads: int, fn: 
                             os.kill(proc.pid, signal.SIGINT)
                     _drain(running, held, on_done, stopped)
                     break
-        except KeyboardInterrupt:  # the workers got the SIGINT too (same process group)
+        except KeyboardInterrupt:  # the workers got Ctrl-C too (same group), or the SIGTERM sent on
             stopped.update(spec.name for spec, _, _, _ in running.values())
             _drain(running, held, on_done, stopped)
             raise

@@ -1,0 +1,92 @@
+"""Stopping a command cleanly: Ctrl-C (SIGINT) and SIGTERM.
+
+Every long command stops the same way on either signal: the code that holds progress catches
+`KeyboardInterrupt`, saves what is finished (explore's finished episodes, a training checkpoint,
+a sweep's finished runs) and the command exits with ``128 + signal`` (130 after Ctrl-C, 143
+after SIGTERM). SIGTERM matters where no terminal is: a sweep started in the background
+(``nohup hbrl sweep ... &``, which starts with SIGINT ignored), a batch scheduler that sends
+SIGTERM before it kills a job at its time limit, ``kill <pid>``.
+
+`take_sigterm` makes SIGTERM raise `KeyboardInterrupt` in the main thread, as Python's own
+handler does for SIGINT, and remembers it, so `exit_code` can tell the two apart. The sweep's
+executor forwards a SIGTERM to its workers (`hbrl.executor`), which take both signals once.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import signal
+import threading
+from collections.abc import Callable, Iterator
+from types import FrameType
+
+__all__ = ["exit_code", "forward_sigterm", "take_once_in_worker", "take_sigterm"]
+
+_received: list[int] = []  #: the stop signals received by this process, in order
+
+
+def _raise(signum: int, frame: FrameType | None) -> None:
+    _received.append(signum)
+    raise KeyboardInterrupt
+
+
+def take_sigterm() -> None:
+    """Make SIGTERM raise `KeyboardInterrupt` (main thread only; elsewhere nothing changes).
+
+    A SIGTERM that was ignored when the process started stays ignored, as Python does for
+    SIGINT: whoever started the process asked for that."""
+    if threading.current_thread() is not threading.main_thread():
+        return
+    if signal.getsignal(signal.SIGTERM) is signal.SIG_IGN:
+        return
+    signal.signal(signal.SIGTERM, _raise)
+
+
+@contextlib.contextmanager
+def forward_sigterm(pids: Callable[[], list[int]]) -> Iterator[None]:
+    """While inside: a SIGTERM is first sent on to each of ``pids()`` (the running workers, which
+    got nothing: a SIGTERM goes to one process, not to its group as Ctrl-C does), then raises
+    `KeyboardInterrupt` here. Outside the main thread, or with SIGTERM ignored, nothing changes;
+    the handler before is restored on the way out."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    old = signal.getsignal(signal.SIGTERM)
+    if old is signal.SIG_IGN:
+        yield
+        return
+
+    def on_term(signum: int, frame: FrameType | None) -> None:
+        for pid in pids():
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGTERM)
+        _raise(signum, frame)
+
+    signal.signal(signal.SIGTERM, on_term)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, old)
+
+
+def take_once_in_worker() -> None:
+    """A sweep worker's handlers: the first SIGINT or SIGTERM raises `KeyboardInterrupt` and
+    later ones are ignored, so a second signal (Ctrl-C to the group and the parent's forwarded
+    SIGTERM, or a second Ctrl-C) cannot break the checkpoint the first one started. Installed
+    whatever the worker inherited: a background sweep's workers start with SIGINT ignored, yet
+    the deadline's SIGINT must still reach their runs."""
+
+    def once(signum: int, frame: FrameType | None) -> None:
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
+        _raise(signum, frame)
+
+    signal.signal(signal.SIGINT, once)
+    signal.signal(signal.SIGTERM, once)
+
+
+def exit_code() -> int:
+    """The exit code of a command stopped by a signal: ``128 + signal``, 130 (SIGINT) when no
+    SIGTERM was received."""
+    return 128 + (_received[-1] if _received else signal.SIGINT)
