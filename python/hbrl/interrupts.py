@@ -23,24 +23,26 @@ from types import FrameType
 
 __all__ = ["exit_code", "forward_sigterm", "take_once_in_worker", "take_sigterm"]
 
-_received: list[int] = []  #: the stop signals received by this process, in order
+_last: dict[str, int] = {}  #: ``"signal"``: the last stop signal a handler here took
 
 
 def _raise(signum: int, frame: FrameType | None) -> None:
-    _received.append(signum)
+    _last["signal"] = signum
     raise KeyboardInterrupt
 
 
-def take_sigterm() -> None:
-    """Make SIGTERM raise `KeyboardInterrupt` (main thread only; elsewhere nothing changes).
+def _sigterm_is_ours() -> bool:
+    """Whether this code may set SIGTERM's handler: only the main thread can, and a SIGTERM
+    ignored when the process started stays ignored, as Python does for SIGINT (whoever started
+    the process asked for that)."""
+    return (threading.current_thread() is threading.main_thread()
+            and signal.getsignal(signal.SIGTERM) is not signal.SIG_IGN)
 
-    A SIGTERM that was ignored when the process started stays ignored, as Python does for
-    SIGINT: whoever started the process asked for that."""
-    if threading.current_thread() is not threading.main_thread():
-        return
-    if signal.getsignal(signal.SIGTERM) is signal.SIG_IGN:
-        return
-    signal.signal(signal.SIGTERM, _raise)
+
+def take_sigterm() -> None:
+    """Make SIGTERM raise `KeyboardInterrupt` (where `_sigterm_is_ours`; else nothing changes)."""
+    if _sigterm_is_ours():
+        signal.signal(signal.SIGTERM, _raise)
 
 
 @contextlib.contextmanager
@@ -49,13 +51,10 @@ def forward_sigterm(pids: Callable[[], list[int]]) -> Iterator[None]:
     got nothing: a SIGTERM goes to one process, not to its group as Ctrl-C does), then raises
     `KeyboardInterrupt` here. Outside the main thread, or with SIGTERM ignored, nothing changes;
     the handler before is restored on the way out."""
-    if threading.current_thread() is not threading.main_thread():
+    if not _sigterm_is_ours():
         yield
         return
     old = signal.getsignal(signal.SIGTERM)
-    if old is signal.SIG_IGN:
-        yield
-        return
 
     def on_term(signum: int, frame: FrameType | None) -> None:
         for pid in pids():
@@ -89,4 +88,4 @@ def take_once_in_worker() -> None:
 def exit_code() -> int:
     """The exit code of a command stopped by a signal: ``128 + signal``, 130 (SIGINT) when no
     SIGTERM was received."""
-    return 128 + (_received[-1] if _received else signal.SIGINT)
+    return 128 + _last.get("signal", signal.SIGINT)
