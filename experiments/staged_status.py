@@ -10,7 +10,8 @@ sitting to one folder. This script reads that folder and prints, as Markdown:
 - the pre-registered stopping rule per comparison (`hbrl.metrics.stopping_decision`): ``wait``
   before the look, then ``effect``, ``no effect`` or ``extend`` with the pairs for 80% power;
 - each method's wall time per run (the sum of its episodes' ``wall_s``) and the seeds and machine
-  time still needed for the look;
+  time still needed for the look, and after it, when the rule says ``extend``, the seeds and
+  time to reach its pairs for 80% power;
 - the machines that ran each method's seeds, from the export's ``runs.json`` (`hbrl.machine`:
   SAC's bits follow the CPU), where the runs recorded them.
 
@@ -127,9 +128,12 @@ def status(folder: Path, baseline: str, look: int, workers: int,
               f"±{margin_pct:g}% counts as no effect):", "",
               "| comparison | pairs | ratio [95% CI] | decision | pairs for 80% power "
               "at this spread |", "| --- | ---: | --- | --- | ---: |"]
+    extend: dict[str, int] = {}
     for method, _, per in pairs:
         a, b = [x for _, x, _ in per], [y for _, _, y in per]
         d = stopping_decision(a, b, look=look, margin_pct=margin_pct)
+        if d["decision"] == "extend" and d["n_needed"] is not None:
+            extend[method] = int(d["n_needed"])
         ci = (f"{pfr._pct(d['ratio_pct'])}% [{pfr._pct(d['ratio_ci_low_pct'])}, "
               f"{pfr._pct(d['ratio_ci_high_pct'])}]")
         lines.append(f"| {method} vs {baseline} | {d['n_pairs']} | {ci} | {d['decision']} | "
@@ -147,8 +151,27 @@ def status(folder: Path, baseline: str, look: int, workers: int,
             f"{hours / workers:.1f} hours with {workers} workers.")
     else:
         lines.append(f"Every method has the {look} seeds of the first look.")
+    if extend:
+        lines.append(extend_line(extend, baseline, seeds, minutes, workers))
     machines = machines_line(folder, methods)
     return "\n".join([*lines, machines] if machines else lines)
+
+
+def extend_line(extend: dict[str, int], baseline: str, seeds: dict[str, list[int]],
+                minutes: dict[str, list[float]], workers: int) -> str:
+    """What the rule's "extend" asks for: each extended method to its pairs for 80% power, and
+    the baseline to the largest of them (every pair needs its baseline seed), in seeds still to
+    run and hours at the median run times."""
+    target = dict(extend)
+    target[baseline] = max(extend.values())
+    more = {m: max(0, n - len(seeds[m])) for m, n in target.items()}
+    hours = sum(more[m] * statistics.median(minutes[m]) for m in more) / 60.0
+    order = [baseline, *(m for m in extend if m != baseline)]
+    return ("To extend to the rule's pairs (" + ", ".join(
+        f"`{m}` {extend[m]}" for m in order if m in extend) + "): " + ", ".join(
+        f"{more[m]} more seed(s) of `{m}`" for m in order) +
+        f"; at the median times above, about {hours:.1f} hours of one worker, "
+        f"{hours / workers:.1f} hours with {workers} workers.")
 
 
 def write_between(doc: Path, block: str) -> None:

@@ -83,7 +83,13 @@ def test_status_of_the_committed_staged_run_matches_its_paired_csv() -> None:
         ss.pfr.paired_rows(runs, "sac", "final_reward", "total"), PAPER / "paired.csv")
     assert compared and not problems
     assert "| hbrl vs sac |" in block and "| hbrl_plus vs sac |" in block
-    assert "wait" in block  # fewer than 20 pairs so far
+    for method, _, per in ss.pfr.seed_pairs(runs, "sac", "final_reward", "total"):
+        a, b = [x for _, x, _ in per], [y for _, _, y in per]
+        d = stopping_decision(a, b, look=20)
+        assert (d["decision"] == "wait") == (len(per) < 20)
+        assert f"| {method} vs sac | {len(per)} |" in block
+        assert f"| {d['decision']} | {d['n_needed']} |" in block
+        assert (d["decision"] == "extend") == (f"`{method}` {d['n_needed']}" in block)
 
 
 def _rows(rewards: list[float], wall: float = 60.0) -> list[dict[str, Any]]:
@@ -107,6 +113,35 @@ def test_gaps_minutes_and_what_is_left(tmp_path: Path) -> None:
     # 1 sac seed (10 min) and 2 hbrl seeds (40 min) are missing: 50 min, 25 with 2 workers
     assert "1 seed(s) of `sac`, 2 seed(s) of `hbrl`" in block
     assert "about 0.8 hours of one worker, 0.4 hours with 2 workers" in block
+
+
+def test_extend_asks_each_method_for_its_pairs_and_the_baseline_for_the_most(
+        tmp_path: Path) -> None:
+    # 4 pairs, the look at 4: hbrl's ratios spread 0.6x to 1.6x (extend), hbrl_plus's are 1.5x on
+    # every seed (an effect, nothing more asked)
+    for seed, ratio in enumerate([0.6, 1.6, 0.6, 1.6]):
+        write_metrics(tmp_path / f"sac-seed{seed}.csv", _rows([100.0] * 30, wall=20.0))
+        write_metrics(tmp_path / f"hbrl-seed{seed}.csv", _rows([100.0 * ratio] * 30, wall=40.0))
+        write_metrics(tmp_path / f"hbrl_plus-seed{seed}.csv", _rows([150.0] * 30, wall=60.0))
+    block = ss.status(tmp_path, "sac", look=4, workers=2)
+    assert "Every method has the 4 seeds of the first look." in block
+    d = stopping_decision([60.0, 160.0, 60.0, 160.0], [100.0] * 4, look=4)
+    n = d["n_needed"]
+    assert d["decision"] == "extend" and n > 4
+    assert "| hbrl vs sac | 4 |" in block and "| extend |" in block and "| effect |" in block
+    # sac and hbrl both go to n pairs: (n - 4) seeds of 10 and 20 min each; hbrl_plus to none
+    hours = (n - 4) * 30 / 60
+    assert (f"To extend to the rule's pairs (`hbrl` {n}): {n - 4} more seed(s) of `sac`, "
+            f"{n - 4} more seed(s) of `hbrl`; at the median times above, about {hours:.1f} "
+            f"hours of one worker, {hours / 2:.1f} hours with 2 workers.") in block
+
+
+def test_nothing_to_extend_before_the_look(tmp_path: Path) -> None:
+    for seed, ratio in enumerate([0.6, 1.6, 0.6]):
+        write_metrics(tmp_path / f"sac-seed{seed}.csv", _rows([100.0] * 30))
+        write_metrics(tmp_path / f"hbrl-seed{seed}.csv", _rows([100.0 * ratio] * 30))
+    block = ss.status(tmp_path, "sac", look=4, workers=2)
+    assert "| wait |" in block and "To extend" not in block
 
 
 def test_machines_of_each_method_from_the_manifest(tmp_path: Path) -> None:
