@@ -162,14 +162,12 @@ def extend_line(extend: dict[str, int], baseline: str, seeds: dict[str, list[int
     """What the rule's "extend" asks for: each extended method to its pairs for 80% power, and
     the baseline to the largest of them (every pair needs its baseline seed), in seeds still to
     run and hours at the median run times."""
-    target = dict(extend)
-    target[baseline] = max(extend.values())
+    target = {baseline: max(extend.values()), **extend}
     more = {m: max(0, n - len(seeds[m])) for m, n in target.items()}
     hours = sum(more[m] * statistics.median(minutes[m]) for m in more) / 60.0
-    order = [baseline, *(m for m in extend if m != baseline)]
     return ("To extend to the rule's pairs (" + ", ".join(
-        f"`{m}` {extend[m]}" for m in order if m in extend) + "): " + ", ".join(
-        f"{more[m]} more seed(s) of `{m}`" for m in order) +
+        f"`{m}` {n}" for m, n in extend.items()) + "): " + ", ".join(
+        f"{k} more seed(s) of `{m}`" for m, k in more.items()) +
         f"; at the median times above, about {hours:.1f} hours of one worker, "
         f"{hours / workers:.1f} hours with {workers} workers.")
 
