@@ -136,6 +136,45 @@ def test_extend_asks_each_method_for_its_pairs_and_the_baseline_for_the_most(
             f"hours of one worker, {hours / 2:.1f} hours with 2 workers.") in block
 
 
+def _write_pairs(folder: Path, ratios: list[float]) -> None:
+    for seed, ratio in enumerate(ratios):
+        write_metrics(folder / f"sac-seed{seed}.csv", _rows([100.0] * 30))
+        write_metrics(folder / f"hbrl-seed{seed}.csv", _rows([100.0 * ratio] * 30))
+
+
+def test_the_extension_counts_toward_the_looks_target_without_a_new_look(tmp_path: Path) -> None:
+    look_ratios = [0.6, 1.6, 0.6, 1.6]
+    at_look = stopping_decision([100.0 * r for r in look_ratios], [100.0] * 4, look=4)
+    target = at_look["n_needed"]
+    assert at_look["decision"] == "extend" and target > 6
+    # two more pairs at 1.0x shrink the spread: a look now would ask for fewer pairs, and the
+    # rule keeps the look's
+    ratios = [*look_ratios, 1.0, 1.0]
+    now = stopping_decision([100.0 * r for r in ratios], [100.0] * 6, look=4)
+    assert now["n_needed"] < target
+    _write_pairs(tmp_path, ratios)
+    block = ss.status(tmp_path, "sac", look=4, workers=2)
+    assert "| hbrl vs sac | 6 |" in block and f"| extend (6 of {target}) | {target} |" in block
+    assert f"(`hbrl` {target}): {target - 6} more seed(s) of `sac`" in block
+
+
+@pytest.mark.parametrize(("tail", "expected"), [
+    ([1.05, 0.975], "no effect"), ([1.3, 1.35], "effect"), ([0.6, 1.6], "inconclusive")])
+def test_at_the_target_the_rule_gives_its_verdict_on_all_pairs(
+        tmp_path: Path, tail: list[float], expected: str) -> None:
+    look_ratios = [1.1, 0.9, 1.1, 0.9]
+    at_look = stopping_decision([100.0 * r for r in look_ratios], [100.0] * 4, look=4)
+    target = at_look["n_needed"]
+    assert at_look["decision"] == "extend" and target == 14
+    ratios = [*look_ratios, *(tail * target)][:target]
+    _write_pairs(tmp_path, ratios)
+    d = stopping_decision([100.0 * r for r in ratios], [100.0] * target, look=4)
+    assert d["decision"] == (expected if expected != "inconclusive" else "extend")
+    block = ss.status(tmp_path, "sac", look=4, workers=2)
+    assert f"| hbrl vs sac | {target} |" in block and f"| {expected} | {target} |" in block
+    assert "To extend" not in block
+
+
 def test_nothing_to_extend_before_the_look(tmp_path: Path) -> None:
     for seed, ratio in enumerate([0.6, 1.6, 0.6]):
         write_metrics(tmp_path / f"sac-seed{seed}.csv", _rows([100.0] * 30))
