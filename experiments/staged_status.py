@@ -11,8 +11,8 @@ sitting to one folder. This script reads that folder and prints, as Markdown:
   before the look, then ``effect``, ``no effect`` or ``extend`` with the pairs for 80% power;
 - each method's wall time per run (the sum of its episodes' ``wall_s``) and the seeds and machine
   time still needed for the look, and after it, when the rule says ``extend``, the seeds and
-  time to reach its pairs for 80% power (fixed at the look: later pairs are counted toward
-  them, not looked at again, `rule`);
+  time to reach its pairs for 80% power (fixed at the look: later pairs count toward them and
+  are not looked at again, `stopping_decision`);
 - the machines that ran each method's seeds, from the export's ``runs.json`` (`hbrl.machine`:
   SAC's bits follow the CPU), where the runs recorded them.
 
@@ -35,7 +35,6 @@ import statistics
 import sys
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
@@ -132,12 +131,16 @@ def status(folder: Path, baseline: str, look: int, workers: int,
               "at this spread |", "| --- | ---: | --- | --- | ---: |"]
     extend: dict[str, int] = {}
     for method, _, per in pairs:
-        d, target = rule(per, look, margin_pct)
-        if target is not None:
-            extend[method] = target
+        a, b = [x for _, x, _ in per], [y for _, _, y in per]
+        d = stopping_decision(a, b, look=look, margin_pct=margin_pct)
+        decision = d["decision"]
+        if decision == "extend" and d["n_needed"] is not None:
+            extend[method] = int(d["n_needed"])
+            if d["n_pairs"] > look:
+                decision = f"extend ({d['n_pairs']} of {d['n_needed']})"
         ci = (f"{pfr._pct(d['ratio_pct'])}% [{pfr._pct(d['ratio_ci_low_pct'])}, "
               f"{pfr._pct(d['ratio_ci_high_pct'])}]")
-        lines.append(f"| {method} vs {baseline} | {d['n_pairs']} | {ci} | {d['decision']} | "
+        lines.append(f"| {method} vs {baseline} | {d['n_pairs']} | {ci} | {decision} | "
                      f"{'–' if d['n_needed'] is None else d['n_needed']} |")
     minutes = {m: [run_minutes(r) for r in runs if r.method == m] for m in methods}
     lines += ["", "Wall time per run (the sum of its episodes' `wall_s`, minutes): " + "; ".join(
@@ -156,33 +159,6 @@ def status(folder: Path, baseline: str, look: int, workers: int,
         lines.append(extend_line(extend, baseline, seeds, minutes, workers))
     machines = machines_line(folder, methods)
     return "\n".join([*lines, machines] if machines else lines)
-
-
-def rule(per: Sequence[tuple[int, float, float]], look: int, margin_pct: float
-         ) -> tuple[dict[str, Any], int | None]:
-    """The pre-registered rule on one comparison's pairs ``(seed, value, baseline value)`` in
-    seed order, and the pairs it extends to (None unless it extends).
-
-    The look is taken once, on the first ``look`` pairs. If it says ``extend``, its pairs for
-    80% power are the target, fixed from then on; with more pairs than the look and fewer than
-    the target the decision reads ``extend (k of n)``, since a later count is no new look; at the
-    target it is the rule's verdict on all pairs (``effect``, ``no effect`` or, where neither,
-    ``inconclusive``). The returned dict is `stopping_decision`'s on all pairs, with
-    ``decision`` and ``n_needed`` so set."""
-    a, b = [x for _, x, _ in per], [y for _, _, y in per]
-    d = stopping_decision(a, b, look=look, margin_pct=margin_pct)
-    at_look = d if len(per) <= look else stopping_decision(
-        a[:look], b[:look], look=look, margin_pct=margin_pct)
-    if at_look["decision"] != "extend" or at_look["n_needed"] is None:
-        return d, None
-    target = int(at_look["n_needed"])
-    if len(per) > look:
-        d["n_needed"] = target
-        if len(per) < target:
-            d["decision"] = f"extend ({len(per)} of {target})"
-        elif d["decision"] == "extend":
-            d["decision"] = "inconclusive"
-    return d, (target if len(per) < target else None)
 
 
 def extend_line(extend: dict[str, int], baseline: str, seeds: dict[str, list[int]],

@@ -70,6 +70,24 @@ def test_stopping_decision_each_outcome() -> None:
     assert d["n_needed"] == pairs_for_power(sd, math.log(1.1))
 
 
+def test_stopping_decision_takes_one_look() -> None:
+    # an extension: the target is the look's and stays so while later pairs shrink the spread
+    wide = [0.6, 1.6] * 10
+    target = stopping_decision(*_pairs(wide))["n_needed"]
+    a, b = _pairs([*wide, *([1.0] * 10)])
+    d = stopping_decision(a, b)
+    assert d["decision"] == "extend" and d["n_needed"] == target and d["n_pairs"] == 30
+    # at the target: the verdict on all pairs
+    a, b = _pairs([*wide, *([1.0] * (target - 20))])
+    d = stopping_decision(a, b)
+    assert d["n_pairs"] == target and d["decision"] in ("effect", "no effect", "inconclusive")
+    assert d["decision"] == "no effect"  # 20 wide pairs among many ties: within +-10%
+    # a stop keeps the look's decision whatever follows
+    spread = [1.0 + 0.01 * ((i % 5) - 2) for i in range(20)]
+    a, b = _pairs([*(1.3 * s for s in spread), *([0.6, 1.6] * 10)])
+    assert stopping_decision(a, b)["decision"] == "effect"
+
+
 def test_status_of_the_committed_staged_run_matches_its_paired_csv() -> None:
     block = ss.status(PAPER, "sac", look=20, workers=2)
     runs = ss.pfr.load_runs(PAPER)
@@ -150,7 +168,7 @@ def test_the_extension_counts_toward_the_looks_target_without_a_new_look(tmp_pat
     # two more pairs at 1.0x shrink the spread: a look now would ask for fewer pairs, and the
     # rule keeps the look's
     ratios = [*look_ratios, 1.0, 1.0]
-    now = stopping_decision([100.0 * r for r in ratios], [100.0] * 6, look=4)
+    now = stopping_decision([100.0 * r for r in ratios], [100.0] * 6, look=6)  # a look now
     assert now["n_needed"] < target
     _write_pairs(tmp_path, ratios)
     block = ss.status(tmp_path, "sac", look=4, workers=2)
@@ -168,7 +186,8 @@ def test_at_the_target_the_rule_gives_its_verdict_on_all_pairs(
     assert at_look["decision"] == "extend" and target == 14
     ratios = [*look_ratios, *(tail * target)][:target]
     _write_pairs(tmp_path, ratios)
-    d = stopping_decision([100.0 * r for r in ratios], [100.0] * target, look=4)
+    # the interval of all pairs, judged as a look at the target would judge it
+    d = stopping_decision([100.0 * r for r in ratios], [100.0] * target, look=target)
     assert d["decision"] == (expected if expected != "inconclusive" else "extend")
     block = ss.status(tmp_path, "sac", look=4, workers=2)
     assert f"| hbrl vs sac | {target} |" in block and f"| {expected} | {target} |" in block

@@ -240,31 +240,55 @@ def pairs_for_power(sd: float, effect: float = math.log(1.1), power: float = 0.8
 def stopping_decision(a: Sequence[float], b: Sequence[float], *, look: int = 20,
                       margin_pct: float = 10.0, confidence: float = CONFIDENCE
                       ) -> dict[str, Any]:
-    """The staged headline's pre-registered rule on paired values (method ``a``, baseline ``b``).
+    """The staged headline's pre-registered rule on paired values (method ``a``, baseline ``b``),
+    in seed order.
 
-    Before ``look`` pairs: ``decision = "wait"``. From ``look`` pairs on, with the per-seed log
-    ratios' 95% interval back-transformed to % (`ratio_stats`): ``"effect"`` if it excludes 0,
-    ``"no effect"`` if it lies within ``±margin_pct``, else ``"extend"`` with ``n_needed``, the
-    pairs for 80% power against a ``margin_pct`` change at the measured spread (`pairs_for_power`
-    with ``sd`` of the log ratios and ``effect = log(1 + margin_pct / 100)``). ``n_needed`` is
-    given at every look with at least 2 ratios (NaN-free); keys also hold `ratio_stats`."""
+    Before ``look`` pairs: ``decision = "wait"``. The look is taken once, on the first ``look``
+    pairs, with the per-seed log ratios' 95% interval back-transformed to % (`ratio_stats`):
+    ``"effect"`` if it excludes 0, ``"no effect"`` if it lies within ``±margin_pct``, else
+    ``"extend"`` with ``n_needed``, the pairs for 80% power against a ``margin_pct`` change at
+    the look's spread (`pairs_for_power` with ``sd`` of the log ratios and
+    ``effect = log(1 + margin_pct / 100)``). Past the look the rule does not look again: a stop
+    keeps the look's decision, and an extension keeps its ``n_needed`` as the target, reads
+    ``"extend"`` until the target is reached, and then gives the verdict on all pairs
+    (``"effect"``, ``"no effect"`` or, where neither, ``"inconclusive"``). Before the look
+    ``n_needed`` is that of all pairs (given with at least 2 NaN-free ratios). The other keys
+    hold `ratio_stats` on all pairs, ``n_pairs`` and ``look``."""
     stats = ratio_stats(a, b, confidence)
-    logs = [math.log(x / y) for x, y in zip(a, b, strict=True) if x > 0 and y > 0]
-    n_needed = None
-    if len(logs) >= 2:
-        n_needed = pairs_for_power(float(np.std(logs, ddof=1)), math.log1p(margin_pct / 100.0),
-                                   confidence=confidence)
+    out: dict[str, Any] = {**stats, "n_pairs": len(a), "look": look}
+    if len(a) < look:
+        return {**out, "decision": "wait", "n_needed": _pairs_needed(a, b, margin_pct,
+                                                                     confidence)}
+    at_look = stats if len(a) == look else ratio_stats(a[:look], b[:look], confidence)
+    decision = _verdict(at_look, margin_pct)
+    n_needed = _pairs_needed(a[:look], b[:look], margin_pct, confidence)
+    if decision == "extend" and n_needed is not None and len(a) >= max(n_needed, look + 1):
+        final = _verdict(stats, margin_pct)
+        decision = "inconclusive" if final == "extend" else final
+    return {**out, "decision": decision, "n_needed": n_needed}
+
+
+def _verdict(stats: dict[str, Any], margin_pct: float) -> str:
+    """``effect`` / ``no effect`` / ``extend`` from a `ratio_stats` interval (``wait`` while
+    it is not finite)."""
     lo, hi = stats["ratio_ci_low_pct"], stats["ratio_ci_high_pct"]
-    if len(a) < look or not (math.isfinite(lo) and math.isfinite(hi)):
-        decision = "wait"
-    elif lo > 0.0 or hi < 0.0:
-        decision = "effect"
-    elif -margin_pct < lo and hi < margin_pct:
-        decision = "no effect"
-    else:
-        decision = "extend"
-    return {**stats, "n_pairs": len(a), "look": look, "decision": decision,
-            "n_needed": n_needed}
+    if not (math.isfinite(lo) and math.isfinite(hi)):
+        return "wait"
+    if lo > 0.0 or hi < 0.0:
+        return "effect"
+    if -margin_pct < lo and hi < margin_pct:
+        return "no effect"
+    return "extend"
+
+
+def _pairs_needed(a: Sequence[float], b: Sequence[float], margin_pct: float,
+                  confidence: float) -> int | None:
+    """`pairs_for_power` at the spread of the log ratios of ``a`` / ``b`` (None with < 2)."""
+    logs = [math.log(x / y) for x, y in zip(a, b, strict=True) if x > 0 and y > 0]
+    if len(logs) < 2:
+        return None
+    return pairs_for_power(float(np.std(logs, ddof=1)), math.log1p(margin_pct / 100.0),
+                           confidence=confidence)
 
 
 def normalized_score(reward: float | None, random: float, oracle: float) -> float | None:
