@@ -19,7 +19,7 @@ kinds alternate and the median ratio of paired blocks is printed::
     PYTHONPATH=python python benchmarks/bench_train.py --sampling [--blocks 15 --updates 40]
 
 ``--weight-grads``: the cost of one SAC update with and without the skip of the critics' weight
-gradients in the actor's loss (`hbrl.learner.skip_critic_weight_grads`), hbrl_plus and SAC::
+gradients in the actor's loss (`hbrl.sac.skip_critic_weight_grads`), hbrl_plus and SAC::
 
     PYTHONPATH=python python benchmarks/bench_train.py --weight-grads [--blocks 5 --updates 20]
 
@@ -142,10 +142,10 @@ def bench_sampling(args: argparse.Namespace) -> None:
 
 
 def bench_weight_grads(args: argparse.Namespace) -> None:
-    """Cost per update with and without `hbrl.learner.skip_critic_weight_grads` (the actor's loss
+    """Cost per update with and without `hbrl.sac.skip_critic_weight_grads` (the actor's loss
     builds no gradient for the critics' weights), for hbrl_plus (10 LayerNorm critics, IBRL) and
     SAC (2 critics); blocks of the two kinds alternate, medians and the median ratio of pairs."""
-    from hbrl.learner import skip_critic_weight_grads
+    from hbrl.sac import skip_critic_weight_grads
 
     for method in ("hbrl_plus", "sac"):
         model, cfg = _filled_model(args, method)

@@ -55,3 +55,9 @@ class Stop:
     def __call__(self, row: dict[str, Any]) -> None:
         if row["episode"] == self.at:
             raise KeyboardInterrupt
+
+
+def tuned(config: Any, **train: Any) -> Any:
+    """``config`` with ``train`` fields set (``method``, ``K``, ``p_loss``, ...): the one route of
+    every knob into `hbrl.training.train`."""
+    return config.override({"train": train})

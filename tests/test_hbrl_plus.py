@@ -24,6 +24,14 @@ from hbrl.config import Config, ConfigError
 from hbrl.env import MultiUAVEnv
 from hbrl.explore import explore
 from hbrl.io import METRIC_COLUMNS, read_metrics, write_metrics
+from hbrl.policies import (
+    LayerNormCritic,
+    LayerNormMultiInputPolicy,
+    LayerNormSACPolicy,
+    map_extractor,
+    policy_class,
+    policy_spec,
+)
 from hbrl.replay import (
     DemoStore,
     ThinnedDictReplayBuffer,
@@ -31,18 +39,8 @@ from hbrl.replay import (
     next_planner_actions,
     seed_replay_buffer,
 )
+from hbrl.schedules import demo_ratio_schedule, roll_in_schedule
 from hbrl.training import TrainEnv, TrainInterrupted, load_policy, make_model, train
-from hbrl.warmstart import (
-    LayerNormCritic,
-    LayerNormMultiInputPolicy,
-    LayerNormSACPolicy,
-    demo_ratio_at,
-    map_extractor,
-    policy_class,
-    policy_spec,
-    q_select,
-    roll_in_steps,
-)
 
 K_W, K = 2, 3  # 2 warm-start episodes, 1 SAC episode of T = 50 steps
 OWN = 1234.0  #: reward marking SAC's own transitions in the sampling tests
@@ -108,8 +106,8 @@ def test_demo_buffer_is_never_evicted_and_each_batch_holds_its_share(warm: Path,
 
 def test_demo_ratio_schedule_and_empty_ring(warm: Path) -> None:
     t = plus(demo_ratio=0.5, demo_decay_episodes=4).train
-    assert [demo_ratio_at(t, k) for k in range(6)] == [0.5, 0.375, 0.25, 0.125, 0.0, 0.0]
-    assert demo_ratio_at(plus(demo_ratio=0.3).train, 100) == 0.3  # 0: no decay
+    assert [demo_ratio_schedule(t)(k) for k in range(6)] == [0.5, 0.375, 0.25, 0.125, 0.0, 0.0]
+    assert demo_ratio_schedule(plus(demo_ratio=0.3).train)(100) == 0.3  # 0: no decay
     cfg = plus(demo_ratio=0.25)
     rb = model_for(cfg).replay_buffer
     seed_replay_buffer(rb, buffer_io.load(warm, cfg), 0.01, demo_buffer=True)
@@ -331,7 +329,8 @@ def test_q_select_executes_the_proposal_with_the_larger_value(warm: Path) -> Non
     for _ in range(50):
         a = rng.uniform(-1, 1, (1, 4)).astype(np.float32)
         p = rng.uniform(-1, 1, 4).astype(np.float32)
-        chosen, took = q_select(model, obs[None], a, p)
+        sel = model.select(model.policy.obs_to_tensor(obs[None])[0], a, p, deterministic=True)
+        chosen, took = sel.action, sel.planner
         with th.no_grad():
             q = [min(float(v) for v in model.critic(th.as_tensor(obs[None]), th.as_tensor(x)))
                  for x in (a, p[None])]
@@ -369,7 +368,7 @@ def test_q_select_run_stores_the_planner_proposals(warm: Path, tmp_path: Path) -
 
 def test_roll_in_flies_the_planner_for_the_first_h_steps(warm: Path, tmp_path: Path) -> None:
     t = plus(roll_in_steps=10, roll_in_decay_episodes=4).train
-    assert [roll_in_steps(t, k) for k in range(6)] == [10, 8, 5, 2, 0, 0]
+    assert [roll_in_schedule(t)(k) for k in range(6)] == [10, 8, 5, 2, 0, 0]
     cfg = plus(K=K_W + 2, planner_in_loop="roll_in", roll_in_steps=10, roll_in_decay_episodes=1)
     res = train(cfg, tmp_path / "r", warm_start=warm, seed=3)
     assert res.stats["planner_steps"] == 10 + 0

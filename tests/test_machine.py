@@ -14,7 +14,7 @@ import pytest
 import torch
 
 import hbrl.training
-from conftest import Stop
+from conftest import Stop, tuned
 from hbrl import _core
 from hbrl.config import Config
 from hbrl.machine import cpu_model, machine_info
@@ -56,20 +56,20 @@ def test_run_json_lists_each_machine_a_run_ran_on(tmp_path: Path,
     cfg = Config.preset("small").override({"train": {"K": 3, "checkpoint_every": 1}})
     out = tmp_path / "run"
     with pytest.raises(TrainInterrupted):
-        train(cfg, out, method="lgcp", seed=2, on_episode=Stop(2))
+        train(tuned(cfg, method="lgcp"), out, seed=2, on_episode=Stop(2))
     here = machine_info()
     assert json.loads((out / "run.json").read_text())["machines"] == [here]
     other = {**here, "cpu": "AMD EPYC 7B13", "core_isa": "avx2", "torch_cpu": "AVX2"}
     monkeypatch.setattr(hbrl.training, "machine_info", lambda: other)
-    train(cfg, out, method="lgcp", resume=True)  # resumed elsewhere: the second machine is added
+    train(tuned(cfg, method="lgcp"), out, resume=True)  # resumed elsewhere: the second machine is added
     info = json.loads((out / "run.json").read_text())
     assert info["status"] == "complete" and info["machines"] == [here, other]
-    train(cfg, out, method="lgcp", resume=True)  # nothing left to run: the record is unchanged
+    train(tuned(cfg, method="lgcp"), out, resume=True)  # nothing left to run: the record is unchanged
     assert json.loads((out / "run.json").read_text())["machines"] == [here, other]
     monkeypatch.setattr(hbrl.training, "machine_info", lambda: here)
     with pytest.raises(TrainInterrupted):
-        train(cfg, tmp_path / "r2", method="lgcp", seed=2, on_episode=Stop(2))
-    train(cfg, tmp_path / "r2", method="lgcp", resume=True)  # the same machine is listed once
+        train(tuned(cfg, method="lgcp"), tmp_path / "r2", seed=2, on_episode=Stop(2))
+    train(tuned(cfg, method="lgcp"), tmp_path / "r2", resume=True)  # the same machine is listed once
     assert json.loads((tmp_path / "r2" / "run.json").read_text())["machines"] == [here]
 
 
@@ -79,13 +79,13 @@ def test_a_sac_run_resumed_on_another_machine_says_so(tmp_path: Path,
     for name, other in (("same", False), ("moved", True)):
         out = tmp_path / name
         with pytest.raises(TrainInterrupted):
-            train(cfg, out, method="sac", seed=1, on_episode=Stop(2))
+            train(tuned(cfg, method="sac"), out, seed=1, on_episode=Stop(2))
         here = machine_info()
         elsewhere = {**here, "cpu": "AMD EPYC 7B13", "torch_cpu": "AVX2"}
         monkeypatch.setattr(hbrl.training, "machine_info", lambda e=elsewhere if other else here: e)
         with warnings.catch_warnings(record=True) as seen:
             warnings.simplefilter("always")
-            train(cfg, out, method="sac", resume=True)
+            train(tuned(cfg, method="sac"), out, resume=True)
         said = [str(w.message) for w in seen if "resumed on another machine" in str(w.message)]
         assert said == ([f"{out}: resumed on another machine (AMD EPYC 7B13, torch AVX2) than it "
                          f"last ran on ({here['cpu']}, torch {here['torch_cpu']}): it continues "

@@ -13,12 +13,12 @@ import pytest
 import torch as th
 from stable_baselines3.common.vec_env import DummyVecEnv
 
-from conftest import BACKEND, Stop
+from conftest import BACKEND, Stop, tuned
 from hbrl import buffer as buffer_io
 from hbrl.config import Config, ConfigError
 from hbrl.env import MultiUAVEnv
 from hbrl.explore import explore
-from hbrl.io import METRIC_COLUMNS, read_metrics, write_metrics
+from hbrl.io import METRIC_COLUMNS, read_eval, read_metrics, write_metrics
 from hbrl.methods import method_names
 from hbrl.training import (
     ThinnedReplayBuffer,
@@ -83,26 +83,40 @@ def test_resolve_method() -> None:
 def test_method_end_to_end(method: str, tmp_path: Path) -> None:
     out = tmp_path / "run"
     seen: list[int] = []
-    res = train(small(), out, method=method, seed=1, on_episode=lambda r: seen.append(r["episode"]))
+    res = train(tuned(small(), method=method), out, seed=1, on_episode=lambda r: seen.append(r["episode"]))
     rows = read_metrics(out / "metrics.csv")
     assert [r["episode"] for r in rows] == list(range(1, K + 1)) == seen
     phases = [r["phase"] for r in rows]
-    if method in ("sac", "lgcp"):
-        assert phases == ["train" if method == "sac" else "explore"] * K
+    if method in ("sac", "sac_plus", "lgcp"):
+        assert phases == ["explore" if method == "lgcp" else "train"] * K
     else:  # Phase 1 inline, saved into the run
         assert phases == ["explore"] * K_W + ["train"] * (K - K_W)
         assert len(buffer_io.load(out / "buffer.npz")) == K_W * 50
     learner = ("ent_coef", "actor_loss", "critic_loss")  # SAC's: NaN in planner episodes
+    diagnostics = ("entropy", "entropy_tanh", "saturation")  # the plus learner's only
+    plus = method in ("hbrl_plus", "sac_plus")
     for r in rows:
         in_loop = method == "hbrl_plus" and r["phase"] == "train"  # q_select by default
         assert 0 <= r["planner_share"] <= 1 if in_loop else math.isnan(r["planner_share"])
+        assert math.isfinite(r["q_gap"]) if in_loop else math.isnan(r["q_gap"])
         assert all(math.isfinite(r[c]) for c in METRIC_COLUMNS
-                   if c not in ("phase", "planner_share", *learner))
+                   if c not in ("phase", "planner_share", "q_gap", *learner, *diagnostics))
         if r["phase"] == "train":
             assert all(math.isfinite(r[c]) for c in learner) and r["ent_coef"] > 0
         else:
             assert all(math.isnan(r[c]) for c in learner)
+        if r["phase"] == "train" and plus:
+            assert 0 <= r["saturation"] <= 1 and r["entropy_tanh"] <= 0
+            assert math.isfinite(r["entropy"])
+        else:
+            assert all(math.isnan(r[c]) for c in diagnostics)
         assert r["reward_mean"] == pytest.approx(r["reward"] / 50)
+    # the evaluation at the run's end (small preset: every 4 episodes and the last, 2 scenarios)
+    evals = read_eval(out / "eval.csv")
+    want = {"lgcp": ["planner"], "hbrl_plus": ["actor", "actor+planner"]}.get(method, ["actor"])
+    assert [(r["episode"], r["policy"], r["scenario"]) for r in evals] == [
+        (K, p, j) for p in want for j in range(2)]
+    assert all(math.isfinite(r["reward"]) and r["reward"] >= 0 for r in evals)
     cfg = Config.load(out / "config.toml")
     assert cfg.train.method == method and cfg.env.scenario_seed == 1  # resolved from the seed
     info = json.loads((out / "run.json").read_text())
@@ -156,7 +170,7 @@ def test_seeding_beyond_capacity_keeps_the_newest(warm: Path) -> None:
 
 
 def test_train_seeds_only_for_buffer_methods(warm: Path, tmp_path: Path) -> None:
-    got = {m: train(small(), tmp_path / m, method=m, warm_start=warm, seed=3).stats["seeded"]
+    got = {m: train(tuned(small(), method=m), tmp_path / m, warm_start=warm, seed=3).stats["seeded"]
            for m in ("buffer_only", "belief_only")}
     assert got == {"buffer_only": K_W * 50, "belief_only": 0}
     rows = read_metrics(tmp_path / "buffer_only" / "metrics.csv")
@@ -188,7 +202,7 @@ def test_train_transfers_belief_per_method(warm: Path, tmp_path: Path) -> None:
     buf = buffer_io.load(warm, small())
     lam_star = float(np.exp(buf.belief["u"][MultiUAVEnv(small().env).grid.mask]).mean())
     for method, transfers in (("hbrl", True), ("buffer_only", False)):
-        res = train(small(), tmp_path / method, method=method, warm_start=warm, seed=3)
+        res = train(tuned(small(), method=method), tmp_path / method, warm_start=warm, seed=3)
         phis = res.model.get_env().envs[0].reset_phis
         assert (phis[0][0] == pytest.approx(lam_star)) is transfers
         assert phis[1] == (1.0, 1.0, 0.0)  # the prior B0 for every later episode
@@ -216,7 +230,7 @@ def test_p_loss_thinning_within_binomial_bound(warm: Path) -> None:
 
 
 def test_p_loss_argument_overrides_config(warm: Path, tmp_path: Path) -> None:
-    res = train(small(), tmp_path / "r", method="hbrl", warm_start=warm, seed=3, p_loss=0.5)
+    res = train(tuned(small(), method="hbrl", p_loss=0.5), tmp_path / "r", warm_start=warm, seed=3)
     assert Config.load(tmp_path / "r" / "config.toml").train.p_loss == 0.5
     n = res.stats["offered"]
     assert n == (K - K_W) * 50 and abs(res.stats["kept"] - n / 2) < 5 * math.sqrt(n / 4)
@@ -243,9 +257,9 @@ def test_bc_lowers_the_nll(warm: Path) -> None:
 # -- reproducibility, resume, errors -------------------------------------------------------------
 
 def test_same_seed_same_metrics(tmp_path: Path) -> None:
-    a = train(small(), tmp_path / "a", method="hbrl", seed=4)
-    b = train(small(), tmp_path / "b", method="hbrl", seed=4)
-    c = train(small(), tmp_path / "c", method="hbrl", seed=5)
+    a = train(tuned(small(), method="hbrl"), tmp_path / "a", seed=4)
+    b = train(tuned(small(), method="hbrl"), tmp_path / "b", seed=4)
+    c = train(tuned(small(), method="hbrl"), tmp_path / "c", seed=5)
     assert same_rows(a.metrics, b.metrics) and not same_rows(a.metrics, c.metrics)
     assert (tmp_path / "a" / "buffer.npz").read_bytes() == (tmp_path / "b" / "buffer.npz").read_bytes()
 
@@ -253,7 +267,7 @@ def test_same_seed_same_metrics(tmp_path: Path) -> None:
 def test_actor_loss_builds_no_critic_weight_gradient() -> None:
     """The critic's weights get no gradient from a pass on actions that require one (the actor's
     loss) and keep requiring gradients; a pass on replayed actions (the critic's loss) does."""
-    from hbrl.learner import make_model
+    from hbrl.sac import make_model
 
     cfg = small().override({"train": {"method": "hbrl_plus"}})
     model = make_model(cfg, DummyVecEnv([lambda: TrainEnv(MultiUAVEnv(cfg.env))]), seed=0)
@@ -271,12 +285,12 @@ def test_actor_loss_builds_no_critic_weight_gradient() -> None:
 def test_skipping_critic_weight_gradients_keeps_every_bit(method: str, tmp_path: Path,
                                                           monkeypatch: pytest.MonkeyPatch) -> None:
     """Training with and without the skip gives the same metrics and the same saved model."""
-    import hbrl.learner as learner
+    import hbrl.sac as learner
 
     cfg = small().override({"train": {"K": 5, "torch_threads": 1}, "explore": {"K_w": 2}})
-    a = train(cfg, tmp_path / "a", method=method, seed=3)
+    a = train(tuned(cfg, method=method), tmp_path / "a", seed=3)
     monkeypatch.setattr(learner, "skip_critic_weight_grads", lambda critic: [])
-    b = train(cfg, tmp_path / "b", method=method, seed=3)
+    b = train(tuned(cfg, method=method), tmp_path / "b", seed=3)
     assert same_rows(a.metrics, b.metrics)
     sa = th.load(tmp_path / "a" / "model.pt", weights_only=False)
     sb = th.load(tmp_path / "b" / "model.pt", weights_only=False)
@@ -296,23 +310,23 @@ def test_skipping_critic_weight_gradients_keeps_every_bit(method: str, tmp_path:
 
 def test_resume_after_interrupt_continues_exactly(warm: Path, tmp_path: Path) -> None:
     cfg = small(K=K_W + 3, checkpoint_every=2)
-    ref = train(cfg, tmp_path / "ref", method="hbrl", warm_start=warm, seed=3)
+    ref = train(tuned(cfg, method="hbrl"), tmp_path / "ref", warm_start=warm, seed=3)
     out = tmp_path / "run"
     with pytest.raises(TrainInterrupted, match="--resume"):  # Ctrl-C after SAC episode 1
-        train(cfg, out, method="hbrl", warm_start=warm, seed=3, on_episode=Stop(K_W + 1))
+        train(tuned(cfg, method="hbrl"), out, warm_start=warm, seed=3, on_episode=Stop(K_W + 1))
     assert json.loads((out / "run.json").read_text())["status"] == "interrupted"
     assert not (out / "model.pt").exists()
     with pytest.raises(FileExistsError, match="resume"):
-        train(cfg, out, method="hbrl", warm_start=warm, seed=3)
+        train(tuned(cfg, method="hbrl"), out, warm_start=warm, seed=3)
     seen: list[int] = []
-    res = train(Config.preset("small"), out, method="sac", resume=True,
+    res = train(tuned(Config.preset("small"), method="sac"), out, resume=True,
                 on_episode=lambda r: seen.append(r["episode"]))
     assert seen == [K_W + 2, K_W + 3] and res.method == "hbrl"
     rows = read_metrics(out / "metrics.csv")
     assert [r["episode"] for r in rows] == list(range(1, K_W + 4))
     assert same_rows(rows, ref.metrics)  # the checkpoint restored every RNG and the buffer
     assert json.loads((out / "run.json").read_text())["status"] == "complete"
-    assert train(cfg, out, method="hbrl", resume=True).status == "complete"  # nothing left
+    assert train(tuned(cfg, method="hbrl"), out, resume=True).status == "complete"  # nothing left
 
 
 def test_resume_mid_episode_has_no_duplicate_or_missing_episode(
@@ -330,33 +344,33 @@ def test_resume_mid_episode_has_no_duplicate_or_missing_episode(
 
     monkeypatch.setattr(TrainEnv, "step", flaky)
     with pytest.raises(TrainInterrupted, match="after 1 of 4 SAC episodes"):
-        train(cfg, out, method="sac", seed=2)
+        train(tuned(cfg, method="sac"), out, seed=2)
     monkeypatch.setattr(TrainEnv, "step", step)
     assert [r["episode"] for r in read_metrics(out / "metrics.csv")] == [1]
-    train(cfg, out, method="sac", resume=True)
+    train(tuned(cfg, method="sac"), out, resume=True)
     assert [r["episode"] for r in read_metrics(out / "metrics.csv")] == [1, 2, 3, 4]
 
 
 def test_lgcp_resume(tmp_path: Path) -> None:
     cfg = small(checkpoint_every=1)
-    ref = train(cfg, tmp_path / "ref", method="lgcp", seed=2)
+    ref = train(tuned(cfg, method="lgcp"), tmp_path / "ref", seed=2)
     with pytest.raises(TrainInterrupted):
-        train(cfg, tmp_path / "run", method="lgcp", seed=2, on_episode=Stop(2))
-    train(cfg, tmp_path / "run", method="lgcp", resume=True)
+        train(tuned(cfg, method="lgcp"), tmp_path / "run", seed=2, on_episode=Stop(2))
+    train(tuned(cfg, method="lgcp"), tmp_path / "run", resume=True)
     assert same_rows(read_metrics(tmp_path / "run" / "metrics.csv"), ref.metrics)
 
 
 def test_incompatible_buffer_is_rejected_before_writing(warm: Path, tmp_path: Path) -> None:
     cfg = small().override({"env": {"N": 3}})
     with pytest.raises(buffer_io.BufferError, match=r"N \(fleet size\) 2 does not match"):
-        train(cfg, tmp_path / "run", method="hbrl", warm_start=warm)
+        train(tuned(cfg, method="hbrl"), tmp_path / "run", warm_start=warm)
     assert not (tmp_path / "run").exists()
     with pytest.raises(ConfigError, match=r"train\.K"):
-        train(small(), tmp_path / "run", method="hbrl", warm_start=warm, episodes=K_W)
+        train(tuned(small(), method="hbrl", K=K_W), tmp_path / "run", warm_start=warm)
 
 
 def test_model_file_is_weights_only(warm: Path, tmp_path: Path) -> None:
-    train(small(K=K_W + 1), tmp_path / "r", method="buffer_only", warm_start=warm, seed=3)
+    train(tuned(small(K=K_W + 1), method="buffer_only"), tmp_path / "r", warm_start=warm, seed=3)
     blob = th.load(tmp_path / "r" / "model.pt", weights_only=True)
     assert blob["method"] == "buffer_only" and "policy" in blob
     (tmp_path / "r" / "model.pt").write_bytes(b"not a model")
@@ -367,7 +381,7 @@ def test_model_file_is_weights_only(warm: Path, tmp_path: Path) -> None:
 def test_interrupt_after_the_last_episode_resumes_to_complete(warm: Path, tmp_path: Path) -> None:
     cfg = small(K=K_W + 1)
     with pytest.raises(TrainInterrupted):
-        train(cfg, tmp_path / "r", method="hbrl", warm_start=warm, seed=3, on_episode=Stop(K_W + 1))
-    res = train(cfg, tmp_path / "r", method="hbrl", resume=True)
+        train(tuned(cfg, method="hbrl"), tmp_path / "r", warm_start=warm, seed=3, on_episode=Stop(K_W + 1))
+    res = train(tuned(cfg, method="hbrl"), tmp_path / "r", resume=True)
     assert res.status == "complete" and (tmp_path / "r" / "model.pt").is_file()
     assert [r["episode"] for r in read_metrics(tmp_path / "r" / "metrics.csv")] == [1, 2, 3]

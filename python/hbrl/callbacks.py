@@ -1,6 +1,6 @@
 """SB3 callbacks of Phase 2: per-episode metrics and the divergence watchdog.
 
-`EpisodeMetrics` sums the env's unscaled reward terms over each episode and hands a finished row
+`EpisodeMetrics` hands each finished episode's row (summed by `hbrl.wrappers.EpisodeStatistics`)
 over at a clean episode boundary. It also knows where the run is (episode, step), which the
 `Watchdog` reports when a loss, a parameter, an observation, a reward or the belief becomes
 non-finite: the run stops with `TrainDiverged` ("diverged at episode k, step t: ...") before any
@@ -16,8 +16,6 @@ from typing import Any
 import numpy as np
 import torch as th
 from stable_baselines3.common.callbacks import BaseCallback
-
-from hbrl.env import INFO_TERMS
 
 __all__ = ["EpisodeMetrics", "TrainDiverged", "Watchdog"]
 
@@ -64,39 +62,27 @@ class Watchdog:
 
 
 class EpisodeMetrics(BaseCallback):
-    """Sums the env's unscaled reward terms over each episode (``self.locals["infos"]``). An
-    episode's row is handed to ``on_done`` at the next rollout start (or at training end), that is
-    after SB3 stored its last transition and made its last update: a clean episode boundary.
-    Every step is checked by ``watchdog``, whose position it keeps up to date."""
+    """Hands each episode's metrics row (``info["episode_stats"]`` of its last step, from
+    `hbrl.wrappers.EpisodeStatistics`, the unscaled reward terms summed as Phase 1 sums them) to
+    ``on_done`` at the next rollout start (or at training end), that is after SB3 stored its last
+    transition and made its last update: a clean episode boundary. Every step is checked by
+    ``watchdog``, whose position it keeps up to date."""
 
     def __init__(self, on_done: Callable[[dict[str, Any]], None], watchdog: Watchdog) -> None:
         super().__init__()
         self.on_done = on_done
         self.watchdog = watchdog
         self.pending: dict[str, Any] | None = None
-        self._clear()
-
-    def _clear(self) -> None:
-        self.sums = dict.fromkeys(INFO_TERMS, 0.0)
-        self.total, self.var_sum, self.steps = 0.0, 0.0, 0
+        self.steps = 0
 
     def _on_step(self) -> bool:
         info = self.locals["infos"][0]
         self.watchdog.step = self.steps + 1
         self.watchdog.check_step(self.locals["new_obs"], info)
-        for k in INFO_TERMS:
-            self.sums[k] += info[k]
-        self.total += info["reward_unscaled"]
-        self.var_sum += info["mean_var"]
         self.steps += 1
         if self.locals["dones"][0]:
-            self.pending = {
-                "reward": self.total, "reward_mean": self.total / self.steps, **self.sums,
-                "mean_var": self.var_sum / self.steps,
-                "belief_corr": float(info.get("belief_corr", math.nan)),
-                "coverage": float(info["coverage"]),
-            }
-            self._clear()
+            self.pending = dict(info["episode_stats"])
+            self.steps = 0
         return True
 
     @property

@@ -76,6 +76,7 @@ def save_checkpoint(folder: Path, model: SAC, env: Any, counters: dict[str, Any]
         "env_rng": env_rng or env.unwrapped.np_random.bit_generator.state,
         "thin_rng": rb.rng.bit_generator.state, "planner_rng": _planner_rng(env),
         "replay_file": f"{name}.replay.npz", "replay_sha256": hashlib.sha256(replay).hexdigest(),
+        "learner": model.extra_state() if hasattr(model, "extra_state") else {},
     }
     blob: dict[str, Any] = {
         "format": CHECKPOINT_FORMAT, "state_json": json.dumps(state),
@@ -154,6 +155,8 @@ def restore_checkpoint(model: SAC, env: Any, checkpoint: Checkpoint, where: str)
     planner_rng = getattr(getattr(env, "planner", None), "rng", None)
     if planner_rng is not None and state.get("planner_rng") is not None:
         planner_rng.bit_generator.state = state["planner_rng"]
+    if hasattr(model, "load_extra_state"):
+        model.load_extra_state(state.get("learner", {}))
     env.restore(state["env_rng"])
 
 

@@ -347,11 +347,37 @@ class TrainConfig(_Section):
     planner_in_loop: str = "q_select"  #: "off", "q_select" (IBRL) or "roll_in" (Jump-Start RL)
     roll_in_steps: int = 50  #: roll_in: steps the planner flies at the start of each episode
     roll_in_decay_episodes: int = 20  #: roll_in: SAC episodes over which h shrinks to 0; 0: fixed
+    # evaluation during training (hbrl.train_eval; SPEC section 9): the deterministic policy
+    eval_every: int = 10  #: episodes (Phase 1 counted) between evaluations, and at the end; 0: none
+    eval_episodes: int = 5  #: deterministic episodes per evaluation, on the evaluation scenarios
+    #: SAC's target entropy is -target_entropy_scale * dim(A) (the paper: 1, SB3's "auto"; RLPD
+    #: 0.5); "auto": the method's (`hbrl.methods.Method.defaults`), for every SAC method
+    target_entropy_scale: float | str = "auto"
+    # the plus learner only (hbrl_plus, sac_plus; docs/training.md "The plus learner"): the update
+    # rule's options, each a named level of the warm-start study (docs/results.md)
+    bootstrap_entropy: bool = True  #: the critic target keeps SAC's -alpha log pi(a'|s') term
+    target_critics: int = 0  #: critics the target's min runs over, a random subset (RLPD: 2); 0: all
+    actor_q: str = "min"  #: the actor's value of its action: "min" over the critics, or "mean" (RLPD)
+    #: which critics compare the actor's and the planner's proposals: "online" or "target" (IBRL)
+    select_critics: str = "online"
+    #: how they compare: "max" (the larger min-over-critics value), "lcb" (the larger mean - kappa
+    #: sd over the critics) or "soft" (sampled with probability softmax(beta Q), while training)
+    select_rule: str = "max"
+    select_kappa: float = 1.0  #: "lcb": standard deviations below the critics' mean
+    select_beta: float = 1.0  #: "soft": inverse temperature of the selection (1 / Q units)
+    ent_reset: bool = False  #: reset the temperature to its initial value when the actor takes over
+    #: critic-first warm-up: SAC episodes in which the planner flies and only the critics learn
+    actor_freeze_episodes: int = 0
+    actor_warmup_updates: int = 0  #: after the freeze: updates over which the actor's lr ramps up
+    #: Q-filtered behaviour cloning: weight of the pull of the actor toward the planner's action
+    #: where the critics rate that action higher (scaled by the batch's mean |Q|, as TD3+BC)
+    qfilter_bc: float = 0.0
 
     _presets: ClassVar[dict[str, dict[str, Any]]] = {
         "paper": {},
         "small": {"K": 8, "batch_size": 64, "hidden": (64, 64), "bc_epochs": 5,
-                  "checkpoint_every": 2, "learning_starts": 20, "offline_updates": 100},
+                  "checkpoint_every": 2, "learning_starts": 20, "offline_updates": 100,
+                  "eval_every": 4, "eval_episodes": 2},
     }
 
     def validate(self) -> None:
@@ -383,6 +409,22 @@ class TrainConfig(_Section):
                      "roll_in_decay_episodes"):
             _check(s, name, getattr(self, name) >= 0, "must be >= 0")
         _choice(s, "planner_in_loop", self.planner_in_loop, ("off", "q_select", "roll_in"))
+        for name in ("eval_every", "target_critics", "actor_freeze_episodes",
+                     "actor_warmup_updates"):
+            _check(s, name, getattr(self, name) >= 0, "must be >= 0")
+        _check(s, "eval_episodes", self.eval_episodes >= 1, "must be >= 1")
+        _check(s, "target_entropy_scale", self.target_entropy_scale == "auto"
+               or 0 <= float(self.target_entropy_scale) <= MAX_PARAM,
+               f'must be in [0, {MAX_PARAM:g}] (or "auto")')
+        _choice(s, "actor_q", self.actor_q, ("min", "mean"))
+        _choice(s, "select_critics", self.select_critics, ("online", "target"))
+        _choice(s, "select_rule", self.select_rule, ("max", "lcb", "soft"))
+        for name in ("select_kappa", "qfilter_bc"):
+            _check(s, name, 0 <= getattr(self, name) <= MAX_PARAM, f"must be in [0, {MAX_PARAM:g}]")
+        _check(s, "select_beta", 0 < self.select_beta <= MAX_PARAM, f"must be in (0, {MAX_PARAM:g}]")
+        n = self.n_critics
+        _check(s, "target_critics", n == "auto" or self.target_critics <= int(n),
+               f"{self.target_critics} exceeds train.n_critics = {n}")
         _choice(s, "map_extractor", self.map_extractor, ("auto", "cnn", "flatten"))
         from hbrl.methods import method_names  # the one method registry
 
@@ -512,6 +554,20 @@ class Config:
 
         return tomli_w.dumps(self.to_dict())
 
+    def identity(self) -> str:
+        """The config as canonical text of the fields that differ from their declared defaults
+        (and the preset's name): what names a run of a sweep (`hbrl.experiment`). A field added
+        to hbrl later, with a default, leaves every earlier run's name as it was."""
+        import json
+
+        changed: dict[str, Any] = {"preset": self.preset_name}
+        for name, section in (("env", self.env), ("explore", self.explore), ("train", self.train)):
+            default = type(section)().to_dict()
+            values = {k: v for k, v in section.to_dict().items() if v != default[k]}
+            if values:
+                changed[name] = values
+        return json.dumps(changed, sort_keys=True)
+
     @classmethod
     def from_toml(cls, text: str, where: str = "") -> Config:
         try:
@@ -592,6 +648,13 @@ def _coerce(section: str, f: dataclasses.Field[Any], value: Any) -> Any:
         return value
     if kind == "int | str":  # a method-dependent count: an integer or "auto"
         return value if value == "auto" else _as_int(name, value, ' or "auto"')
+    if kind == "float | str":  # a method-dependent number: a number or "auto"
+        if value == "auto":
+            return value
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or (
+                isinstance(value, float) and not math.isfinite(value)):
+            raise ConfigError(f'{name}: expected a finite number or "auto", got {_short(value)}')
+        return float(value)
     if kind == "bool | str":  # a method-dependent switch: true, false or "auto"
         if not (isinstance(value, bool) or value == "auto"):
             raise ConfigError(f'{name}: expected true, false or "auto", got {value!r}')

@@ -4,7 +4,7 @@ A run is a run directory written by `hbrl.training.train` (read through `hbrl.ru
 one metrics CSV of an exported results folder (``<method>[-<field>=<value>...]-seed<k>.csv``, as
 `hbrl.sweep.export` writes them): its training metrics only, it cannot be evaluated. Every trained
 policy runs deterministically on the same fresh episode seeds as the pure LGCP planner (PathMI) on
-the same scenario (`evaluate_policies`), and the random and oracle planners give each seed's
+the same scenario (`evaluate_policies`; a planner-only run flies its own planner), and the random and oracle planners give each seed's
 references for the normalised score (`reference_rewards`), cached in a JSON file.
 """
 
@@ -22,7 +22,14 @@ import numpy as np
 from numpy.typing import NDArray
 
 from hbrl.config import Config, ConfigError
-from hbrl.io import atomic_write, parse_exported_name, read_metrics
+from hbrl.io import (
+    atomic_write,
+    exported_eval_name,
+    is_exported_run,
+    parse_exported_name,
+    read_eval,
+    read_metrics,
+)
 from hbrl.methods import METHOD_ORDER, METHODS
 from hbrl.metrics import FINAL_WINDOW
 from hbrl.render import Snapshot
@@ -60,6 +67,9 @@ class Run:
     info: dict[str, Any] = field(default_factory=dict)
     fields: dict[str, str] = field(default_factory=dict)  #: what may make it a variant
     name: str = ""  #: how reports name it (relative to the report's folder)
+    #: the evaluation during training (``eval.csv``, or the export's ``<stem>.eval.csv``): the
+    #: deterministic policy's returns as training went; empty when the run kept none
+    eval_rows: list[dict[str, Any]] = field(default_factory=list)
 
     @property
     def scenario_seed(self) -> int:
@@ -104,7 +114,7 @@ def load_run(path: str | Path) -> Run:
     status = str(info.get("status", "unknown"))
     return Run(p, method, seed, status, int(info.get("K", cfg.train.K)),
                int(info.get("K_w", cfg.explore.K_w)), cfg, rows, info=info,
-               fields=_flat_config(cfg))
+               fields=_flat_config(cfg), eval_rows=_read_eval(rd.eval_path))
 
 
 def _read_rows(path: Path) -> list[dict[str, Any]]:
@@ -117,6 +127,15 @@ def _read_rows(path: Path) -> list[dict[str, Any]]:
     return rows
 
 
+def _read_eval(path: Path) -> list[dict[str, Any]]:
+    if not path.is_file():
+        return []
+    try:
+        return read_eval(path)
+    except (ValueError, OSError, UnicodeDecodeError) as exc:
+        raise ReportError(str(exc) if str(path) in str(exc) else f"{path}: {exc}") from None
+
+
 def load_exported(path: Path) -> Run:
     """One CSV of an exported results folder (see the module docstring) as a `Run` without a
     config: method, grid fields and seed from its name; K its episodes, K_w its Phase-1 ones."""
@@ -127,7 +146,8 @@ def load_exported(path: Path) -> Run:
     method, fields, seed = parsed
     rows = _read_rows(path)
     n_explore = sum(r["phase"] == "explore" for r in rows)
-    return Run(path, method, seed, "complete", len(rows), n_explore, None, rows, fields=fields)
+    return Run(path, method, seed, "complete", len(rows), n_explore, None, rows, fields=fields,
+               eval_rows=_read_eval(path.with_name(exported_eval_name(path.name))))
 
 
 def load_runs(paths: Sequence[str | Path]) -> list[Run]:
@@ -137,8 +157,8 @@ def load_runs(paths: Sequence[str | Path]) -> list[Run]:
     seen: set[Path] = set()
     for p in map(Path, paths):
         rd = RunDir(p)
-        exported = sorted(p.glob("*-seed*.csv")) if p.is_dir() and not rd.config_path.exists() \
-            and not rd.metrics_path.exists() else []
+        exported = sorted(f for f in p.glob("*-seed*.csv") if is_exported_run(f.name)) \
+            if p.is_dir() and not rd.config_path.exists() and not rd.metrics_path.exists() else []
         for r in [load_exported(f) for f in exported] if exported else [load_run(p)]:
             key = r.path.resolve()
             if key not in seen:
@@ -261,10 +281,15 @@ def _trails(history: list[NDArray[np.float64]]) -> list[NDArray[np.float64]]:
     return [h[:, j, :] for j in range(h.shape[1])]
 
 
-def _pathmi() -> tuple[Callable[..., Any], Callable[..., Any]]:
+def _planner(name: str = "pathmi", run: Run | None = None
+             ) -> tuple[Callable[..., Any], Callable[..., Any]]:
+    """``(policy, on_reset)`` of a planner: PathMI (the report's baseline), or a run's own."""
     from hbrl.planners import make_planner
 
-    plan = make_planner("pathmi")
+    if run is not None and run.config is not None:
+        plan = make_planner(name, config=run.config.explore, seed=run.seed)
+    else:
+        plan = make_planner(name)
     return (lambda env, _obs: plan.act(env)), plan.reset
 
 
@@ -296,7 +321,8 @@ class Evaluations:
 def evaluate_policies(groups: dict[str, list[Run]], eval_seeds: Sequence[int], *,
                       snap_at: Sequence[int], gif_label: str | None,
                       notes: list[str]) -> Evaluations:
-    """Each run's policy and PathMI on the same ``eval_seeds`` and scenario. Runs without a config
+    """Each run's policy (a planner-only run: its own planner) and PathMI on the same ``eval_seeds``
+    and scenario. Runs without a config
     (exported CSVs) and unfinished runs whose policy cannot be loaded are listed in ``notes``;
     a complete run whose policy cannot be loaded is a `ReportError`. ``gif_label``: the group
     whose first run records the animation (None: none)."""
@@ -317,17 +343,23 @@ def evaluate_policies(groups: dict[str, list[Run]], eval_seeds: Sequence[int], *
                     raise
                 notes.append(f"{r.name}: not evaluated ({exc})")
                 continue
-            if policy is None:  # a planner-only run: its policy is PathMI
-                if key not in ev.baseline or (want_gif and not ev.baseline[key].frames):
-                    act, reset = _pathmi()
-                    ev.baseline[key] = rollouts(env_cfg, act, reset, eval_seeds, snap_at,
-                                                want_gif)
-                ev.runs[r.path] = ev.baseline[key]
+            if policy is None:  # a planner-only run: its policy is its own planner
+                planner = r.config.planner
+                if planner == "pathmi":  # the report's baseline: flown once per scenario
+                    if key not in ev.baseline or (want_gif and not ev.baseline[key].frames):
+                        act, reset = _planner()
+                        ev.baseline[key] = rollouts(env_cfg, act, reset, eval_seeds, snap_at,
+                                                    want_gif)
+                    ev.runs[r.path] = ev.baseline[key]
+                else:
+                    act, reset = _planner(planner, r)
+                    ev.runs[r.path] = rollouts(env_cfg, act, reset, eval_seeds,
+                                               snap_at if j == 0 else [], want_gif)
                 continue
             ev.runs[r.path] = rollouts(env_cfg, policy, None, eval_seeds,
                                        snap_at if j == 0 else [], want_gif)
             if key not in ev.baseline:
-                act, reset = _pathmi()
+                act, reset = _planner()
                 ev.baseline[key] = rollouts(env_cfg, act, reset, eval_seeds, snap_at, False)
     return ev
 

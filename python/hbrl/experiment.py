@@ -1,7 +1,7 @@
 """An experiment file and the runs it expands into (methods x override grid x seeds).
 
 See `hbrl.sweep` for the file's format and docs/sweep.md for every field. A run's name is
-``<method>-<hash>``, the hash a stable digest of its resolved config, method and seed.
+``<method>-<hash>`` (`run_name`), the hash a stable digest of its config, method and seed.
 """
 
 from __future__ import annotations
@@ -16,7 +16,8 @@ from typing import Any
 from hbrl.config import Config, ConfigError
 from hbrl.methods import METHODS
 
-__all__ = ["Experiment", "RunSpec", "check_baseline", "load_experiment", "parse_override"]
+__all__ = ["Experiment", "RunSpec", "check_baseline", "load_experiment", "parse_override",
+           "run_name"]
 
 
 @dataclass(frozen=True)
@@ -68,10 +69,17 @@ class Experiment:
                     if cfg.env.scenario_seed < 0:  # paired seeds: one scenario per seed
                         cfg = cfg.override({"env": {"scenario_seed": seed}})
                     text = cfg.to_toml()
-                    digest = hashlib.sha256(f"{text}\nmethod={method}\nseed={seed}".encode())
-                    specs.append(RunSpec(f"{method}-{digest.hexdigest()[:10]}", method, seed,
-                                         point, text))
+                    specs.append(RunSpec(run_name(cfg, method, seed), method, seed, point, text))
         return specs
+
+
+def run_name(config: Config, method: str, seed: int) -> str:
+    """``<method>-<hash>``: the hash a digest of the config's fields that differ from their
+    defaults (`hbrl.config.Config.identity`), the method and the seed. So a run keeps its name
+    when hbrl gains a field (with a default), and two runs share a name only if they run the same
+    config; a default that changes renames the runs that set that field."""
+    digest = hashlib.sha256(f"{config.identity()}\nmethod={method}\nseed={seed}".encode())
+    return f"{method}-{digest.hexdigest()[:10]}"
 
 
 def parse_override(text: str, option: str = "--set") -> tuple[str, str, Any]:

@@ -17,9 +17,10 @@ from numpy.typing import NDArray
 
 from hbrl.buffer import WarmStartBuffer
 from hbrl.config import Config
-from hbrl.env import INFO_TERMS, MultiUAVEnv
+from hbrl.env import MultiUAVEnv
 from hbrl.observation import flat_width, flatten_observation
 from hbrl.planners import Planner, make_planner
+from hbrl.wrappers import EpisodeStatistics
 
 __all__ = ["EpisodeResult", "ExploreResult", "explore", "run_episode"]
 
@@ -50,16 +51,19 @@ def run_episode(
     options: dict[str, Any] | None = None,
     record: bool = False,
     on_reset: Callable[[MultiUAVEnv], None] | None = None,
+    on_step: Callable[[float], None] | None = None,
     frame_every: int = 0,
 ) -> EpisodeResult:
     """Reset ``env`` and run one episode with ``policy(env, obs) -> action``.
 
-    Returns the metrics row: ``reward`` (return), ``reward_mean`` (per step), the summed reward
-    terms, ``mean_var`` (mean over steps of the mean variance over G), ``belief_corr`` and
-    ``coverage`` at the episode's end, and ``wall_s``.
+    Returns the metrics row of `hbrl.wrappers.EpisodeStatistics` (``reward``, the return;
+    ``reward_mean``, per step; the summed reward terms; ``mean_var``, the mean over steps of the
+    mean variance over G; ``belief_corr`` and ``coverage`` at the episode's end) with ``episode``,
+    ``phase`` and ``wall_s``. ``on_step(reward)`` is called after each step.
     """
     t0 = time.perf_counter()
-    obs, _ = env.reset(seed=seed, options=options)
+    stats = EpisodeStatistics(env)
+    obs, _ = stats.reset(seed=seed, options=options)
     if on_reset is not None:
         on_reset(env)
     T, N = env.cfg.T, env.cfg.N
@@ -74,13 +78,13 @@ def run_episode(
     if record:
         traj[0] = env.positions
     frames: list[NDArray[np.uint8]] = []
-    sums = dict.fromkeys(INFO_TERMS, 0.0)
-    total, var_sum, steps = 0.0, 0.0, 0
-    info: dict[str, Any] = {}
+    steps = 0
     done = False
     while not done:
         action = np.asarray(policy(env, obs), dtype=np.float32)
-        next_obs, reward, terminated, truncated, info = env.step(action)
+        next_obs, reward, terminated, truncated, _info = stats.step(action)
+        if on_step is not None:
+            on_step(reward)
         if record:
             rec_obs[steps] = flatten_observation(obs)
             rec_act[steps] = np.clip(action, -1.0, 1.0)
@@ -92,18 +96,12 @@ def run_episode(
             frame = env.render()
             if frame is not None:  # "human" mode draws a window and returns nothing
                 frames.append(frame)
-        for k in INFO_TERMS:
-            sums[k] += info[k]
-        total += reward
-        var_sum += info["mean_var"]  # mean var over G after this step
         steps += 1
         obs = next_obs
         done = terminated or truncated
-    metrics = {
-        "episode": episode, "phase": phase, "reward": total, "reward_mean": total / steps,
-        **sums, "mean_var": var_sum / steps, "belief_corr": env.belief_correlation(),
-        "coverage": float(info.get("coverage", 0.0)), "wall_s": time.perf_counter() - t0,
-    }
+    assert stats.last is not None  # the episode ended
+    metrics = {"episode": episode, "phase": phase, **stats.last,
+               "wall_s": time.perf_counter() - t0}
     if not record:
         return EpisodeResult(metrics, frames=frames)
     return EpisodeResult(metrics, rec_obs, rec_act, rec_rew, rec_next, rec_done, traj, frames)

@@ -18,8 +18,10 @@ from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
 from typing import IO, Any
 
-__all__ = ["METRIC_COLUMNS", "OPTIONAL_COLUMNS", "OutputError", "atomic_write", "exported_name",
-           "parse_exported_name", "read_metrics", "write_metrics"]
+__all__ = ["EVAL_COLUMNS", "EVAL_POLICIES", "EVAL_SUFFIX", "METRIC_COLUMNS", "OPTIONAL_COLUMNS",
+           "OutputError", "atomic_write", "exported_config_name", "exported_eval_name", "exported_name",
+           "is_exported_run",
+           "parse_exported_name", "read_eval", "read_metrics", "write_eval", "write_metrics"]
 
 #: Columns of every metrics CSV, in this order. The last four are SAC's per episode: its entropy
 #: coefficient (temperature) at the episode's end, the mean actor and critic losses of the
@@ -29,10 +31,26 @@ __all__ = ["METRIC_COLUMNS", "OPTIONAL_COLUMNS", "OutputError", "atomic_write", 
 METRIC_COLUMNS = (
     "episode", "phase", "reward", "reward_mean", "service", "explore", "overlap", "travel",
     "mean_var", "belief_corr", "coverage", "wall_s", "ent_coef", "actor_loss", "critic_loss",
-    "planner_share",
+    "planner_share", "entropy", "entropy_tanh", "saturation", "q_gap",
 )
-#: Columns that older metrics files lack: read as NaN when absent or empty.
-OPTIONAL_COLUMNS = frozenset({"ent_coef", "actor_loss", "critic_loss", "planner_share"})
+#: Columns that older metrics files lack: read as NaN when absent or empty. The last four are
+#: the plus learner's diagnostics per episode (`hbrl.sac.HbrlSAC.episode_losses`; NaN for the
+#: paper's methods): SAC's entropy estimate at the sampled states and its tanh-Jacobian part, the
+#: share of saturated action components, and the planner's minus the actor's value at the
+#: Q-selection steps.
+OPTIONAL_COLUMNS = frozenset({"ent_coef", "actor_loss", "critic_loss", "planner_share",
+                              "entropy", "entropy_tanh", "saturation", "q_gap"})
+#: Columns of ``eval.csv``, the evaluation during training (`hbrl.train_eval`; SPEC section 9:
+#: ``episode`` the episodes completed, Phase 1 counted, when the evaluation ran; ``policy``
+#: ``actor``, ``actor+planner`` or ``planner``; ``scenario`` 0 to eval_episodes - 1; ``reward``
+#: the episode's return), then the episode's terms and the learner's diagnostics.
+EVAL_COLUMNS = (
+    "episode", "policy", "scenario", "reward", "service", "explore", "overlap", "travel",
+    "mean_var", "belief_corr", "coverage", "planner_share", "entropy", "entropy_tanh",
+    "saturation", "q_mean", "mc_mean", "wall_s",
+)
+EVAL_REQUIRED = ("episode", "policy", "scenario", "reward")
+EVAL_POLICIES = ("actor+planner", "actor", "planner")
 
 
 #: ``<method>[-<field>=<value>...]-seed<k>.csv``: a field name starts with a letter or ``_``; a
@@ -48,6 +66,25 @@ def exported_name(method: str, fields: dict[str, Any], seed: int) -> str:
     (``env.L`` -> ``L``). `parse_exported_name` reads it back."""
     parts = [f"{k.split('.', 1)[-1]}={v}" for k, v in sorted(fields.items())]
     return "-".join([method, *parts, f"seed{seed}"]) + ".csv"
+
+
+#: The evaluation rows of an exported run sit beside its metrics CSV: ``<stem>.eval.csv``.
+EVAL_SUFFIX = ".eval.csv"
+
+
+def exported_eval_name(csv_name: str) -> str:
+    """``hbrl_plus-seed3.csv`` -> ``hbrl_plus-seed3.eval.csv`` (SPEC section 9)."""
+    return csv_name[: -len(".csv")] + EVAL_SUFFIX
+
+
+def exported_config_name(csv_name: str) -> str:
+    """``hbrl_plus-seed3.csv`` -> ``hbrl_plus-seed3.config.toml``: the run's resolved config."""
+    return csv_name[: -len(".csv")] + ".config.toml"
+
+
+def is_exported_run(name: str) -> bool:
+    """True for an exported run's metrics CSV (not its ``.eval.csv``, not ``summary.csv``)."""
+    return not name.endswith(EVAL_SUFFIX) and parse_exported_name(name) is not None
 
 
 def parse_exported_name(name: str) -> tuple[str, dict[str, str], int] | None:
@@ -154,4 +191,51 @@ def read_metrics(path: str | Path) -> list[dict[str, Any]]:
                 rows.append(row)
     except FileNotFoundError:
         raise FileNotFoundError(f"{p}: metrics file not found") from None
+    return rows
+
+
+def write_eval(path: str | Path, rows: Iterable[dict[str, Any]]) -> Path:
+    """Write an ``eval.csv`` (all `EVAL_COLUMNS`, extra keys dropped) atomically."""
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=EVAL_COLUMNS, extrasaction="ignore", lineterminator="\n")
+    w.writeheader()
+    for row in rows:
+        w.writerow({k: _fmt(row.get(k, "")) for k in EVAL_COLUMNS})
+    return atomic_write(path, buf.getvalue())
+
+
+def read_eval(path: str | Path) -> list[dict[str, Any]]:
+    """Read an ``eval.csv`` back: ``episode`` and ``scenario`` as int, ``policy`` as str (one of
+    `EVAL_POLICIES`), the rest as float (NaN where empty or absent). Only the columns of SPEC
+    section 9 (``episode``, ``policy``, ``scenario``, ``reward``) are required; a file that lacks
+    one, or whose values are not numbers or policies, is a ValueError naming the file and line."""
+    p = Path(path)
+    try:
+        with p.open(encoding="utf-8", newline="") as fh:
+            reader = csv.DictReader(fh)
+            missing = [c for c in EVAL_REQUIRED if c not in (reader.fieldnames or [])]
+            if missing:
+                raise ValueError(f"{p}: not an hbrl evaluation file (missing columns {missing})")
+            rows = []
+            for line, raw in enumerate(reader, start=2):
+                row: dict[str, Any] = {}
+                for k in EVAL_COLUMNS:
+                    v = raw.get(k) or ""
+                    if k == "policy":
+                        if v not in EVAL_POLICIES:
+                            raise ValueError(f"{p}: line {line}: policy {v!r} is not one of "
+                                             f"{', '.join(EVAL_POLICIES)}")
+                        row[k] = v
+                        continue
+                    if not v and k not in EVAL_REQUIRED:
+                        row[k] = math.nan
+                        continue
+                    try:
+                        row[k] = int(v) if k in ("episode", "scenario") else float(v)
+                    except (TypeError, ValueError):
+                        raise ValueError(f"{p}: line {line}: column {k!r} is not a number "
+                                         f"({v!r})") from None
+                rows.append(row)
+    except FileNotFoundError:
+        raise FileNotFoundError(f"{p}: evaluation file not found") from None
     return rows

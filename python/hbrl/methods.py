@@ -13,7 +13,12 @@ in `METHODS` and, if it trains differently, its branch in `hbrl.training` (``lea
 | ``belief_only`` | yes | yes | no | ablation |
 | ``bc`` | yes | yes | no | behaviour cloning of the actor, then SAC |
 | ``sac`` | no | no | no | pure SAC |
+| ``sac_plus`` | no | no | no | hbrl_plus's learner trained cold: the like-for-like baseline |
 | ``lgcp`` | planner only | - | - | pure LGCP: the Phase-1 planner for all K episodes |
+
+``hbrl_plus`` and ``sac_plus`` share one learner (``plus_learner``): the same critics, ensemble,
+temperature and update rule (`hbrl.sac`), so that the comparison of the two isolates what the
+warm start adds.
 """
 
 from __future__ import annotations
@@ -24,7 +29,7 @@ from types import MappingProxyType
 from typing import Any
 
 __all__ = [
-    "AUTO_FIELDS", "METHODS", "METHOD_ORDER", "PLANNER_LABEL", "Method", "get_method",
+    "AUTO_FIELDS", "METHODS", "METHOD_ORDER", "PLANNER_LABEL", "PLUS_LEARNER", "Method", "get_method",
     "method_default", "method_names", "resolve_method",
 ]
 
@@ -34,6 +39,14 @@ AUTO_FIELDS: Mapping[str, Any] = MappingProxyType({
     "explore.planner": "pathmi",
     "train.critic_layer_norm": False,
     "train.n_critics": 2,
+    "train.target_entropy_scale": 1.0,
+})
+
+#: The plus learner's values of the `AUTO_FIELDS` it shares with SAC: the levels its ablation
+#: chose (docs/results.md "Making the warm start pay"), for hbrl_plus and sac_plus alike.
+PLUS_LEARNER: Mapping[str, Any] = MappingProxyType({
+    "train.critic_layer_norm": True,
+    "train.n_critics": 10,
 })
 
 
@@ -53,6 +66,9 @@ class Method:
     #: each minibatch, offline updates, the planner in the loop (the ``train.*`` options of
     #: docs/training.md "hbrl_plus"; its BC pre-training is ``train.bc_pretrain``)
     plus: bool = False
+    #: the plus learner (`hbrl.sac`'s own update with the ``train.*`` options of docs/training.md
+    #: "The plus learner"); False: SB3's SAC update as the paper describes it
+    plus_learner: bool = False
     #: values of `AUTO_FIELDS` for this method (those left out keep the paper's); for hbrl_plus
     #: the levels its ablation chose (docs/results.md "Making the warm start pay")
     defaults: Mapping[str, Any] = field(default_factory=lambda: MappingProxyType({}))
@@ -63,10 +79,8 @@ METHODS: dict[str, Method] = {m.name: m for m in (
     Method("hbrl", "HBRL", "#d62728", needs_buffer=True, seeds_replay=True,
            transfers_belief=True, ablation="HBRL\n(both)"),
     Method("hbrl_plus", "HBRL+", "#e377c2", needs_buffer=True, seeds_replay=True,
-           transfers_belief=True, bc=True, plus=True,
-           defaults=MappingProxyType({"explore.planner": "pathmi_service",
-                                      "train.critic_layer_norm": True,
-                                      "train.n_critics": 10})),
+           transfers_belief=True, bc=True, plus=True, plus_learner=True,
+           defaults=MappingProxyType({"explore.planner": "pathmi_service", **PLUS_LEARNER})),
     Method("buffer_only", "SAC + buffer seeding", "#2ca02c", needs_buffer=True, seeds_replay=True,
            transfers_belief=False, ablation="buffer\nonly"),
     Method("belief_only", "SAC + belief transfer", "#9467bd", needs_buffer=True,
@@ -75,13 +89,16 @@ METHODS: dict[str, Method] = {m.name: m for m in (
            transfers_belief=True, bc=True),
     Method("sac", "Pure SAC", "#1f77b4", needs_buffer=False, seeds_replay=False,
            transfers_belief=False, ablation="Pure SAC\n(no transfer)"),
+    Method("sac_plus", "SAC+ (HBRL+'s learner, cold)", "#17becf", needs_buffer=False,
+           seeds_replay=False, transfers_belief=False, plus_learner=True,
+           defaults=PLUS_LEARNER),
     Method("lgcp", "Pure LGCP (PathMI)", "#7f7f7f", needs_buffer=False, seeds_replay=False,
            transfers_belief=False, learns=False),
 )}
 
 #: The order in which reports list methods.
-METHOD_ORDER: tuple[str, ...] = ("hbrl_plus", "hbrl", "buffer_only", "belief_only", "bc", "sac",
-                                 "lgcp")
+METHOD_ORDER: tuple[str, ...] = ("hbrl_plus", "sac_plus", "hbrl", "buffer_only", "belief_only",
+                                 "bc", "sac", "lgcp")
 
 #: The report's name and colour for the Phase-1 planner's own episodes.
 PLANNER_LABEL = ("PathMI planner", "#222222")

@@ -26,7 +26,7 @@ These are floats already on a unit scale, not uint8 images: SB3's ``MultiInputPo
 them into its MLP by default (any map size), and runs its ``NatureCNN`` on ``"maps"`` with
 ``normalize_images=False``, which needs ``H, W >= 36`` (the paper grid's 100 x 100 pools to
 50 x 50; the small preset's 20 x 20 is too small for it). ``train.map_extractor`` chooses
-(`hbrl.warmstart.map_extractor`): the CNN where it fits, by default.
+(`hbrl.policies.map_extractor`): the CNN where it fits, by default.
 """
 
 from __future__ import annotations

@@ -8,7 +8,9 @@
   `DemoStore` of their own, never evicted, and each minibatch draws ``demo_ratio`` of its samples
   from it and the rest from SAC's own ring (`mixed sample`). Demonstrations are never thinned.
 * With the planner in the loop (``planner_in_loop = "q_select"``) every transition also keeps the
-  planner's proposal at the next state (``next_planner_actions``) for the bootstrap target.
+  planner's proposal at the next state (``next_planner_actions``) for the bootstrap target, and
+  with Q-filtered behaviour cloning its proposal at the state itself (``planner_actions``); a
+  minibatch then is a `PlannerReplaySamples`, SB3's samples with those columns.
 
 Every sample index comes from NumPy's global generator, as in SB3, so a checkpoint that saves that
 generator resumes the same minibatches. Checkpoints hold plain arrays (`to_arrays`), never pickles.
@@ -17,7 +19,7 @@ generator resumes the same minibatches. Checkpoints hold plain arrays (`to_array
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch as th
@@ -28,8 +30,8 @@ from stable_baselines3.common.type_aliases import DictReplayBufferSamples, Repla
 from hbrl.buffer import WarmStartBuffer
 
 __all__ = [
-    "DemoStore", "ThinnedDictReplayBuffer", "ThinnedReplayBuffer", "demo_share",
-    "next_planner_actions", "replay_buffer_class", "seed_replay_buffer",
+    "DemoStore", "PlannerReplaySamples", "ThinnedDictReplayBuffer", "ThinnedReplayBuffer",
+    "demo_share", "next_planner_actions", "replay_buffer_class", "seed_replay_buffer",
 ]
 
 Obs = NDArray[Any] | dict[str, NDArray[Any]]  #: (M, ...) rows, or a dict of them (Dict spaces)
@@ -39,8 +41,19 @@ def _rows(obs: Obs, idx: NDArray[Any]) -> Obs:
     return {k: v[idx] for k, v in obs.items()} if isinstance(obs, dict) else obs[idx]
 
 
-def _length(obs: Obs) -> int:
-    return len(next(iter(obs.values()))) if isinstance(obs, dict) else len(obs)
+class PlannerReplaySamples(NamedTuple):
+    """SB3's replay samples (`ReplayBufferSamples` or its Dict twin) with the planner's columns:
+    its proposal at each next state (IBRL's bootstrap) and at each state (Q-filtered BC); None
+    where the run keeps none."""
+
+    observations: Any
+    actions: th.Tensor
+    next_observations: Any
+    dones: th.Tensor
+    rewards: th.Tensor
+    discounts: th.Tensor | None = None
+    next_planner_actions: th.Tensor | None = None
+    planner_actions: th.Tensor | None = None
 
 
 def demo_share(batch_size: int, ratio: float) -> int:
@@ -69,6 +82,8 @@ class DemoStore:
     next_observations: Obs
     dones: NDArray[np.float32]
     next_planner_actions: NDArray[np.float32] | None = None
+    #: the planner's proposal at each state: a demonstration's own action (Q-filtered BC)
+    planner_actions: NDArray[np.float32] | None = None
 
     def __len__(self) -> int:
         return len(self.rewards)
@@ -86,8 +101,9 @@ class DemoStore:
                      "next_observations": t(self.next_observations),
                      "dones": t(self.dones).reshape(-1, 1),
                      "rewards": t(self.rewards).reshape(-1, 1)}
-            if self.next_planner_actions is not None:
-                cache["next_planner_actions"] = t(self.next_planner_actions)
+            for name in ("next_planner_actions", "planner_actions"):
+                if getattr(self, name) is not None:
+                    cache[name] = t(getattr(self, name))
             self.__dict__["_tensors"] = cache
         return cache
 
@@ -95,7 +111,7 @@ class DemoStore:
         out: dict[str, NDArray[Any]] = {}
         for name in ("observations", "next_observations"):
             out.update(_flat(f"{prefix}{name}", getattr(self, name)))
-        for name in ("actions", "rewards", "dones", "next_planner_actions"):
+        for name in ("actions", "rewards", "dones", "next_planner_actions", "planner_actions"):
             if getattr(self, name) is not None:
                 out[f"{prefix}{name}"] = getattr(self, name)
         return out
@@ -106,7 +122,8 @@ class DemoStore:
             return None
         return cls(_unflat(f"{prefix}observations", arrays), arrays[f"{prefix}actions"],
                    arrays[f"{prefix}rewards"], _unflat(f"{prefix}next_observations", arrays),
-                   arrays[f"{prefix}dones"], arrays.get(f"{prefix}next_planner_actions"))
+                   arrays[f"{prefix}dones"], arrays.get(f"{prefix}next_planner_actions"),
+                   arrays.get(f"{prefix}planner_actions"))
 
 
 def _flat(name: str, obs: Obs) -> dict[str, NDArray[Any]]:
@@ -136,7 +153,7 @@ class _Thinning:
     device: Any
 
     def __init__(self, *args: Any, p_loss: float = 0.0, seed: int = 0,
-                 planner_actions: bool = False, **kwargs: Any) -> None:
+                 planner_actions: bool = False, proposals: bool = False, **kwargs: Any) -> None:
         super().__init__(*args, **kwargs)
         self.p_loss = float(p_loss)
         self.rng = np.random.default_rng([seed, 0x7415])
@@ -147,7 +164,8 @@ class _Thinning:
         self.demo_ratio = 0.0  #: current share of each minibatch drawn from `demo`
         #: q_select: the planner's proposal at each transition's next state, (buffer_size, 1, 2N)
         self.next_planner_actions = (np.zeros_like(self.actions) if planner_actions else None)
-        self.last_next_planner_actions: th.Tensor | None = None  #: those of the last minibatch
+        #: Q-filtered BC: the planner's proposal at each transition's state, (buffer_size, 1, 2N)
+        self.planner_actions = (np.zeros_like(self.actions) if proposals else None)
 
     # -- SAC's own transitions ------------------------------------------------------------------
     def add(self, obs, next_obs, action, reward, done, infos) -> None:
@@ -157,6 +175,8 @@ class _Thinning:
         self.kept += 1
         if self.next_planner_actions is not None:
             self.next_planner_actions[self.pos, 0] = infos[0].get("planner_action", 0.0)
+        if self.planner_actions is not None:
+            self.planner_actions[self.pos, 0] = infos[0].get("proposal", 0.0)
         super().add(obs, next_obs, action, reward, done, infos)  # type: ignore[misc]  # SB3's ReplayBuffer.add is untyped
 
     def seed_demonstrations(self, obs: Obs, actions: NDArray[Any], rewards: NDArray[Any],
@@ -176,6 +196,8 @@ class _Thinning:
         self.timeouts[idx, 0] = 0.0
         if self.next_planner_actions is not None and planner_next is not None:
             self.next_planner_actions[idx, 0] = planner_next[j]
+        if self.planner_actions is not None:  # a demonstration's proposal is its own action
+            self.planner_actions[idx, 0] = actions[j]
         self.full = self.full or self.pos + M >= bs
         self.pos = (self.pos + M) % bs
         self.demonstrations += M
@@ -192,44 +214,54 @@ class _Thinning:
     def sample(self, batch_size: int, env: Any = None) -> Any:
         """A minibatch: ``demo_share(batch_size, demo_ratio)`` rows from the demo buffer (all of
         them while SAC's ring is empty), the rest from the ring; SB3's sample when there is no
-        demo buffer or the share is zero (then the same random numbers are drawn)."""
+        demo buffer or the share is zero (then the same random numbers are drawn). With the
+        planner's columns kept, a `PlannerReplaySamples`."""
         n_demo = demo_share(batch_size, self.demo_ratio) if self.demo is not None else 0
         if n_demo == 0:
             return super().sample(batch_size, env)  # type: ignore[misc]  # SB3's sample is untyped
         if self.size() == 0:  # type: ignore[attr-defined]  # size() comes from SB3's BaseBuffer through the mixin
             n_demo = batch_size
         parts = [super().sample(batch_size - n_demo, env)] if n_demo < batch_size else []  # type: ignore[misc]  # SB3's sample is untyped
-        own_npa = self.last_next_planner_actions
         parts.append(self._demo_samples(n_demo))
-        if self.next_planner_actions is not None:
-            demo_npa = self.last_next_planner_actions
-            if len(parts) == 2:
-                assert own_npa is not None and demo_npa is not None
-                demo_npa = th.cat((own_npa, demo_npa))
-            self.last_next_planner_actions = demo_npa
         return parts[0] if len(parts) == 1 else _cat(parts[0], parts[1])
+
+    @property
+    def _planner_columns(self) -> bool:
+        return self.next_planner_actions is not None or self.planner_actions is not None
 
     def _get_samples(self, batch_inds: NDArray[Any], env: Any = None) -> Any:
         data = super()._get_samples(batch_inds, env)  # type: ignore[misc]  # SB3's _get_samples is untyped
-        if self.next_planner_actions is not None:
-            self.last_next_planner_actions = th.as_tensor(
-                self.next_planner_actions[batch_inds, 0], device=self.device)
-        return data
+        if not self._planner_columns:
+            return data
+
+        def column(store: NDArray[Any] | None) -> th.Tensor | None:
+            return None if store is None else th.as_tensor(store[batch_inds, 0], device=self.device)
+
+        return PlannerReplaySamples(data.observations, data.actions, data.next_observations,
+                                    data.dones, data.rewards, None,
+                                    column(self.next_planner_actions),
+                                    column(self.planner_actions))
 
     def _demo_samples(self, n: int) -> Any:
         d = self.demo
         assert d is not None
         i = th.from_numpy(np.random.randint(0, len(d), size=n))  # noqa: NPY002 - as SB3 samples
         t = d.tensors(self.device)
-        if d.next_planner_actions is not None:
-            self.last_next_planner_actions = t["next_planner_actions"][i]
 
         def take(a: Any) -> Any:
             return {k: v[i] for k, v in a.items()} if isinstance(a, dict) else a[i]
 
+        fields = (take(t["observations"]), t["actions"][i], take(t["next_observations"]),
+                  t["dones"][i], t["rewards"][i])
+        if self._planner_columns:
+            def column(name: str, wanted: bool) -> th.Tensor | None:
+                return t[name][i] if wanted and name in t else None
+
+            return PlannerReplaySamples(
+                *fields, None, column("next_planner_actions", self.next_planner_actions is not None),
+                column("planner_actions", self.planner_actions is not None))
         cls = DictReplayBufferSamples if isinstance(d.observations, dict) else ReplayBufferSamples
-        return cls(take(t["observations"]), t["actions"][i], take(t["next_observations"]),
-                   t["dones"][i], t["rewards"][i])
+        return cls(*fields)
 
     # -- checkpoints: plain arrays, never pickled -------------------------------------------------
     ARRAYS = ("observations", "next_observations", "actions", "rewards", "dones", "timeouts")
@@ -238,8 +270,9 @@ class _Thinning:
         out: dict[str, NDArray[Any]] = {}
         for k in self.ARRAYS:
             out.update(_flat(k, getattr(self, k)))
-        if self.next_planner_actions is not None:
-            out["next_planner_actions"] = self.next_planner_actions
+        for name in ("next_planner_actions", "planner_actions"):
+            if getattr(self, name) is not None:
+                out[name] = getattr(self, name)
         if self.demo is not None:
             out.update(self.demo.to_arrays())
         out["counters"] = np.array([self.pos, int(self.full), self.offered, self.kept,
@@ -250,8 +283,9 @@ class _Thinning:
         mine = {}
         for k in self.ARRAYS:
             mine.update(_flat(k, getattr(self, k)))
-        if self.next_planner_actions is not None:
-            mine["next_planner_actions"] = self.next_planner_actions
+        for name in ("next_planner_actions", "planner_actions"):
+            if getattr(self, name) is not None:
+                mine[name] = getattr(self, name)
         for k, dst in mine.items():
             a = arrays.get(k)
             if a is None or a.shape != dst.shape or a.dtype != dst.dtype:
@@ -265,14 +299,15 @@ class _Thinning:
 
 
 def _cat(a: Any, b: Any) -> Any:
+    """Two minibatches (the ring's, then the demo buffer's) as one, column by column."""
     def c(x: Any, y: Any) -> Any:
+        if x is None or y is None:
+            return None
         if isinstance(x, dict):
             return {k: th.cat((x[k], y[k])) for k in x}
         return th.cat((x, y))
 
-    return type(a)(c(a.observations, b.observations), c(a.actions, b.actions),
-                   c(a.next_observations, b.next_observations), c(a.dones, b.dones),
-                   c(a.rewards, b.rewards))
+    return type(a)(*(c(x, y) for x, y in zip(a, b, strict=True)))
 
 
 class ThinnedReplayBuffer(_Thinning, ReplayBuffer):
@@ -307,8 +342,9 @@ def seed_replay_buffer(rb: ThinnedReplayBuffer, buf: WarmStartBuffer, reward_sca
     planner_next = (next_planner_actions(buf.actions, buf.dones)
                     if rb.next_planner_actions is not None else None)
     if demo_buffer:
-        rb.demo = DemoStore(obs, buf.actions.astype(np.float32), rewards, next_obs, dones,
-                            planner_next)
+        actions = buf.actions.astype(np.float32)
+        rb.demo = DemoStore(obs, actions, rewards, next_obs, dones, planner_next,
+                            actions if rb.planner_actions is not None else None)
         rb.demonstrations += len(buf)
     else:
         rb.seed_demonstrations(obs, buf.actions, buf.rewards * reward_scale, next_obs, dones,

@@ -7,6 +7,7 @@ A run folder is the contract between training, the report, the sweep and the CLI
 | ``config.toml`` | training | the resolved config of the run |
 | ``run.json`` | training | method, seed, K, K_w, warm-start path, ``status``, hbrl version |
 | ``metrics.csv`` | training | one row per episode (`hbrl.io.METRIC_COLUMNS`) |
+| ``eval.csv`` | training | the evaluation during training (`hbrl.io.EVAL_COLUMNS`) |
 | ``model.pt`` | training | the trained SAC weights (plain tensors) |
 | ``buffer.npz`` / ``buffer.metrics.csv`` | training | Phase 1 run inline (no ``--warm-start``) |
 | ``checkpoints/`` | training | ``step*.pt`` and their replay ``.npz`` files |
@@ -25,7 +26,7 @@ import json
 from pathlib import Path
 from typing import Any, Literal
 
-from hbrl.io import atomic_write, read_metrics, write_metrics
+from hbrl.io import atomic_write, read_eval, read_metrics, write_eval, write_metrics
 
 __all__ = ["RunDir", "RunStatus", "sidecar"]
 
@@ -48,6 +49,7 @@ class RunDir:
     CONFIG = "config.toml"
     INFO = "run.json"
     METRICS = "metrics.csv"
+    EVAL = "eval.csv"
     MODEL = "model.pt"
     BUFFER = "buffer.npz"
     CHECKPOINTS = "checkpoints"
@@ -76,6 +78,10 @@ class RunDir:
     @property
     def metrics_path(self) -> Path:
         return self.path / self.METRICS
+
+    @property
+    def eval_path(self) -> Path:
+        return self.path / self.EVAL
 
     @property
     def model_path(self) -> Path:
@@ -168,6 +174,13 @@ class RunDir:
     def write_metrics(self, rows: list[dict[str, Any]]) -> None:
         write_metrics(self.metrics_path, rows)
 
+    def read_eval(self) -> list[dict[str, Any]]:
+        """The evaluation rows (none when the run keeps no ``eval.csv``)."""
+        return read_eval(self.eval_path) if self.eval_path.is_file() else []
+
+    def write_eval(self, rows: list[dict[str, Any]]) -> None:
+        write_eval(self.eval_path, rows)
+
     # -- sweep bookkeeping ----------------------------------------------------------------------
     def write_error(self, text: str) -> None:
         atomic_write(self.error_path, text)
@@ -179,6 +192,7 @@ class RunDir:
         """Forget a failed attempt (``error.txt``, run files, checkpoints) so it runs anew."""
         import shutil
 
-        for p in (self.error_path, self.info_path, self.config_path, self.metrics_path):
+        for p in (self.error_path, self.info_path, self.config_path, self.metrics_path,
+                  self.eval_path):
             p.unlink(missing_ok=True)
         shutil.rmtree(self.checkpoints_dir, ignore_errors=True)

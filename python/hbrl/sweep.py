@@ -53,7 +53,15 @@ import numpy as np
 
 from hbrl.config import Config, ConfigError
 from hbrl.experiment import Experiment, RunSpec, check_baseline, load_experiment, parse_override
-from hbrl.io import OutputError, atomic_write, exported_name, read_metrics
+from hbrl.io import (
+    OutputError,
+    atomic_write,
+    exported_config_name,
+    exported_eval_name,
+    exported_name,
+    read_eval,
+    read_metrics,
+)
 from hbrl.machine import machine_list
 from hbrl.metrics import fmt_stat
 from hbrl.rundir import RunDir
@@ -526,6 +534,10 @@ def export(exp: Experiment, out: Path, dest: Path, *, paired: bool = False,
             continue
         csv = exported_name(s.method, s.overrides, s.seed)
         copies.append((rd.metrics_path, csv))
+        if rd.eval_path.is_file():  # the evaluation during training, beside it (SPEC section 9)
+            copies.append((rd.eval_path, exported_eval_name(csv)))
+        if rd.config_path.is_file():  # the config the run ran with, resolved
+            copies.append((rd.config_path, exported_config_name(csv)))
         entry = {"run": s.name, "method": s.method, "seed": s.seed, "overrides": s.overrides}
         machines = _machines(rd, manifest.get(csv, {}))
         manifest[csv] = {**entry, "machines": machines} if machines else entry
@@ -591,15 +603,28 @@ def import_exported(exp: Experiment, out: Path, src: Path) -> int:
         if s.name not in by_run or rd.status() == "complete":
             continue
         csv = Path(src) / by_run[s.name]
-        try:
-            read_metrics(csv)  # checks the file before anything is written
-            data = csv.read_bytes()
-        except (OSError, ValueError) as exc:
-            raise OutputError(f"{csv}: cannot import ({getattr(exc, 'strerror', None) or exc})"
-                              ) from None
+        evals = csv.with_name(exported_eval_name(csv.name))
+        eval_data = None
+        for path, check in ((csv, read_metrics), (evals, read_eval)):
+            if path is evals and not evals.is_file():
+                continue  # a run exported without evaluation rows
+            try:
+                check(path)  # checks the files before anything is written
+                data_of = path.read_bytes()
+            except (OSError, ValueError) as exc:
+                raise OutputError(f"{path}: cannot import "
+                                  f"({getattr(exc, 'strerror', None) or exc})") from None
+            if path is csv:
+                data = data_of
+            else:
+                eval_data = data_of
         rd.path.mkdir(parents=True, exist_ok=True)
-        atomic_write(rd.config_path, imported_config(s).to_toml())
+        ran = csv.with_name(exported_config_name(csv.name))  # the config it ran with, if exported
+        atomic_write(rd.config_path, ran.read_bytes() if ran.is_file()
+                     else imported_config(s).to_toml())
         atomic_write(rd.metrics_path, data)  # the exported bytes, unchanged
+        if eval_data is not None:
+            atomic_write(rd.eval_path, eval_data)
         rd.write_spec(_spec_record(exp, s))
         info: dict[str, Any] = {"method": s.method, "seed": s.seed, "imported_from": str(csv)}
         machines = machine_list(manifest[by_run[s.name]].get("machines"))

@@ -2,12 +2,14 @@
 
 This module holds the runners (`train`, with Phase 1 inline, the SAC runner and the planner-only
 ``lgcp`` runner) and `load_policy`. Its neighbours, as SB3 keeps ``sac.py`` apart from
-``buffers.py``, ``callbacks.py`` and ``save_util.py``: `hbrl.learner` (the training env `TrainEnv`
-and the SAC subclass `HbrlSAC`), `hbrl.replay` (replay seeding, p_loss, the demo buffer),
-`hbrl.checkpoint`, `hbrl.callbacks` (metrics, watchdog), `hbrl.warmstart` (BC, critics, the planner
-in the loop); the methods are the records of `hbrl.methods`, and every run file is named by
-`hbrl.rundir.RunDir`. Stable-Baselines3's SAC does the learning; this code only
-feeds it. See docs/training.md for the choices made here.
+``buffers.py``, ``policies.py``, ``callbacks.py`` and ``save_util.py``: `hbrl.sac` (the SAC
+subclass `HbrlSAC` and its update rules), `hbrl.policies` (critics, feature extractors),
+`hbrl.wrappers` (the training env `TrainEnv`, wrappers of one job each), `hbrl.replay` (replay
+seeding, p_loss, the demo buffer), `hbrl.bc` (behaviour cloning), `hbrl.planner_loop` (the planner
+in the loop, built once here), `hbrl.schedules`, `hbrl.train_eval` (evaluation during training),
+`hbrl.checkpoint`, `hbrl.callbacks` (metrics, watchdog); the methods are the records of
+`hbrl.methods`, and every run file is named by `hbrl.rundir.RunDir`. Stable-Baselines3's SAC does
+the learning; this code only feeds it. See docs/training.md for the choices made here.
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ import time
 import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -25,6 +28,7 @@ from numpy.typing import NDArray
 from stable_baselines3.common.vec_env import DummyVecEnv
 
 from hbrl import buffer as buffer_io
+from hbrl.bc import actor_nll, bc_pretrain
 from hbrl.buffer import WarmStartBuffer
 from hbrl.callbacks import EpisodeMetrics, TrainDiverged, Watchdog
 from hbrl.checkpoint import (
@@ -38,26 +42,23 @@ from hbrl.config import Config, ConfigError
 from hbrl.env import MultiUAVEnv
 from hbrl.explore import explore, planner_policy, run_episode
 from hbrl.io import METRIC_COLUMNS, atomic_write, read_metrics, write_metrics
-from hbrl.learner import HbrlSAC, TrainEnv, make_model, stage
 from hbrl.machine import machine_info, machine_list
 from hbrl.methods import Method, get_method, resolve_method
+from hbrl.planner_loop import PlannerInLoop
 from hbrl.planners import make_planner
+from hbrl.policies import policy_class, policy_spec
 from hbrl.replay import ThinnedReplayBuffer, seed_replay_buffer
 from hbrl.rundir import RunDir, sidecar
+from hbrl.sac import HbrlSAC, make_model, stage
+from hbrl.schedules import demo_ratio_schedule, roll_in_schedule
 from hbrl.threads import set_torch_threads, torch_threads_for
-from hbrl.warmstart import (
-    actor_nll,
-    bc_pretrain,
-    demo_ratio_at,
-    policy_class,
-    policy_spec,
-    roll_in_steps,
-)
+from hbrl.train_eval import Evaluator, eval_points
+from hbrl.wrappers import TrainEnv
 
 __all__ = [
     "HbrlSAC", "ThinnedReplayBuffer", "TrainDiverged", "TrainEnv", "TrainInterrupted",
-    "TrainResult", "actor_nll", "bc_pretrain", "load_policy", "make_model", "resolve_method",
-    "seed_replay_buffer", "train",
+    "TrainResult", "actor_nll", "bc_pretrain", "load_policy", "make_model", "planner_loop",
+    "resolve_method", "seed_replay_buffer", "train",
 ]
 
 Policy = Callable[[MultiUAVEnv, NDArray[np.float32]], NDArray[np.float32]]
@@ -117,19 +118,6 @@ def _explore_rows(buf: WarmStartBuffer, path: Path | None) -> list[dict[str, Any
                        "reward_mean": float(r) / T}) for k, r in enumerate(buf.episode_rewards)]
 
 
-def _with_arguments(config: Config, method: str | None, episodes: int | None,
-                    p_loss: float | None) -> Config:
-    """The earlier signature's keywords, written into ``config.train`` (the one route)."""
-    over: dict[str, Any] = {}
-    if method is not None:
-        over["method"] = method
-    if episodes is not None:
-        over["K"] = episodes
-    if p_loss is not None:
-        over["p_loss"] = p_loss
-    return config.override({"train": over}, " (train arguments)") if over else config
-
-
 def _resolve(config: Config, seed: int, warm_start: Path | None
              ) -> tuple[Config, WarmStartBuffer | None]:
     """The run's resolved config (K_w, scenario seed) and its warm-start buffer; all input checks
@@ -164,18 +152,15 @@ def train(
     seed: int = 0,
     resume: bool = False,
     on_episode: OnEpisode = None,
-    method: str | None = None,
-    episodes: int | None = None,
-    p_loss: float | None = None,
 ) -> TrainResult:
     """Run Phase 2 (and Phase 1 inline when a buffer method has no ``warm_start``) into ``out``.
 
-    The method, the total episodes K (including the K_w warm-start episodes) and p_loss are
-    ``config.train.method``, ``.K`` and ``.p_loss``. ``method``, ``episodes`` and ``p_loss`` are
-    the earlier signature's keywords, kept for one release: when given they are written into
-    ``config.train`` first. ``resume=True`` continues ``out`` from its newest complete checkpoint
-    with the run's own ``config.toml`` (the other arguments are then ignored). ``on_episode(row)``
-    is called after each episode that runs. Ctrl-C writes a checkpoint and raises
+    The method, the total episodes K (including the K_w warm-start episodes), p_loss and every
+    other knob are fields of ``config`` (``config.train.method``, ``.K``, ``.p_loss``, ...): the
+    config is the one route. ``resume=True`` continues ``out`` from its newest complete checkpoint
+    with the run's own ``config.toml`` (``config`` is then ignored). ``on_episode(row)`` is called
+    after each episode that runs. With ``train.eval_every`` the deterministic policy is evaluated
+    as training goes (`hbrl.train_eval`, ``eval.csv``). Ctrl-C writes a checkpoint and raises
     `TrainInterrupted`; a non-finite loss, parameter or belief raises `TrainDiverged` and keeps
     the last good checkpoint.
     """
@@ -185,7 +170,6 @@ def train(
     if rd.holds_run():
         raise FileExistsError(f"{rd.info_path}: already holds a run; pass resume=True to "
                               "continue it, or choose another output folder")
-    config = _with_arguments(config, method, episodes, p_loss)
     config, buf = _resolve(config, seed, Path(warm_start) if warm_start is not None else None)
     m = get_method(config.train.method)
     rd.path.mkdir(parents=True, exist_ok=True)
@@ -285,21 +269,33 @@ def _phase1(rd: RunDir, config: Config, info: dict[str, Any], buf: WarmStartBuff
     return buf, rows
 
 
+def planner_loop(config: Config, m: Method, seed: int) -> PlannerInLoop:
+    """The run's planner in the loop, built once (`hbrl.planner_loop`): hbrl_plus's
+    ``train.planner_in_loop`` with its planner (``config.planner``), roll-in schedule,
+    critic-first warm-up and Q-filtered BC's proposals; off for every other method."""
+    t = config.train
+    if not m.plus:
+        return PlannerInLoop.off()
+    mode = t.planner_in_loop
+    if mode == "off" and t.actor_freeze_episodes == 0:
+        return PlannerInLoop.off()
+    planner = make_planner(config.planner, config=config.explore, seed=seed)
+    return PlannerInLoop(mode, planner, config.env.T, roll_in_schedule(t), t.actor_freeze_episodes,
+                         store_proposals=mode == "q_select" and t.qfilter_bc > 0)
+
+
 def _build(rd: RunDir, config: Config, m: Method, buf: WarmStartBuffer | None, seed: int
            ) -> tuple[TrainEnv, HbrlSAC]:
     """The env (channel 1 via the first reset; the planner in the loop) and the model."""
-    t = config.train
     belief = buf.belief if (buf is not None and m.transfers_belief) else None
-    mode = t.planner_in_loop if m.plus else "off"
-    planner = (make_planner(config.planner, config=config.explore, seed=seed)
-               if mode != "off" else None)
-    env = TrainEnv(MultiUAVEnv(config.env), belief=belief, reward_scale=t.reward_scale,
-                   planner=planner, mode=mode, horizon=lambda k: roll_in_steps(t, k))
+    loop = planner_loop(config, m, seed)
+    env = TrainEnv(MultiUAVEnv(config.env), belief=belief, reward_scale=config.train.reward_scale,
+                   loop=loop)
     vec_env = DummyVecEnv([lambda: env])
-    model = make_model(config, vec_env, method=m.name, seed=seed,
+    model = make_model(config, vec_env, method=m.name, seed=seed, loop=loop,
                        tensorboard_log=str(rd.tensorboard_dir))
     vec_env.seed(_phase_seed(seed, 2))  # the first reset's seed (SB3 set it to the model seed)
-    model.train_env = env if mode != "off" else None
+    model.train_env = env if loop.planner is not None else None
     return env, model
 
 
@@ -326,6 +322,15 @@ def _warm_up(model: HbrlSAC, buf: WarmStartBuffer | None, config: Config, m: Met
     return bc_nll
 
 
+def _schedules(model: HbrlSAC, config: Config, m: Method, done: int) -> None:
+    """What the SAC episodes done set for the next one: hbrl_plus's demo share (RLPD,
+    `hbrl.schedules.demo_ratio_schedule`) and whether its actor is still frozen (the
+    critic-first warm-up)."""
+    if m.plus:
+        model.replay_buffer.demo_ratio = demo_ratio_schedule(config.train)(done)  # type: ignore[union-attr]  # the model's replay buffer is the ThinnedReplayBuffer class it was built with
+        model.set_actor_frozen(done < config.train.actor_freeze_episodes)
+
+
 def _run_sac(rd: RunDir, config: Config, info: dict[str, Any], buf: WarmStartBuffer | None,
              rows: list[dict[str, Any]], old_rows: list[dict[str, Any]] | None,
              on_episode: OnEpisode, stats: dict[str, Any]) -> TrainResult:
@@ -339,6 +344,7 @@ def _run_sac(rd: RunDir, config: Config, info: dict[str, Any], buf: WarmStartBuf
     checkpoint = latest_checkpoint(ck_dir) if old_rows is not None else None
     bc_nll: list[float] = []
     done = 0
+    evals = _Evaluations(rd, config, m, K_w)
     if checkpoint is not None:  # resume
         restore_checkpoint(model, env, checkpoint, str(ck_dir))
         done = checkpoint[1]["episodes_done"]
@@ -346,14 +352,16 @@ def _run_sac(rd: RunDir, config: Config, info: dict[str, Any], buf: WarmStartBuf
             env.belief = None  # the first SAC episode (the one with B*) is behind us
         env.episodes_done = done
         rows = (old_rows or [])[:K_w + done]
+        evals.resume(K_w + done)
     else:
         bc_nll = _warm_up(model, buf, config, m, seed, stats)
-    rb.demo_ratio = demo_ratio_at(t, done) if m.plus else 0.0
+        evals.phase1()
+    _schedules(model, config, m, done)
     rd.write_metrics(rows)
     counters = {"episodes_done": done}
     model.watchdog = Watchdog(episode=K_w + done + 1)
     callback = EpisodeMetrics(_on_finished(rd, config, model, env, rows, counters, K_w, n_sac,
-                                           on_episode), model.watchdog)
+                                           on_episode, evals), model.watchdog)
     try:
         if n_sac - done > 0:
             model.learn(total_timesteps=(n_sac - done) * config.env.T, callback=callback,
@@ -372,15 +380,58 @@ def _run_sac(rd: RunDir, config: Config, info: dict[str, Any], buf: WarmStartBuf
     save_model(rd.model_path, model, m.name)
     stats.update(env_s=env.env_s, update_s=model.update_s, n_updates=model._n_updates,
                  kept=rb.kept, offered=rb.offered, seeded=rb.demonstrations,
-                 planner_steps=model.planner_steps, warmup=list(model.stages))
+                 planner_steps=model.planner_steps, warmup=list(model.stages),
+                 eval_s=evals.seconds)
     return TrainResult(rd.path, m.name, config, rows, model, "complete", stats, bc_nll)
+
+
+class _Evaluations:
+    """The run's evaluation during training (`hbrl.train_eval`): which episodes evaluate, what
+    flies at each (the planner through Phase 1, the actor and with a planner in the loop the actor
+    with its planner after), the rows so far in ``eval.csv``. Its time is not the episodes'."""
+
+    def __init__(self, rd: RunDir, config: Config, m: Method, K_w: int) -> None:
+        self.rd, self.m, self.K_w = rd, m, K_w
+        self.points = set(eval_points(config.train.K, config.train.eval_every))
+        planner = config.planner if (m.needs_buffer or not m.learns or m.plus) else None
+        self.evaluator = Evaluator(config, planner)
+        self.with_planner = m.plus and config.train.planner_in_loop == "q_select"
+        self.rows: list[dict[str, Any]] = []
+        self.seconds = 0.0
+
+    def resume(self, episodes_done: int) -> None:
+        self.rows = [r for r in self.rd.read_eval() if r["episode"] <= episodes_done]
+        self.rd.write_eval(self.rows) if self.points else None
+
+    def phase1(self) -> None:
+        """The planner's rows at the evaluation points within Phase 1 (it flies there)."""
+        for k in sorted(p for p in self.points if p <= self.K_w):
+            self._add(partial(self.evaluator.planner_rows, k))
+        if self.points:
+            self.rd.write_eval(self.rows)
+
+    def after(self, episode: int, model: HbrlSAC | None) -> None:
+        """Evaluate after run episode ``episode`` if it is an evaluation point."""
+        if episode not in self.points:
+            return
+        if model is None:
+            self._add(partial(self.evaluator.planner_rows, episode))
+        else:
+            self._add(partial(self.evaluator.learner_rows, model, episode, self.with_planner))
+        self.rd.write_eval(self.rows)
+
+    def _add(self, make: Callable[[], list[dict[str, Any]]]) -> None:
+        t0 = time.perf_counter()
+        self.rows.extend(make())
+        self.seconds += time.perf_counter() - t0
 
 
 def _on_finished(rd: RunDir, config: Config, model: HbrlSAC, env: TrainEnv,
                  rows: list[dict[str, Any]], counters: dict[str, Any], K_w: int, n_sac: int,
-                 on_episode: OnEpisode) -> Callable[[dict[str, Any]], None]:
-    """What happens after each SAC episode: its metrics row (with the temperature and the mean
-    losses of its updates), TensorBoard, the demo-ratio schedule, periodic checkpoints."""
+                 on_episode: OnEpisode, evals: _Evaluations) -> Callable[[dict[str, Any]], None]:
+    """What happens after each SAC episode: its metrics row (with the temperature, the mean
+    losses of its updates and the plus learner's diagnostics), TensorBoard, the schedules, the
+    evaluation at its points, periodic checkpoints."""
     clock = {"t": time.perf_counter(), "planner_steps": model.planner_steps}
     m = get_method(config.train.method)
 
@@ -391,15 +442,18 @@ def _on_finished(rd: RunDir, config: Config, model: HbrlSAC, env: TrainEnv,
         flew = model.planner_steps - clock["planner_steps"]
         row = {"episode": K_w + k, "phase": "train", **row, "wall_s": now - clock["t"],
                "ent_coef": model.ent_coef_value(), **model.episode_losses(),
-               "planner_share": flew / config.env.T if env.mode != "off" else math.nan}
-        clock["t"], clock["planner_steps"] = now, model.planner_steps
+               "planner_share": flew / config.env.T if env.planner is not None else math.nan}
+        row = {k: row[k] for k in METRIC_COLUMNS}  # in the file's order
         rows.append(row)
         rd.write_metrics(rows)
         for key in ("reward", "mean_var", "coverage", "belief_corr"):
             model.logger.record(f"episode/{key}", row[key])
         model.logger.dump(step=model.num_timesteps)
-        if m.plus:
-            model.replay_buffer.demo_ratio = demo_ratio_at(config.train, k)  # type: ignore[union-attr]  # the model's replay buffer is the ThinnedReplayBuffer class it was built with
+        _schedules(model, config, m, k)
+        spent = evals.seconds
+        evals.after(K_w + k, model)
+        # the next episode's clock starts now, less the evaluation (not the run's own work)
+        clock["t"], clock["planner_steps"] = now + evals.seconds - spent, model.planner_steps
         if k % config.train.checkpoint_every == 0 and k < n_sac:
             save_checkpoint(rd.checkpoints_dir, model, env, counters, boundary=True)
         if on_episode is not None:
@@ -419,6 +473,7 @@ def _run_lgcp(rd: RunDir, config: Config, info: dict[str, Any], old_rows: list[d
     env = MultiUAVEnv(config.env)
     plan = make_planner(config.planner, config=config.explore, seed=seed)
     policy = planner_policy(plan)
+    evals = _Evaluations(rd, config, get_method("lgcp"), 0)
     ck = rd.checkpoints_dir / "lgcp.json"
     rows: list[dict[str, Any]] = []
     start = 0
@@ -426,6 +481,7 @@ def _run_lgcp(rd: RunDir, config: Config, info: dict[str, Any], old_rows: list[d
         state = json.loads(ck.read_text(encoding="utf-8"))
         start = state["episodes_done"]
         rows = old_rows[:start]
+        evals.resume(start)
         env.reset(seed=seed)
         env.np_random.bit_generator.state = state["env_rng"]
         if state.get("planner_rng") is not None:
@@ -444,6 +500,7 @@ def _run_lgcp(rd: RunDir, config: Config, info: dict[str, Any], old_rows: list[d
                               seed=seed if k == 0 else None, on_reset=plan.reset)
             rows.append(_complete(res.metrics))
             rd.write_metrics(rows)
+            evals.after(k + 1, None)
             last = boundary(k + 1)
             if (k + 1) % config.train.checkpoint_every == 0 or k + 1 == K:
                 atomic_write(ck, last)
@@ -454,7 +511,7 @@ def _run_lgcp(rd: RunDir, config: Config, info: dict[str, Any], old_rows: list[d
         raise TrainInterrupted(
             f"interrupted after {json.loads(last)['episodes_done']} of {K} episodes; resume with: "
             f"hbrl train --out {rd.path} --resume") from None
-    return TrainResult(rd.path, "lgcp", config, rows, None, "complete", {})
+    return TrainResult(rd.path, "lgcp", config, rows, None, "complete", {"eval_s": evals.seconds})
 
 
 # -- using a trained run --------------------------------------------------------------------------
