@@ -164,14 +164,29 @@ ReferenceEpisodesOpt = Annotated[int, typer.Option(
     "--reference-episodes", min=0, help="Episodes of the random and oracle planners per seed for "
     "the normalised score (0: none); a sweep caches them in its folder.")]
 ConfigOpt = Annotated[Path | None, typer.Option(
-    "--config", help="TOML file overriding preset fields, sections [env] [explore] [train].")]
+    "--config", help=r"TOML file overriding preset fields, sections \[env] \[explore] \[train].")]
+SetOpt = Annotated[list[str] | None, typer.Option(
+    "--set", help="Override one config field, e.g. --set env.T=100 --set explore.planner=ucb "
+    "(repeatable; the value is read as TOML; applied after --preset and --config, before the "
+    "other options).")]
 SEED_MAX = 2**32 - 1  #: SB3 and NumPy seeds are 32-bit
 SeedOpt = Annotated[int, typer.Option("--seed", min=0, max=SEED_MAX,
                                       help="Random seed (scenario and run).")]
 
 
-def _resolve(preset: str | None, config: Path | None, seed: int | None = None) -> Config:
+def _resolve(preset: str | None, config: Path | None, seed: int | None = None,
+             sets: list[str] | None = None) -> Config:
+    """The command's config: the preset, the ``--config`` file's fields, then the ``--set``
+    overrides (each ``section.field=value``, the value read as TOML)."""
     cfg = Config.load(config, preset)
+    if sets:
+        from hbrl.experiment import parse_override
+
+        values: dict[str, dict[str, Any]] = {}
+        for text in sets:
+            section, name, value = parse_override(text)
+            values.setdefault(section, {})[name] = value
+        cfg = cfg.override(values, " (--set)")
     if seed is not None and cfg.env.scenario_seed < 0:
         cfg = cfg.override({"env": {"scenario_seed": seed}})
     return cfg
@@ -228,10 +243,11 @@ def explore(
     seed: SeedOpt = 0,
     out_path: Annotated[Path, typer.Option("--out", help="Buffer file to write (.npz).")] = Path(
         "buffer.npz"),
+    sets: SetOpt = None,
 ) -> None:
     """Phase 1: run K_w planner episodes; write the warm-start buffer, its metrics and config."""
     with _errors():
-        cfg = _resolve(preset, config, seed)
+        cfg = _resolve(preset, config, seed, sets)
         if planner is not None:
             cfg = cfg.override({"explore": {"planner": planner}})
         if episodes is not None:
@@ -308,19 +324,22 @@ def train(
     config: ConfigOpt = None,
     seed: SeedOpt = 0,
     out_dir: Annotated[Path, typer.Option("--out", help="Run directory.")] = Path("runs/train"),
+    sets: SetOpt = None,
 ) -> None:
     """Phase 2: SAC warm-started through the belief and buffer channels, or a baseline."""
     with _errors():
         from hbrl import training
         from hbrl.rundir import RunDir
 
+        if resume and sets:
+            raise ConfigError("--set: a resumed run keeps its own config.toml (no overrides)")
         if resume:
             cfg_file = RunDir(out_dir).config_path
             if not cfg_file.is_file():
                 raise FileNotFoundError(f"{cfg_file}: no run to resume (config.toml missing)")
             cfg = Config.load(cfg_file)
         else:
-            cfg = _resolve(preset, config, None)
+            cfg = _resolve(preset, config, None, sets)
             if out_dir.exists() and any(out_dir.iterdir()):
                 raise ConfigError(f"{out_dir}: run directory exists and is not empty "
                                   "(use --resume to continue it, or another --out)")
@@ -407,7 +426,7 @@ def sweep(
         "--set", help="Override a base field for every run, e.g. --set env.T=100 (TOML value).")
     ] = None,
     grid: Annotated[list[str] | None, typer.Option(
-        "--grid", help="Replace or add one grid axis, e.g. --grid 'env.L=[1, 5]' (TOML list).")
+        "--grid", help=r"Replace or add one grid axis, e.g. --grid 'env.L=\[1, 5]' (TOML list).")
     ] = None,
     methods: Annotated[str | None, typer.Option(
         "--methods", help="Comma-separated methods instead of the file's, e.g. hbrl,sac.")
