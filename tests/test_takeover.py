@@ -268,16 +268,29 @@ def test_config_checks_of_the_new_fields() -> None:
     assert small(target_entropy_scale=0.5).train.target_entropy_scale == 0.5
 
 
-def test_run_names_ignore_fields_at_their_defaults() -> None:
-    """A run's name digests the fields that differ from their defaults: setting a field to its
-    default keeps the name, so a field added later (with a default) renames nothing."""
+def test_run_names_follow_what_runs() -> None:
+    """A run's name digests what it runs: setting a field to its default keeps the name (so a
+    field added later with a default renames nothing); the method's own value of an "auto" field
+    is part of it, so a change of a method's defaults renames its runs and no other's."""
+    import hbrl.methods as methods
+
     base = Config.preset("small")
     same_default = base.override({"train": {"qfilter_bc": 0.0, "bootstrap_entropy": True}})
     assert run_name(base, "sac", 0) == run_name(same_default, "sac", 0)
     changed = base.override({"train": {"bootstrap_entropy": False}})
     assert run_name(base, "sac", 0) != run_name(changed, "sac", 0)
     assert run_name(base, "sac", 0) != run_name(base, "sac", 1)
-    assert '"bootstrap_entropy": false' in changed.identity()
+    # "auto" resolved: sac's n_critics is the paper's 2, written out or not
+    assert run_name(base, "sac", 0) == run_name(
+        base.override({"train": {"n_critics": 2, "critic_layer_norm": False}}), "sac", 0)
+    plus, sac = run_name(base, "hbrl_plus", 0), run_name(base, "sac", 0)
+    patched = dict(methods.METHODS)
+    rec = patched["hbrl_plus"]
+    patched["hbrl_plus"] = type(rec)(**{**rec.__dict__, "defaults": {**rec.defaults,
+                                                                     "train.n_critics": 4}})
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(methods, "METHODS", patched)
+        assert run_name(base, "hbrl_plus", 0) != plus and run_name(base, "sac", 0) == sac
 
 
 def test_train_env_stack_records_unscaled_rewards() -> None:

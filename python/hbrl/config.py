@@ -554,19 +554,18 @@ class Config:
 
         return tomli_w.dumps(self.to_dict())
 
-    def identity(self) -> str:
-        """The config as canonical text of the fields that differ from their declared defaults
-        (and the preset's name): what names a run of a sweep (`hbrl.experiment`). A field added
-        to hbrl later, with a default, leaves every earlier run's name as it was."""
-        import json
-
+    def changed_fields(self, reference: dict[str, dict[str, Any]] | None = None
+                       ) -> dict[str, Any]:
+        """The fields whose values differ from ``reference`` (``{section: {field: value}}``;
+        default: the declared defaults), by section, with the preset's name: what
+        `hbrl.experiment.run_name` digests."""
         changed: dict[str, Any] = {"preset": self.preset_name}
         for name, section in (("env", self.env), ("explore", self.explore), ("train", self.train)):
-            default = type(section)().to_dict()
-            values = {k: v for k, v in section.to_dict().items() if v != default[k]}
+            default = (reference or {}).get(name) or type(section)().to_dict()
+            values = {k: v for k, v in section.to_dict().items() if v != default.get(k)}
             if values:
                 changed[name] = values
-        return json.dumps(changed, sort_keys=True)
+        return changed
 
     @classmethod
     def from_toml(cls, text: str, where: str = "") -> Config:

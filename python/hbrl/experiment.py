@@ -8,13 +8,14 @@ from __future__ import annotations
 
 import hashlib
 import itertools
+import json
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from hbrl.config import Config, ConfigError
-from hbrl.methods import METHODS
+from hbrl.methods import AUTO_FIELDS, METHODS
 
 __all__ = ["Experiment", "RunSpec", "check_baseline", "load_experiment", "parse_override",
            "run_name"]
@@ -74,11 +75,21 @@ class Experiment:
 
 
 def run_name(config: Config, method: str, seed: int) -> str:
-    """``<method>-<hash>``: the hash a digest of the config's fields that differ from their
-    defaults (`hbrl.config.Config.identity`), the method and the seed. So a run keeps its name
-    when hbrl gains a field (with a default), and two runs share a name only if they run the same
-    config; a default that changes renames the runs that set that field."""
-    digest = hashlib.sha256(f"{config.identity()}\nmethod={method}\nseed={seed}".encode())
+    """``<method>-<hash>``: the hash a digest of what the run runs, the method and the seed.
+
+    What it runs is the config with the method's values of the ``"auto"`` fields
+    (`hbrl.config.Config.resolved`), as the fields that differ from the declared defaults, an
+    ``"auto"`` field's default taken as the paper's value (`hbrl.methods.AUTO_FIELDS`). So a run
+    keeps its name when hbrl gains a field whose default keeps today's behaviour, and gets a new
+    one when what it runs changes, also by a change of its method's defaults."""
+    resolved = config.override({"train": {"method": method}}).resolved()
+    reference: dict[str, dict[str, Any]] = {name: type(getattr(resolved, name))().to_dict()
+                                            for name in ("env", "explore", "train")}
+    for key, value in AUTO_FIELDS.items():
+        section, field_name = key.split(".")
+        reference[section][field_name] = value
+    identity = json.dumps(resolved.changed_fields(reference), sort_keys=True)
+    digest = hashlib.sha256(f"{identity}\nmethod={method}\nseed={seed}".encode())
     return f"{method}-{digest.hexdigest()[:10]}"
 
 
