@@ -23,6 +23,13 @@ gradients in the actor's loss (`hbrl.sac.skip_critic_weight_grads`), hbrl_plus a
 
     PYTHONPATH=python python benchmarks/bench_train.py --weight-grads [--blocks 5 --updates 20]
 
+``--budget``: the compute budget of the warm-start study: a paper-scale run's wall time per
+learner (sac, hbrl_plus with 10 or 2 LayerNorm critics, sac_plus), estimated from short runs of
+the paper preset in alternating rounds (``--updates`` SAC episodes each, ``--warm`` Phase-1
+episodes), against sac's::
+
+    PYTHONPATH=python python benchmarks/bench_train.py --budget --blocks 3 --updates 6 --warm 3
+
 ``--observations``: the cost of one SAC update per observation mode (``state``, ``patch``, ``map``
 read by the CNN and flattened), hbrl_plus's networks (10 LayerNorm critics) and SAC's (2 plain
 critics), at reduced scale (paper grid, T = 100) on a filled replay ring; the modes take turns in
@@ -77,6 +84,58 @@ def bench(args: argparse.Namespace) -> None:
     print(f"  Phase 2 SAC updates  {s['update_s']:9.1f} s  ({s['n_updates']} updates, "
           f"{s['n_updates'] / s['update_s']:.1f} updates/s)")
     print(f"  other (SB3 acting, buffer, metrics, checkpoints) {other:6.1f} s")
+
+
+#: The learners of the compute budget (``--budget``): a name and its method and train fields.
+BUDGET_LEARNERS: dict[str, tuple[str, dict[str, Any]]] = {
+    "sac": ("sac", {}),
+    "hbrl_plus, 10 LayerNorm critics (second release)": (
+        "hbrl_plus", {"n_critics": 10, "critic_layer_norm": True}),
+    "hbrl_plus, 2 LayerNorm critics": ("hbrl_plus", {"n_critics": 2, "critic_layer_norm": True}),
+    "sac_plus, 2 LayerNorm critics": ("sac_plus", {"n_critics": 2, "critic_layer_norm": True}),
+}
+
+
+def bench_budget(args: argparse.Namespace) -> None:
+    """The compute budget: a paper-scale run's wall time per learner against sac's, on this
+    machine, each estimated from a short run of the paper preset: its fixed cost (Phase 1, and
+    the first SAC episode's excess over the others: the offline updates) plus (K - K_w) times
+    the median wall time of its SAC episodes after the first. The learners take turns in
+    ``--blocks`` rounds (so that they share the machine's load), one torch thread each; the
+    median estimate over the rounds and its ratio to sac's are printed. Evaluation off."""
+    names = [n for n in BUDGET_LEARNERS if args.learners is None or n.split(",")[0] in args.learners
+             or n in args.learners]
+    estimates: dict[str, list[float]] = {n: [] for n in names}
+    per_episode: dict[str, list[float]] = {n: [] for n in names}
+    base = Config.preset("paper").override({
+        "env": {"backend": args.backend or backend()},
+        "explore": {"K_w": args.warm}, "train": {"eval_every": 0, "torch_threads": 1}})
+    K_full, K_w_full = 200, 30
+    for rnd in range(args.blocks):
+        order = names if rnd % 2 == 0 else list(reversed(names))
+        for name in order:
+            method, fields = BUDGET_LEARNERS[name]
+            needs = method in ("hbrl_plus", "hbrl")
+            K = (args.warm if needs else 0) + args.updates
+            cfg = base.override({"train": {"method": method, "K": K, **fields}})
+            with tempfile.TemporaryDirectory() as tmp:
+                res = train(cfg, Path(tmp) / "run", seed=args.seed + rnd)
+            walls = [r["wall_s"] for r in res.metrics if r["phase"] == "train"]
+            steady = statistics.median(walls[1:])
+            fixed = res.stats.get("phase1_s", 0.0) * (K_w_full / args.warm if needs else 0.0) \
+                + max(0.0, walls[0] - steady)
+            n_sac = K_full - (K_w_full if needs else 0)
+            estimates[name].append(fixed + n_sac * steady)
+            per_episode[name].append(steady)
+            print(f"  round {rnd + 1} {name}: {steady:.2f} s per SAC episode, fixed {fixed:.1f} s, "
+                  f"run ~{(fixed + n_sac * steady) / 60:.1f} min", flush=True)
+    ref = statistics.median(estimates["sac"]) if "sac" in estimates else None
+    print("\n| learner | s per SAC episode (median) | paper-scale run, min (median) | vs sac |")
+    print("| --- | ---: | ---: | ---: |")
+    for name in names:
+        est = statistics.median(estimates[name])
+        ratio = f"{est / ref:.2f}x" if ref else "–"
+        print(f"| {name} | {statistics.median(per_episode[name]):.2f} | {est / 60:.1f} | {ratio} |")
 
 
 def _filled_model(args: argparse.Namespace, method: str = "hbrl_plus") -> tuple[Any, Config]:
@@ -264,6 +323,10 @@ def main() -> None:
                     help="cost per SAC update of each observation mode")
     ap.add_argument("--weight-grads", action="store_true",
                     help="cost per SAC update with and without the critic weight-gradient skip")
+    ap.add_argument("--budget", action="store_true",
+                    help="a paper-scale run's wall time per learner against sac's")
+    ap.add_argument("--learners", nargs="*", default=None,
+                    help="budget: the learners to time (names of BUDGET_LEARNERS or their method)")
     ap.add_argument("--blocks", type=int, default=15, help="sampling: block pairs")
     ap.add_argument("--updates", type=int, default=40, help="sampling: updates per block")
     ap.add_argument("--threads", type=int, default=1, help="sampling: torch threads")
@@ -281,6 +344,8 @@ def main() -> None:
         bench_observations(args)
     elif args.weight_grads:
         bench_weight_grads(args)
+    elif args.budget:
+        bench_budget(args)
     else:
         sweep(args) if args.sweep else bench(args)
 
