@@ -1,4 +1,5 @@
-"""The ``hbrl`` command line: ``explore``, ``train``, ``evaluate``, ``sweep``, ``config show``.
+"""The ``hbrl`` command line: ``explore``, ``train``, ``evaluate``, ``export``, ``rollout``,
+``sweep``, ``config show``.
 
 Each command resolves a `Config` (``--preset``, then ``--config FILE.toml`` field by field), calls
 one library function (`hbrl.explore.explore`, `hbrl.training.train`, `hbrl.report.evaluate`) and
@@ -402,6 +403,109 @@ def evaluate(
         folder = out_dir if out_dir is not None else (Path("report") if report else None)
         run_evaluate(list(runs), out=folder, episodes=episodes, seed=seed, report=report,
                      console=out, align=align, reference_episodes=reference_episodes)
+
+
+@app.command("export")
+def export_policy(
+    run: Annotated[Path, typer.Argument(help="Finished run directory of a method that learns "
+                                        "(from `hbrl train`).")],
+    fmt: Annotated[str, typer.Option(
+        "--format", help="onnx (onnxruntime, from any language; needs the deploy extra) or "
+        "torchscript (libtorch).")] = "onnx",
+    out_path: Annotated[Path | None, typer.Option(
+        "--out", help="File to write (default: policy.onnx or policy.pt).")] = None,
+) -> None:
+    """Export a run's deterministic actor: observation in, action in [-1, 1] out (x d_max metres
+    per step and axis), with the observation layout and the scaling in the file's metadata."""
+    with _errors():
+        from hbrl.deploy import FORMATS
+        from hbrl.deploy import export as run_export
+
+        if fmt not in FORMATS:
+            raise ConfigError(f"--format {fmt}: expected one of {', '.join(FORMATS)}")
+        target = out_path or Path("policy.onnx" if fmt == "onnx" else "policy.pt")
+        meta = run_export(run, target, fmt)
+        out.print(f"wrote {escape(str(target))} ({fmt}): method {meta['method']}, observation "
+                  f"{meta['observation']} {escape(meta['inputs'])} -> action ({meta['action_dim']} "
+                  f"values in [-1, 1]; x d_max = {float(meta['d_max']):g} m per step and axis)",
+                  highlight=False)
+
+
+@app.command("rollout")
+def rollout_cmd(
+    run: Annotated[Path | None, typer.Argument(
+        help="Run directory from `hbrl train` (or give --planner).")] = None,
+    planner: Annotated[str | None, typer.Option(
+        "--planner", help="Fly this planner instead of a run: pathmi, pathmi_service, ucb, "
+        "lawnmower, random, oracle (hbrl.planners.PLANNERS), on --preset/--config/--set.")] = None,
+    seeds: Annotated[str | None, typer.Option(
+        "--seeds", help="Episode seeds, e.g. 0,1,2 or 0-4 (default: the first --episodes "
+        "evaluation scenarios of the run's map, the episodes of its eval.csv).")] = None,
+    episodes: Annotated[int | None, typer.Option(
+        "--episodes", min=1, help="Evaluation scenarios to fly (default: train.eval_episodes, "
+        "else 5).")] = None,
+    actor_only: Annotated[bool, typer.Option(
+        "--actor-only", help="A run with its planner in the loop (q_select): fly the actor "
+        "alone.")] = False,
+    gif: Annotated[Path | None, typer.Option("--gif", help="Write an animated GIF of the "
+                                             "episodes.")] = None,
+    csv_path: Annotated[Path | None, typer.Option(
+        "--csv", help="Write the per-episode metrics (full precision) to this CSV file.")] = None,
+    render: Annotated[str | None, typer.Option(
+        "--render", help="human: show the episodes in a matplotlib window (under MPLBACKEND=Agg "
+        "it draws without showing).")] = None,
+    preset: PresetOpt = None,
+    config: ConfigOpt = None,
+    sets: SetOpt = None,
+) -> None:
+    """Fly a trained policy (with its planner where the run has one in the loop) or a planner on
+    chosen episodes; print each episode's metrics, optionally show or animate them."""
+    with _errors():
+        from hbrl import rollout as ro
+
+        if (run is None) == (planner is None):
+            raise ConfigError("rollout: give a run directory or --planner NAME (one of the two)")
+        if run is not None and (preset is not None or config is not None or sets):
+            raise ConfigError("--preset, --config and --set: only with --planner (a run flies "
+                              "its own config)")
+        if actor_only and run is None:
+            raise ConfigError("--actor-only: only with a run directory")
+        if render not in (None, "human"):
+            raise ConfigError(f"--render {render}: expected human")
+        if seeds is not None and episodes is not None:
+            raise ConfigError("--seeds and --episodes: give one of the two")
+        for path, option in ((gif, "--gif"), (csv_path, "--csv")):
+            if path is not None and path.is_dir():
+                raise IsADirectoryError(f"{path}: {option} must be a file path, not a folder")
+        seed_list = ro.parse_seeds(seeds) if seeds is not None else None
+        if run is not None:
+            pilot = ro.run_pilot(run, actor_only=actor_only)
+        else:
+            assert planner is not None
+            pilot = ro.planner_pilot(_resolve(preset, config, None, sets), planner)
+        from hbrl.resources import check_resources
+
+        check_resources(pilot.config, "explore")  # before any large allocation
+        if seed_list is None:
+            seed_list = ro.default_seeds(pilot.config, episodes or pilot.config.train.eval_episodes
+                                         or 5)
+        result = ro.rollout(pilot, seed_list, gif=gif is not None, render=render)
+        _rollout_table(result, str(run) if run is not None else f"--planner {planner}")
+        if gif is not None:
+            ro.write_gif(gif, result.frames)
+            out.print(f"wrote {escape(str(gif))} ({len(result.frames)} frames)", highlight=False)
+        if csv_path is not None:
+            ro.write_csv(csv_path, result)
+            out.print(f"wrote {escape(str(csv_path))}", highlight=False)
+
+
+def _rollout_table(result: Any, source: str) -> None:
+    from hbrl.rollout import table_cells
+    from hbrl.tables import fit_table
+
+    out.print(fit_table(f"{source}: {result.label}, {len(result.rows)} episodes",
+                        lambda fmt: table_cells(result, fmt), out.width, keep=3,
+                        rest="--csv FILE"))
 
 
 @app.command()
