@@ -217,7 +217,7 @@ def pathmi_service_scores(
     its waypoints at ``clip(p, A_i)``). ``service_weight = 0`` without ``hover`` gives
     `pathmi_scores` bit for bit.
 
-    Args: as `pathmi_scores`, and ``u`` ``(Gy, Gx)`` the posterior mean of the log-intensity;
+    Arguments as `pathmi_scores`, and ``u`` ``(Gy, Gx)`` the posterior mean of the log-intensity;
         ``service_weight, w1, n_s, pi_req`` finite and ``>= 0``.
 
     Returns:
