@@ -158,3 +158,22 @@ def test_bad_input_is_one_line_and_exit_2(args: list[str], message: str, plus_ru
     assert r.exit_code == 2, r.output
     assert message in r.output and len(r.output.strip().splitlines()) == 1, r.output
     assert not (tmp_path / "x.gif").exists()
+
+
+def test_the_docs_python_snippet_runs(plus_run: Path, tmp_path: Path,
+                                      monkeypatch: pytest.MonkeyPatch) -> None:
+    """docs/deploy.md's rollout from Python, on a run at runs/demo."""
+    import re
+
+    text = (Path(__file__).resolve().parents[1] / "docs" / "deploy.md").read_text()
+    found = re.search(r"```python\n(from hbrl import rollout as ro\n.*?)```", text, re.S)
+    assert found is not None, "docs/deploy.md: the rollout snippet is missing"
+    (tmp_path / "runs").mkdir()
+    (tmp_path / "runs" / "demo").symlink_to(plus_run)
+    monkeypatch.chdir(tmp_path)
+    scope: dict[str, Any] = {}
+    exec(compile(found.group(1), "docs/deploy.md", "exec"), scope)
+    rewards = [r["reward"] for r in scope["result"].rows]
+    assert rewards[:2] == pytest.approx([w["reward"] for w in final_eval(plus_run, "actor+planner")])
+    with Image.open(tmp_path / "demo.gif") as im:
+        assert im.n_frames == 3 * 11
