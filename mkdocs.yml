@@ -1,7 +1,9 @@
 # The documentation site: `mkdocs serve` (live, http://127.0.0.1:8000) or `mkdocs build --strict`
-# (into site/). Needs the docs extra: pip install -e ".[docs]" (the dev extra has it). Nothing
-# is fetched at build time or when a page is read: no fonts from a CDN, no social cards, no
-# privacy plugin, no external link checks; search is the built-in one, in the browser.
+# (into site/: its pages open from the disk, site/index.html; the search needs a server, e.g.
+# python3 -m http.server -d site). Needs the docs extra: pip install -e ".[docs]" (the dev extra
+# has it). Nothing is fetched at build time or when a page is read: no fonts from a CDN, no
+# social cards, no privacy or offline plugin (it loads a script from a CDN), no external link
+# checks; the search is the built-in one, in the browser.
 site_name: hbrl
 site_description: >-
   Hybrid Belief-Reinforcement Learning: LGCP belief and PathMI exploration warm-starting SAC for
