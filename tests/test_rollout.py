@@ -85,8 +85,9 @@ def test_planner_only_run_flies_its_planner(lgcp_run: Path) -> None:
     assert [g["reward"] for g in got] == pytest.approx([w["reward"] for w in want], rel=1e-12)
 
 
-def test_cli_prints_the_rollout_metrics_and_writes_gif_and_csv(plus_run: Path,
-                                                                tmp_path: Path) -> None:
+def test_cli_prints_the_rollout_metrics_and_writes_gif_and_csv(
+        plus_run: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(ro, "FRAMES_PER_EPISODE", 2)  # a frame every 5 steps: a faster test
     gif, table = tmp_path / "ep.gif", tmp_path / "ep.csv"
     r = runner.invoke(app, ["rollout", str(plus_run), "--seeds", "5,7", "--gif", str(gif),
                             "--csv", str(table)], env=WIDE)
@@ -104,8 +105,8 @@ def test_cli_prints_the_rollout_metrics_and_writes_gif_and_csv(plus_run: Path,
     assert [int(s["seed"]) for s in saved] == [5, 7]
     assert [float(s["reward"]) for s in saved] == [x["reward"] for x in result.rows]
     assert {s["policy"] for s in saved} == {"actor+planner"}
-    with Image.open(gif) as im:  # every step of both episodes (T = 10 < 25) and their ends
-        assert im.n_frames == 2 * (10 + 1)
+    with Image.open(gif) as im:  # steps 0 and 5 of both episodes, and their ends
+        assert im.n_frames == 2 * (2 + 1)
         assert im.size[0] > 300
 
 
@@ -113,15 +114,15 @@ def test_cli_planner_with_config_and_render_human(lgcp_run: Path, tmp_path: Path
     """``--planner`` on a config; ``--render human`` (Agg: drawn, not shown) flies the same."""
     out = tmp_path / "p.csv"
     r = runner.invoke(app, ["rollout", "--planner", "pathmi", "--config",
-                            str(lgcp_run / "config.toml"), "--set", "env.T=10", "--episodes", "2",
+                            str(lgcp_run / "config.toml"), "--set", "env.T=10", "--episodes", "1",
                             "--render", "human", "--csv", str(out)], env={**WIDE, "MPLBACKEND": "Agg"})
     assert r.exit_code == 0, r.output
-    assert "planner pathmi, 2 episodes" in r.output
+    assert "planner pathmi, 1 episode " in r.output
     with out.open() as fh:
         rewards = [float(s["reward"]) for s in csv.DictReader(fh)]
     want = ro.rollout(ro.run_pilot(lgcp_run), ro.default_seeds(Config.load(
-        lgcp_run / "config.toml"), 2)).rows
-    assert rewards == pytest.approx([w["reward"] for w in want], rel=1e-12)
+        lgcp_run / "config.toml"), 1)).rows
+    assert len(rewards) == 1 and rewards == pytest.approx([w["reward"] for w in want], rel=1e-12)
 
 
 def test_planner_seeds_and_presets(tmp_path: Path) -> None:
@@ -168,6 +169,7 @@ def test_the_docs_python_snippet_runs(plus_run: Path, tmp_path: Path,
     text = (Path(__file__).resolve().parents[1] / "docs" / "deploy.md").read_text()
     found = re.search(r"```python\n(from hbrl import rollout as ro\n.*?)```", text, re.S)
     assert found is not None, "docs/deploy.md: the rollout snippet is missing"
+    monkeypatch.setattr(ro, "FRAMES_PER_EPISODE", 2)  # a frame every 5 steps: a faster test
     (tmp_path / "runs").mkdir()
     (tmp_path / "runs" / "demo").symlink_to(plus_run)
     monkeypatch.chdir(tmp_path)
@@ -176,4 +178,4 @@ def test_the_docs_python_snippet_runs(plus_run: Path, tmp_path: Path,
     rewards = [r["reward"] for r in scope["result"].rows]
     assert rewards[:2] == pytest.approx([w["reward"] for w in final_eval(plus_run, "actor+planner")])
     with Image.open(tmp_path / "demo.gif") as im:
-        assert im.n_frames == 3 * 11
+        assert im.n_frames == 3 * (2 + 1)

@@ -503,7 +503,8 @@ def _rollout_table(result: Any, source: str) -> None:
     from hbrl.rollout import table_cells
     from hbrl.tables import fit_table
 
-    out.print(fit_table(f"{source}: {result.label}, {len(result.rows)} episodes",
+    n = len(result.rows)
+    out.print(fit_table(f"{source}: {result.label}, {n} episode{'s' if n != 1 else ''}",
                         lambda fmt: table_cells(result, fmt), out.width, keep=3,
                         rest="--csv FILE"))
 
