@@ -1,11 +1,11 @@
-"""Runs for `hbrl evaluate`: loading them, labelling them, and their policy and planner rollouts.
+"""Rollouts for `hbrl evaluate`: every run's policy and the reference planners on fresh episodes.
 
-A run is a run directory written by `hbrl.training.train` (read through `hbrl.rundir.RunDir`) or
-one metrics CSV of an exported results folder (``<method>[-<field>=<value>...]-seed<k>.csv``, as
-`hbrl.sweep.export` writes them): its training metrics only, it cannot be evaluated. Every trained
-policy runs deterministically on the same fresh episode seeds as the pure LGCP planner (PathMI) on
-the same scenario (`evaluate_policies`; a planner-only run flies its own planner), and the random and oracle planners give each seed's
-references for the normalised score (`reference_rewards`), cached in a JSON file.
+The runs are `hbrl.runs.Run` records (loaded by `hbrl.runs.load_runs`; their names are
+re-exported here). Every trained policy runs deterministically on the same fresh episode seeds as
+the pure LGCP planner (PathMI) on the same scenario (`evaluate_policies`; a planner-only run flies
+its own planner; an exported run has no policy and is not evaluated), and the random and oracle
+planners give each seed's references for the normalised score (`reference_rewards`), cached in a
+JSON file.
 """
 
 from __future__ import annotations
@@ -21,184 +21,17 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from hbrl.config import Config, ConfigError
-from hbrl.io import (
-    atomic_write,
-    exported_eval_name,
-    is_exported_run,
-    parse_exported_name,
-    read_eval,
-    read_metrics,
-)
-from hbrl.methods import METHOD_ORDER, METHODS
+from hbrl.io import atomic_write
+from hbrl.methods import METHODS
 from hbrl.metrics import FINAL_WINDOW
 from hbrl.render import Snapshot
-from hbrl.rundir import RunDir
+from hbrl.runs import ReportError, Run, assign_labels, load_exported, load_run, load_runs, method_rank
 
-__all__ = ["EvalResult", "ReportError", "Run", "assign_labels", "evaluate_policies", "load_run",
-           "load_runs", "method_rank", "reference_rewards"]
+__all__ = ["EvalResult", "ReportError", "Run", "assign_labels", "evaluate_policies",
+           "load_exported", "load_run", "load_runs", "method_rank", "reference_rewards"]
 
 GIF_DPI = 72
 GIF_FRAMES = 10  #: about this many frames per animation (plus the last state), whatever T is
-#: Config fields that never make two runs of one method different variants.
-_NOT_VARIANT = {"env.scenario_seed", "env.backend", "env.solver", "train.method",
-                "train.torch_threads", "train.checkpoint_every", "preset"}
-#: An exported run's file name: ``<method>[-<field>=<value>...]-seed<k>.csv``.
-
-
-class ReportError(ValueError):
-    """A missing, empty or foreign run directory, or an unusable option; the message names it."""
-
-
-@dataclass
-class Run:
-    """One loaded run: a run directory, or one CSV of an exported results folder (``config`` is
-    None: its variant fields come from its file name and it is not evaluated)."""
-
-    path: Path
-    method: str
-    seed: int
-    status: str
-    K: int
-    K_w: int
-    config: Config | None
-    rows: list[dict[str, Any]]
-    label: str = ""
-    info: dict[str, Any] = field(default_factory=dict)
-    fields: dict[str, str] = field(default_factory=dict)  #: what may make it a variant
-    name: str = ""  #: how reports name it (relative to the report's folder)
-    #: the evaluation during training (``eval.csv``, or the export's ``<stem>.eval.csv``): the
-    #: deterministic policy's returns as training went; empty when the run kept none
-    eval_rows: list[dict[str, Any]] = field(default_factory=list)
-
-    @property
-    def scenario_seed(self) -> int:
-        """The scenario the run trained on: ``env.scenario_seed``, or the run's seed if that is -1
-        (training seeds its first reset with the run's seed) or unknown."""
-        s = -1 if self.config is None else self.config.env.scenario_seed
-        return s if s >= 0 else self.seed
-
-
-def load_run(path: str | Path) -> Run:
-    """Load and check one run directory (``config.toml``, ``metrics.csv``, optional ``run.json``);
-    raise `ReportError` naming it if it is missing, foreign or empty."""
-    rd = RunDir(path)
-    p = rd.path
-    if not p.exists():
-        raise ReportError(f"{p}: run directory not found")
-    if not p.is_dir():
-        raise ReportError(f"{p}: not a directory (expected an hbrl run directory)")
-    missing = [f.name for f in (rd.config_path, rd.metrics_path) if not f.is_file()]
-    if len(missing) == 2:
-        raise ReportError(f"{p}: not an hbrl run directory (no {rd.CONFIG}, no {rd.METRICS})")
-    if missing:
-        raise ReportError(f"{p}: incomplete run directory ({missing[0]} is missing)")
-    try:
-        cfg = rd.read_config()
-    except (ConfigError, OSError, UnicodeDecodeError) as exc:
-        raise ReportError(f"{rd.config_path}: {exc}") from None
-    rows = _read_rows(rd.metrics_path)
-    info: dict[str, Any] = {}
-    if rd.info_path.is_file():
-        try:
-            info = rd.read_info()
-        except (OSError, UnicodeDecodeError, ValueError) as exc:
-            raise ReportError(str(exc) if str(rd.info_path) in str(exc)
-                              else f"{rd.info_path}: not valid JSON ({exc})") from None
-    method = info.get("method", cfg.train.method)
-    if method not in METHODS:
-        raise ReportError(f"{rd.info_path}: unknown method {method!r}")
-    seed = info.get("seed", cfg.env.scenario_seed if cfg.env.scenario_seed >= 0 else 0)
-    if isinstance(seed, bool) or not isinstance(seed, int):
-        raise ReportError(f"{rd.info_path}: seed must be an integer, got {seed!r}")
-    status = str(info.get("status", "unknown"))
-    return Run(p, method, seed, status, int(info.get("K", cfg.train.K)),
-               int(info.get("K_w", cfg.explore.K_w)), cfg, rows, info=info,
-               fields=_flat_config(cfg), eval_rows=_read_eval(rd.eval_path))
-
-
-def _read_rows(path: Path) -> list[dict[str, Any]]:
-    try:
-        rows = read_metrics(path)
-    except (ValueError, OSError, UnicodeDecodeError) as exc:
-        raise ReportError(str(exc) if str(path) in str(exc) else f"{path}: {exc}") from None
-    if not rows:
-        raise ReportError(f"{path}: no episodes (empty run)")
-    return rows
-
-
-def _read_eval(path: Path) -> list[dict[str, Any]]:
-    if not path.is_file():
-        return []
-    try:
-        return read_eval(path)
-    except (ValueError, OSError, UnicodeDecodeError) as exc:
-        raise ReportError(str(exc) if str(path) in str(exc) else f"{path}: {exc}") from None
-
-
-def load_exported(path: Path) -> Run:
-    """One CSV of an exported results folder (see the module docstring) as a `Run` without a
-    config: method, grid fields and seed from its name; K its episodes, K_w its Phase-1 ones."""
-    parsed = parse_exported_name(path.name)
-    if parsed is None or parsed[0] not in METHODS:
-        raise ReportError(f"{path}: not an exported run (expected <method>[-<field>=<value>...]"
-                          "-seed<k>.csv)")
-    method, fields, seed = parsed
-    rows = _read_rows(path)
-    n_explore = sum(r["phase"] == "explore" for r in rows)
-    return Run(path, method, seed, "complete", len(rows), n_explore, None, rows, fields=fields,
-               eval_rows=_read_eval(path.with_name(exported_eval_name(path.name))))
-
-
-def load_runs(paths: Sequence[str | Path]) -> list[Run]:
-    """Every run of ``paths``: run directories, and exported results folders (a folder without
-    a run's config whose ``*-seed<k>.csv`` files are runs). The same run twice counts once."""
-    loaded: list[Run] = []
-    seen: set[Path] = set()
-    for p in map(Path, paths):
-        rd = RunDir(p)
-        exported = sorted(f for f in p.glob("*-seed*.csv") if is_exported_run(f.name)) \
-            if p.is_dir() and not rd.config_path.exists() and not rd.metrics_path.exists() else []
-        for r in [load_exported(f) for f in exported] if exported else [load_run(p)]:
-            key = r.path.resolve()
-            if key not in seen:
-                seen.add(key)
-                loaded.append(r)
-    return loaded
-
-
-def _flat_config(cfg: Config) -> dict[str, str]:
-    out = {}
-    for sec, values in cfg.to_dict().items():
-        if isinstance(values, dict):
-            for k, v in values.items():
-                if f"{sec}.{k}" not in _NOT_VARIANT:
-                    out[f"{sec}.{k}"] = json.dumps(v).strip('"')
-    return out
-
-
-def assign_labels(runs: list[Run]) -> None:
-    """Label = method, plus the fields in which runs of that method differ (variants of an
-    ablation, e.g. ``hbrl [K_w=20]``): config fields of run directories, the name's grid fields
-    of exported runs."""
-    for method in {r.method for r in runs}:
-        group = [r for r in runs if r.method == method]
-        keys = sorted({k for r in group for k in r.fields})
-        varying = [k for k in keys if len({r.fields.get(k) for r in group}) > 1]
-        planner_only = method in METHODS and not METHODS[method].learns
-        for r in group:
-            parts = [f"{k.split('.', 1)[-1]}={r.fields.get(k, '?')}" for k in varying]
-            planner = r.fields.get("explore.planner")
-            if planner_only and "explore.planner" not in varying and planner not in (
-                    None, "pathmi", "auto"):  # a planner-only run names a planner not PathMI
-                parts.append(f"planner={planner}")
-            r.label = method + (f" [{', '.join(parts)}]" if parts else "")
-
-
-def method_rank(label: str) -> tuple[int, str]:
-    """Sort key of a label: the method's place in `hbrl.methods.METHOD_ORDER`, then the label."""
-    m = label.split(" ", 1)[0]
-    return (METHOD_ORDER.index(m) if m in METHOD_ORDER else len(METHOD_ORDER), label)
 
 
 # -- rollouts ---------------------------------------------------------------------------------------
@@ -329,7 +162,7 @@ def evaluate_policies(groups: dict[str, list[Run]], eval_seeds: Sequence[int], *
     ev = Evaluations()
     for lab, runs in groups.items():
         for j, r in enumerate(runs):
-            if r.config is None:
+            if r.config is None or not r.has_policy:
                 notes.append(f"{r.name}: not evaluated (an exported metrics file has no model)")
                 continue
             env_cfg = eval_env_config(r, notes)
