@@ -31,10 +31,18 @@ __all__ = [
     "FINAL_WINDOW",
     "Stat",
     "align_rows",
+    "belief_corr_final",
     "convergence_episode",
     "curve_stats",
     "episodes_to_reach",
+    "eval_episodes_to_reach",
+    "eval_returns",
+    "eval_rows_within",
+    "final_actor_return",
+    "final_eval_return",
+    "final_overlap",
     "final_reward",
+    "final_service",
     "fmt_num",
     "fmt_stat",
     "learning_rows",
@@ -44,13 +52,17 @@ __all__ = [
     "performance_profiles",
     "ratio_stats",
     "reach_threshold",
+    "run_convergence_episode",
+    "run_episodes_to_reach",
     "run_final_reward",
+    "run_mean_var",
     "run_metrics",
     "sac_target",
     "score_aggregates",
     "sign_test_p",
     "switch_dip",
     "t_quantile",
+    "wall_s_per_episode",
     "warmstart_scorecard",
 ]
 
@@ -355,35 +367,116 @@ def episodes_to_reach(episodes: Sequence[int] | NDArray[Any],
     return int(ep[hits[0]]) if hits.size else None
 
 
+def _learning(rows: Sequence[dict[str, Any]], column: str) -> NDArray[np.float64]:
+    """``column`` of the learning episodes (`learning_rows`) as floats."""
+    use = learning_rows([str(r["phase"]) for r in rows])
+    return np.asarray([r[column] for r in rows], dtype=np.float64)[use]
+
+
+def final_service(rows: Sequence[dict[str, Any]], window: int = FINAL_WINDOW) -> float | None:
+    """Mean ``service`` (the reward's service term ``N_req``) of the last ``window`` learning
+    episodes: comparable across reward weights and overlap modes, where the reward is not."""
+    return _nanmean(_learning(rows, "service")[-window:])
+
+
+def final_overlap(rows: Sequence[dict[str, Any]], window: int = FINAL_WINDOW) -> float | None:
+    """Mean ``overlap`` (the episode's ``P_overlap``) of the last ``window`` learning episodes."""
+    return _nanmean(_learning(rows, "overlap")[-window:])
+
+
+def run_convergence_episode(rows: Sequence[dict[str, Any]], window: int = FINAL_WINDOW) -> int:
+    """`convergence_episode` of a run's metrics rows."""
+    return convergence_episode([int(r["episode"]) for r in rows], [float(r["reward"]) for r in rows],
+                               [str(r["phase"]) for r in rows], window=window)
+
+
+def run_episodes_to_reach(rows: Sequence[dict[str, Any]], target: float) -> int | None:
+    """`episodes_to_reach` of a run's metrics rows: the first learning episode (its number,
+    Phase 1 counted) whose reward is at least ``target``; None if none is."""
+    return episodes_to_reach([int(r["episode"]) for r in rows], [float(r["reward"]) for r in rows],
+                             target, [str(r["phase"]) for r in rows])
+
+
+def run_mean_var(rows: Sequence[dict[str, Any]]) -> float | None:
+    """Mean ``mean_var`` over all episodes of a run (both phases)."""
+    return _nanmean([r["mean_var"] for r in rows])
+
+
+def belief_corr_final(rows: Sequence[dict[str, Any]], window: int = FINAL_WINDOW) -> float | None:
+    """Mean ``belief_corr`` over the same final window of learning episodes as the reward."""
+    return _nanmean(_learning(rows, "belief_corr")[-window:])
+
+
+def wall_s_per_episode(rows: Sequence[dict[str, Any]]) -> float | None:
+    """Mean ``wall_s`` over all episodes of a run."""
+    return _nanmean([r["wall_s"] for r in rows])
+
+
 def run_metrics(rows: Sequence[dict[str, Any]], sac_target: float | None = None,
                 window: int = FINAL_WINDOW) -> dict[str, float | int | None]:
     """The per-run training metrics of one metrics CSV (rows of `hbrl.io.read_metrics`):
-    ``final_reward``, ``final_service`` and ``final_overlap`` (the episode sums of the reward's
-    service and overlap terms, same window), ``convergence_episode``, ``episodes_to_sac_final``
-    (when ``sac_target`` is given), ``mean_var`` (mean of ``mean_var`` over all episodes),
-    ``belief_corr_final`` (mean ``belief_corr`` over the same final window as the reward) and
-    ``wall_s_per_episode`` (mean ``wall_s``). NaN entries (not recorded) are left out of these
-    means; None if all are NaN."""
-    ep = [int(r["episode"]) for r in rows]
-    rew = [float(r["reward"]) for r in rows]
-    ph = [str(r["phase"]) for r in rows]
-    use = learning_rows(ph)
-    learn_corr = np.asarray([r["belief_corr"] for r in rows], dtype=np.float64)[use]
+    ``final_reward`` (`run_final_reward`), `final_service` and `final_overlap` (the episode
+    sums of the reward's service and overlap terms, same window), ``convergence_episode``,
+    ``episodes_to_sac_final`` (when ``sac_target`` is given), ``mean_var``, `belief_corr_final`,
+    `wall_s_per_episode` and `switch_dip`. NaN entries (not recorded) are left out of these
+    means; None if all are NaN. `hbrl.metric_registry` names the same functions, one per
+    metric."""
     out: dict[str, float | int | None] = {
-        "final_reward": final_reward(np.asarray(rew)[use], window),
-        # the reward's terms over the same window: service N_req is comparable across reward
-        # weights and overlap modes, where the reward itself is not
-        "final_service": _nanmean(np.asarray([r["service"] for r in rows], float)[use][-window:]),
-        "final_overlap": _nanmean(np.asarray([r["overlap"] for r in rows], float)[use][-window:]),
-        "convergence_episode": convergence_episode(ep, rew, ph, window=window),
-        "mean_var": _nanmean([r["mean_var"] for r in rows]),
-        "belief_corr_final": _nanmean(learn_corr[-window:]),
-        "wall_s_per_episode": _nanmean([r["wall_s"] for r in rows]),
+        "final_reward": run_final_reward(rows, window),
+        "final_service": final_service(rows, window),
+        "final_overlap": final_overlap(rows, window),
+        "convergence_episode": run_convergence_episode(rows, window),
+        "mean_var": run_mean_var(rows),
+        "belief_corr_final": belief_corr_final(rows, window),
+        "wall_s_per_episode": wall_s_per_episode(rows),
         "switch_dip": switch_dip(rows),
     }
     if sac_target is not None:
-        out["episodes_to_sac_final"] = episodes_to_reach(ep, rew, sac_target, ph)
+        out["episodes_to_sac_final"] = run_episodes_to_reach(rows, sac_target)
     return out
+
+
+# -- per run, from its evaluation rows (the evaluation during training, `hbrl.train_eval`) ----------
+
+def final_eval_return(eval_rows: Sequence[dict[str, Any]]) -> float | None:
+    """A run's final evaluation return: `hbrl.train_eval.final_eval_return` (the mean ``reward``
+    of the rows with the largest ``episode``, policy ``actor+planner`` where present, else
+    ``actor``, else ``planner``); None without rows."""
+    if not eval_rows:
+        return None
+    from hbrl.train_eval import final_eval_return as final
+
+    return final(eval_rows)
+
+
+def final_actor_return(eval_rows: Sequence[dict[str, Any]]) -> float | None:
+    """The same for the actor alone: `final_eval_return` of the ``actor`` rows, or of the
+    ``planner`` rows of a run that has no actor (a planner-only run); None without rows."""
+    actor = [r for r in eval_rows if r["policy"] == "actor"]
+    return final_eval_return(actor or [r for r in eval_rows if r["policy"] == "planner"])
+
+
+def eval_returns(eval_rows: Sequence[dict[str, Any]]) -> list[tuple[int, float]]:
+    """``(episode, return)`` of every evaluation point in episode order, the return chosen as
+    `final_eval_return` chooses it (``actor+planner`` where present, else ``actor``, else
+    ``planner``)."""
+    at: dict[int, list[dict[str, Any]]] = {}
+    for r in eval_rows:
+        at.setdefault(int(r["episode"]), []).append(r)
+    out = []
+    for episode in sorted(at):
+        value = final_eval_return(at[episode])
+        if value is not None:
+            out.append((episode, value))
+    return out
+
+
+def eval_episodes_to_reach(eval_rows: Sequence[dict[str, Any]], target: float,
+                           fraction: float = CONVERGENCE_FRACTION) -> int | None:
+    """The first evaluation point (its ``episode``: the episodes completed, Phase 1 counted) whose
+    return (`eval_returns`) is at least ``reach_threshold(target, fraction)``; None if none is."""
+    threshold = reach_threshold(target, fraction)
+    return next((ep for ep, value in eval_returns(eval_rows) if value >= threshold), None)
 
 
 def switch_dip(rows: Sequence[dict[str, Any]], first: int = SWITCH_EPISODES) -> float | None:
@@ -443,11 +536,11 @@ def warmstart_scorecard(warm: Mapping[int, Sequence[dict[str, Any]]],
     return out
 
 
-def run_final_reward(rows: Sequence[dict[str, Any]]) -> float:
+def run_final_reward(rows: Sequence[dict[str, Any]], window: int = FINAL_WINDOW) -> float:
     """A run's final reward from its metrics rows: `final_reward` of its learning episodes
     (`learning_rows`: the Phase-2 ones, or all of a planner-only run)."""
     use = learning_rows([str(r["phase"]) for r in rows])
-    return final_reward(np.asarray([float(r["reward"]) for r in rows])[use])
+    return final_reward(np.asarray([float(r["reward"]) for r in rows])[use], window)
 
 
 def _nanmean(values: Any) -> float | None:
@@ -490,6 +583,14 @@ def align_rows(a: Sequence[dict[str, Any]], b: Sequence[dict[str, Any]],
         return list(a[:n]), list(b[:n])
     m = min(n_sac_episodes(a), n_sac_episodes(b))
     return _first_learning(a, m), _first_learning(b, m)
+
+
+def eval_rows_within(eval_rows: Sequence[dict[str, Any]], rows: Sequence[dict[str, Any]]
+                     ) -> list[dict[str, Any]]:
+    """The evaluation rows made within the episodes of ``rows`` (a run's metrics rows, possibly
+    cut by `align_rows`): those whose ``episode`` is at most the last episode kept."""
+    last = max((int(r["episode"]) for r in rows), default=0)
+    return [r for r in eval_rows if int(r["episode"]) <= last]
 
 
 def _first_learning(rows: Sequence[dict[str, Any]], m: int) -> list[dict[str, Any]]:
