@@ -415,8 +415,7 @@ def export_policy(
     out_path: Annotated[Path | None, typer.Option(
         "--out", help="File to write (default: policy.onnx or policy.pt).")] = None,
 ) -> None:
-    """Export a run's deterministic actor: observation in, action in [-1, 1] out (x d_max metres
-    per step and axis), with the observation layout and the scaling in the file's metadata."""
+    """Export a run's deterministic actor (observation in, action in [-1, 1] out) to ONNX or TorchScript."""
     with _errors():
         from hbrl.deploy import FORMATS
         from hbrl.deploy import export as run_export
@@ -458,8 +457,7 @@ def rollout_cmd(
     config: ConfigOpt = None,
     sets: SetOpt = None,
 ) -> None:
-    """Fly a trained policy (with its planner where the run has one in the loop) or a planner on
-    chosen episodes; print each episode's metrics, optionally show or animate them."""
+    """Fly a trained policy or a planner on chosen episodes: each episode's metrics, a GIF, a window."""
     with _errors():
         from hbrl import rollout as ro
 

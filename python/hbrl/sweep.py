@@ -45,12 +45,12 @@ import shutil
 import tempfile
 import traceback
 from collections.abc import Callable
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from hbrl.comparison import Baseline, aggregate_rows, paired_rows
 from hbrl.config import Config, ConfigError
 from hbrl.experiment import Experiment, RunSpec, check_baseline, load_experiment, parse_override
 from hbrl.io import (
@@ -63,11 +63,13 @@ from hbrl.io import (
     read_metrics,
 )
 from hbrl.machine import machine_list
-from hbrl.metrics import fmt_stat
+from hbrl.metric_registry import check_metric
+from hbrl.metrics import ALIGNMENTS, fmt_stat
 from hbrl.rundir import RunDir
+from hbrl.runs import Run, load_run
 from hbrl.tables import paired_table, summary_table
 
-__all__ = ["AGG_METRICS", "MANIFEST", "Experiment", "RunSpec", "aggregate", "check_baseline",
+__all__ = ["MANIFEST", "Experiment", "RunSpec", "aggregate", "check_baseline", "check_comparisons",
            "export", "finished_runs", "fmt_stat", "import_exported", "load_experiment", "paired",
            "paired_table",
            "parse_override", "run_sweep", "summary_table"]
@@ -311,198 +313,73 @@ def run_sweep(
 
 # -- aggregation --------------------------------------------------------------------------------
 
-AGG_METRICS = ("final_reward", "normalized_final_reward", "final_service", "final_overlap",
-               "convergence_episode", "episodes_to_sac_final", "mean_var", "belief_corr_final",
-               "wall_s_per_episode", "switch_dip")
 #: The file in the sweep folder that caches the random and oracle planners' references.
 REFERENCES = "references.json"
-
-
-@dataclass
-class Finished:
-    """A finished run of a sweep: its spec, grid-point key and metrics rows."""
-
-    spec: RunSpec
-    key: str
-    rows: list[dict[str, Any]]
-    reference: dict[str, float] | None = None  #: ``{"random", "oracle"}`` mean returns
 
 
 def _key(point: dict[str, Any]) -> str:
     return json.dumps(point, sort_keys=True)
 
 
-def finished_runs(exp: Experiment, out: Path, reference_episodes: int = 0
-                  ) -> list[Finished]:
-    """The complete runs of ``exp`` in ``out/runs``, with their metrics rows; with
-    ``reference_episodes`` also each run's random and oracle references for the normalised score
+def finished_runs(exp: Experiment, out: Path, reference_episodes: int = 0) -> list[Run]:
+    """The complete runs of ``exp`` in ``out/runs`` as run records (`hbrl.runs.load_run`, each
+    at its grid point of ``exp``), in the experiment's order; with ``reference_episodes`` also
+    each run's random and oracle references for the normalised score
     (`hbrl.evaluation.reference_rewards`: once per env config and seed, cached in
     ``out/references.json``)."""
     root = out / "runs"
-    done = [Finished(s, _key(s.overrides), RunDir(root / s.name).read_metrics())
-            for s in exp.runs() if RunDir(root / s.name).status() == "complete"]
+    done = [load_run(root / s.name, point=s.overrides) for s in exp.runs()
+            if RunDir(root / s.name).status() == "complete"]
     if reference_episodes and done:
-        from hbrl.evaluation import Run, reference_rewards
+        from hbrl.evaluation import reference_rewards
 
-        runs = [Run(root / f.spec.name, f.spec.method, f.spec.seed, "complete", 0, 0,
-                    f.spec.config, []) for f in done]
-        refs = reference_rewards(runs, out / REFERENCES, reference_episodes)
-        for f, r in zip(done, runs, strict=True):
-            f.reference = refs.get(r.path)
+        refs = reference_rewards(done, out / REFERENCES, reference_episodes)
+        for r in done:
+            r.reference = refs.get(r.path)
     return done
-
-
-def _metrics(rows: list[dict[str, Any]], target: float | None,
-             reference: dict[str, float] | None) -> dict[str, Any]:
-    from hbrl.metrics import normalized_score, run_metrics
-
-    m: dict[str, Any] = dict(run_metrics(rows, target))
-    if reference is not None:
-        m["normalized_final_reward"] = normalized_score(m["final_reward"], reference["random"],
-                                                        reference["oracle"])
-    return m
-
-
-def _sac_finals(done: list[Finished]) -> dict[str, dict[int, float]]:
-    """Pure SAC's final reward per grid point and seed."""
-    from hbrl.metrics import run_final_reward
-
-    out: dict[str, dict[int, float]] = {}
-    for f in done:
-        if f.spec.method == "sac":
-            out.setdefault(f.key, {})[f.spec.seed] = run_final_reward(f.rows)
-    return out
 
 
 def aggregate(exp: Experiment, out: Path, *, reference_episodes: int = 0
               ) -> list[dict[str, Any]]:
-    """Per (method, grid point): mean and 95% CI over seeds of the paper's metrics, from the
-    finished runs' metrics. ``episodes_to_sac_final`` is paired: each run's target is the pure-SAC
-    final reward of the same grid point and seed (the mean over SAC's seeds where that seed is
-    missing). With ``reference_episodes``, ``normalized_final_reward`` too, with its rliable IQM
-    and stratified-bootstrap interval (``normalized_final_reward_iqm``, ``..._iqm_low``,
-    ``..._iqm_high``). Also writes ``out/summary.csv`` atomically."""
-    from hbrl.metrics import mean_ci, sac_target, score_aggregates
-
-    done = finished_runs(exp, out, reference_episodes)
-    finals = _sac_finals(done)
-    points = {f.key: f.spec.overrides for f in done}
-    table = []
-    for key in points:
-        per_method: dict[str, list[dict[str, Any]]] = {}
-        for f in done:
-            if f.key == key:
-                target, _kind = sac_target(finals.get(key, {}), f.spec.seed)
-                per_method.setdefault(f.spec.method, []).append(
-                    _metrics(f.rows, target, f.reference))
-        scores = {m: [p.get("normalized_final_reward") for p in per]
-                  for m, per in per_method.items()}
-        iqm = score_aggregates(scores) if any(v is not None for vs in scores.values()
-                                              for v in vs) else {}
-        for method in exp.methods:
-            per = per_method.get(method)
-            if not per:
-                continue
-            row: dict[str, Any] = {"method": method, **points[key], "seeds": len(per)}
-            for m in AGG_METRICS:
-                stat = mean_ci([p.get(m) for p in per])
-                row[m] = stat.mean
-                row[f"{m}_ci95"] = stat.ci
-            if method in iqm:
-                row.update({f"normalized_final_reward_{k}": iqm[method][k]
-                            for k in ("iqm", "iqm_low", "iqm_high")})
-            table.append(row)
+    """Per (method, grid point): mean and 95% CI over seeds of the metrics of
+    `hbrl.metric_registry.SUMMARY`, from the finished runs (`hbrl.comparison.aggregate_rows`).
+    ``episodes_to_sac_final`` is paired: each run's target is the pure-SAC final reward of the
+    same grid point and seed (the mean over SAC's seeds where that seed is missing). With
+    ``reference_episodes``, ``normalized_final_reward`` too, with its rliable IQM and
+    stratified-bootstrap interval. Also writes ``out/summary.csv`` atomically."""
+    table = aggregate_rows(finished_runs(exp, out, reference_episodes), exp.methods)
     if table:
         write_rows(out / "summary.csv", table)
     return table
 
 
-def _pairs(exp: Experiment, points: dict[str, dict[str, Any]], baseline: str,
-           axis: str | None, axis_value: Any) -> list[tuple[str, str, str, str]]:
-    """``(point key, method, baseline point key, baseline method)`` of every comparison."""
-    out = []
-    for key, point in points.items():
-        if axis is None:
-            out += [(key, m, key, baseline) for m in exp.methods if m != baseline]
-        elif point[axis] != axis_value:
-            base_key = _key({**point, axis: axis_value})
-            out += [(key, m, base_key, m) for m in exp.methods]
-    return out
-
-
 def paired(exp: Experiment, out: Path, baseline: str, metric: str = "final_reward", *,
            align: str = "total", reference_episodes: int = 0) -> list[dict[str, Any]]:
-    """Paired comparisons on ``metric`` (same seed = same scenario, hotspot draws and noise).
-
-    ``baseline`` is either a method (``"sac"``): every other method against it at each grid
-    point; or a grid value (``"env.overlap_penalty=none"``): every other value of that axis
-    against it, for the same method and the same values of the other axes. Before the metric is
-    computed, both runs of a pair are cut to equal total (``align="total"``) or equal SAC
-    (``"sac"``) episodes (`hbrl.metrics.align_rows`; the pure-SAC target of
-    ``episodes_to_sac_final`` is cut the same way). Each row has the per-seed differences' mean,
-    95% CI, the difference in % of the baseline mean and the minimum detectable effect at 80%
-    power, ``(t_0.975 + t_0.8) * sd / sqrt(n)`` (`hbrl.metrics.paired_stats`), the per-seed log
-    ratio's back-transformed mean and interval with the wins and the sign test
-    (`hbrl.metrics.ratio_stats`), and for ``normalized_final_reward`` rliable's probability of
-    improvement over the baseline (``poi``, ``poi_low``, ``poi_high``)."""
-    from hbrl.metrics import ALIGNMENTS, paired_stats, ratio_stats
-
-    if align not in ALIGNMENTS:
-        raise ConfigError(f"--align {align}: expected one of {', '.join(ALIGNMENTS)}")
-    axis, axis_value = check_baseline(exp, baseline)
+    """The rows of ``paired.csv`` for one ``baseline`` and ``metric``
+    (`hbrl.comparison.paired_rows` over the finished runs, seed by seed in the experiment's
+    order). ``baseline`` is a method (``"sac"``: every other method against it at each grid
+    point) or a grid value (``"env.overlap_penalty=none"``: every other value of that axis
+    against it, for the same method and the same values of the other axes); both runs of a pair
+    are cut to equal total (``align="total"``) or equal SAC (``"sac"``) episodes first. The
+    options are checked first (`check_comparisons`)."""
+    axis, value = check_comparisons(exp, [baseline], [metric], align)[baseline]
     done = finished_runs(exp, out, reference_episodes if metric == "normalized_final_reward"
                          else 0)
-    by = {(f.key, f.spec.method, f.spec.seed): f for f in done}
-    points = {f.key: f.spec.overrides for f in done}
-    rows = []
-    for key, method, base_key, base_method in _pairs(exp, points, baseline, axis, axis_value):
-        a, b = [], []
-        for seed in exp.seeds:
-            fa, fb = by.get((key, method, seed)), by.get((base_key, base_method, seed))
-            if fa is None or fb is None:
-                continue
-            va, vb = _aligned_values(fa, fb, by, metric, align, done)
-            if va is not None and vb is not None:
-                a.append(va)
-                b.append(vb)
-        if a:
-            row = {"method": method, "baseline": baseline, "metric": metric, "align": align,
-                   **points[key], **paired_stats([x - y for x, y in zip(a, b, strict=True)], b),
-                   **ratio_stats(a, b)}
-            if metric == "normalized_final_reward":
-                row.update(_poi(a, b))
-            rows.append(row)
-    return rows
+    base = Baseline(baseline, method=baseline if axis is None else None, axis=axis, value=value)
+    return paired_rows(done, base, metric, align, seeds=exp.seeds)
 
 
-def _aligned_values(fa: Finished, fb: Finished, by: dict[tuple[str, str, int], Finished],
-                    metric: str, align: str, done: list[Finished]
-                    ) -> tuple[float | None, float | None]:
-    """``metric`` of two runs cut to a common length; each run's pure-SAC target is the SAC run
-    of its own grid point and seed cut the same way (else SAC's mean at that point)."""
-    from hbrl.metrics import align_rows, final_reward, learning_rows, sac_target
-
-    ra, rb = align_rows(fa.rows, fb.rows, align)  # type: ignore[arg-type]  # run rows are dicts of floats and strings; align_rows reads the numbers
-    values = []
-    for f, rows in ((fa, ra), (fb, rb)):
-        sac = by.get((f.key, "sac", f.spec.seed))
-        if sac is not None:
-            srows = align_rows(rows, sac.rows, align)[1]  # type: ignore[arg-type]  # run rows are dicts of floats and strings; align_rows reads the numbers
-            use = learning_rows([r["phase"] for r in srows])
-            target: float | None = final_reward([r["reward"] for r, u in zip(srows, use,
-                                                                             strict=True) if u])
-        else:
-            target = sac_target(_sac_finals(done).get(f.key, {}), f.spec.seed)[0]
-        v = _metrics(rows, target, f.reference).get(metric)
-        values.append(None if v is None or not math.isfinite(float(v)) else float(v))
-    return values[0], values[1]
-
-
-def _poi(a: list[float], b: list[float]) -> dict[str, float]:
-    from hbrl.metrics import score_aggregates
-
-    agg = score_aggregates({"method": a, "baseline": b}, "baseline")["method"]
-    return {k: agg[k] for k in ("poi", "poi_low", "poi_high") if k in agg}
+def check_comparisons(exp: Experiment, baselines: list[str], metrics: list[str], align: str
+                      ) -> dict[str, tuple[str | None, Any]]:
+    """The one check of the comparisons' options, before anything runs: each of ``metrics`` a
+    metric of `hbrl.metric_registry.COMPARABLE`, ``align`` one of `hbrl.metrics.ALIGNMENTS`,
+    each of ``baselines`` a method or a grid value of ``exp`` (`hbrl.experiment.check_baseline`,
+    whose result it returns per baseline). Each is a `ConfigError` naming the option."""
+    for metric in metrics:
+        check_metric(metric)
+    if align not in ALIGNMENTS:
+        raise ConfigError(f"--align {align}: expected one of {', '.join(ALIGNMENTS)}")
+    return {b: check_baseline(exp, b) for b in baselines}
 
 
 def write_rows(path: Path, rows: list[dict[str, Any]]) -> None:
