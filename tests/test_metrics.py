@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 from rich.console import Console
 
-from hbrl.io import read_metrics, write_metrics
+from hbrl.io import read_metrics, write_eval, write_metrics
 from hbrl.metrics import (
     align_rows,
     fmt_num,
@@ -112,6 +112,82 @@ def test_align_rows_total_and_sac() -> None:
         align_rows(hbrl, sac, "episodes")  # type: ignore[arg-type]
 
 
+# -- metrics of the evaluation during training (eval.csv) ------------------------------------------
+
+def _eval(points: dict[int, dict[str, list[float]]]) -> list[dict[str, Any]]:
+    """Evaluation rows: ``{episode: {policy: [reward of scenario 0, 1, ...]}}``."""
+    return [{"episode": ep, "policy": policy, "scenario": j, "reward": r}
+            for ep, by in points.items() for policy, rewards in by.items()
+            for j, r in enumerate(rewards)]
+
+
+def test_final_eval_and_actor_returns_by_hand() -> None:
+    from hbrl.metrics import (
+        eval_episodes_to_reach,
+        eval_returns,
+        final_actor_return,
+        final_eval_return,
+    )
+
+    rows = _eval({10: {"planner": [100.0, 200.0]},
+                  20: {"actor": [50.0, 70.0], "actor+planner": [80.0, 100.0]}})
+    assert final_eval_return(rows) == pytest.approx(90.0)  # actor+planner at the last point
+    assert final_actor_return(rows) == pytest.approx(60.0)  # the actor alone there
+    assert final_eval_return([r for r in rows if r["policy"] != "actor+planner"]) == 60.0
+    planner_only = _eval({10: {"planner": [100.0, 200.0]}, 20: {"planner": [300.0, 500.0]}})
+    assert final_eval_return(planner_only) == final_actor_return(planner_only) == 400.0
+    assert final_eval_return([]) is None and final_actor_return([]) is None
+    # the curve: the preferred policy at each point
+    assert eval_returns(rows) == [(10, 150.0), (20, 90.0)]
+    assert eval_episodes_to_reach(rows, 100.0) == 10  # 150 >= 95 already at episode 10
+    assert eval_episodes_to_reach(rows, 94.0) == 10
+    assert eval_episodes_to_reach(rows, 200.0) is None  # 190 is never reached
+    assert eval_episodes_to_reach(rows, 160.0) is None  # 152 neither (150 at 10, 90 at 20)
+    # a negative target: 95% of it lies 5% of |target| below it
+    neg = _eval({5: {"actor": [-120.0]}, 10: {"actor": [-104.0]}})
+    assert eval_episodes_to_reach(neg, -100.0) == 10  # -104 >= -105; -120 is not
+
+
+def test_registry_lists_each_metric_once_with_its_source() -> None:
+    from hbrl.config import ConfigError
+    from hbrl.metric_registry import COMPARABLE, METRICS, SUMMARY, Targets, check_metric
+    from hbrl.runs import Run
+
+    assert list(METRICS)[:10] == ["final_reward", "normalized_final_reward", "final_service",
+                                  "final_overlap", "convergence_episode", "episodes_to_sac_final",
+                                  "mean_var", "belief_corr_final", "wall_s_per_episode",
+                                  "switch_dip"]
+    assert "eval_episodes_to_baseline_final" in COMPARABLE  # paired only ...
+    assert "eval_episodes_to_baseline_final" not in SUMMARY  # ... not a run alone
+    assert "eval_reward" in METRICS and "eval_reward" not in COMPARABLE  # hbrl evaluate's own
+    with pytest.raises(ConfigError, match=r"--metric reward: unknown metric \(choose from "
+                                          r"final_reward, normalized_final_reward, "):
+        check_metric("reward")
+    rows = [{"episode": k + 1, "phase": "train", "reward": float(r), "service": 1.0,
+             "overlap": 0.0, "mean_var": 0.5, "belief_corr": 0.5, "wall_s": 0.1}
+            for k, r in enumerate([10, 20, 30])]
+    run = Run(Path("r"), "sac", 0, "complete", 3, 0, None, rows)
+    m = METRICS["final_eval_return"]
+    assert not m.available(run) and m.value(run) is None  # no evaluation rows: no value
+    run.eval_rows = _eval({3: {"actor": [40.0, 60.0]}})
+    assert m.value(run) == 50.0 and METRICS["final_actor_return"].value(run) == 50.0
+    to_sac = METRICS["episodes_to_sac_final"]
+    assert to_sac.value(run) is None and to_sac.value(run, Targets(sac_final=19.0)) == 2
+    base = METRICS["eval_episodes_to_baseline_final"]
+    assert base.value(run, Targets(baseline_eval=60.0)) is None  # 50 < 57
+    assert base.value(run, Targets(baseline_eval=52.0)) == 3  # 50 >= 49.4
+
+
+def test_canonical_grid_values() -> None:
+    from hbrl.comparison import canonical, point_key, same_value
+
+    assert canonical(2) == canonical("2") == canonical("2.0") == canonical(2.0) == "2.0"
+    assert canonical(True) == canonical("True") == canonical("true") == "true"
+    assert canonical('"auto"') == canonical("auto") == "auto"
+    assert not same_value("0.4", "0.8") and same_value("-0.5", -0.5)
+    assert point_key({"env.N": 2, "env.L": "1"}) == (("env.L", "1.0"), ("env.N", "2.0"))
+
+
 # -- rliable aggregates ---------------------------------------------------------------------------
 
 def test_score_aggregates_iqm_poi_and_reproducible() -> None:
@@ -140,6 +216,16 @@ REWARDS = {
 }
 
 
+#: The evaluation during training of seed 0 (the other seeds have none): SAC at episodes 3 and 6;
+#: HBRL's planner during Phase 1 (episode 2), then actor and actor+planner (episodes 4 and 6)
+EVALS = {
+    ("sac", 0): {3: {"actor": [40.0, 60.0]}, 6: {"actor": [90.0, 110.0]}},
+    ("hbrl", 0): {2: {"planner": [70.0, 90.0]},
+                  4: {"actor": [50.0, 50.0], "actor+planner": [94.0, 96.0]},
+                  6: {"actor": [100.0, 100.0], "actor+planner": [120.0, 120.0]}},
+}
+
+
 @pytest.fixture
 def sweep_dir(tmp_path: Path) -> tuple[Any, Path]:
     f = tmp_path / "e.toml"
@@ -159,6 +245,8 @@ def sweep_dir(tmp_path: Path) -> tuple[Any, Path]:
              "reward": float(r), "reward_mean": 0.0, "service": 1.0, "explore": 0.0,
              "overlap": 0.0, "travel": 0.0, "mean_var": 0.5, "belief_corr": 0.5,
              "coverage": 0.5, "wall_s": 0.1} for k, r in enumerate(rewards)])
+        if (s.method, s.seed) in EVALS:
+            write_eval(d / "eval.csv", _eval(EVALS[(s.method, s.seed)]))
     return exp, out
 
 
@@ -172,6 +260,35 @@ def test_aggregate_pairs_episodes_to_sac_final_per_seed(sweep_dir: tuple[Any, Pa
     assert rows["hbrl"]["final_reward"] == pytest.approx((36.5 + 77.5 + 3.0) / 3)
     pe = paired(exp, out, "sac", "episodes_to_sac_final")
     assert pe[0]["diff"] == pytest.approx(((4 - 4) + (5 - 1) + (5 - 1)) / 3)
+
+
+def test_summary_has_the_evaluation_metrics_of_the_runs_that_have_them(
+        sweep_dir: tuple[Any, Path]) -> None:
+    exp, out = sweep_dir
+    rows = {r["method"]: r for r in aggregate(exp, out)}
+    # seed 0 only: HBRL's actor+planner at episode 6 (120) and its actor alone (100)
+    assert rows["hbrl"]["final_eval_return"] == 120.0 and rows["hbrl"]["final_eval_return_ci95"] is None
+    assert rows["hbrl"]["final_actor_return"] == 100.0 and rows["sac"]["final_eval_return"] == 100.0
+    assert "eval_episodes_to_baseline_final" not in rows["hbrl"]  # a paired metric only
+    for f in (out / "runs").glob("*/eval.csv"):
+        f.unlink()
+    assert "final_eval_return" not in aggregate(exp, out)[0]  # no run has evaluation rows
+
+
+def test_eval_episodes_to_baseline_final_pairs_the_baselines_curve(
+        sweep_dir: tuple[Any, Path]) -> None:
+    exp, out = sweep_dir
+    # SAC's final eval return is 100 (episode 6): HBRL's curve 80, 95, 120 at episodes 2, 4 and 6
+    # first reaches 95 at episode 4; SAC's own 50, 100 at 3 and 6 reaches it at 6
+    (row,) = paired(exp, out, "sac", "eval_episodes_to_baseline_final")
+    assert (row["n"], row["diff"], row["baseline_mean"]) == (1, -2.0, 6.0)
+    assert row["ratio_pct"] == pytest.approx(100 * (4 / 6 - 1))
+    # at equal SAC episodes SAC keeps its first 4 episodes, so its evaluation at episode 3 (50):
+    # 95% of it, 47.5, HBRL reaches at episode 2 (its planner), SAC at 3
+    (row,) = paired(exp, out, "sac", "eval_episodes_to_baseline_final", align="sac")
+    assert (row["n"], row["diff"], row["baseline_mean"]) == (1, -1.0, 3.0)
+    (row,) = paired(exp, out, "sac", "final_eval_return", align="sac")
+    assert (row["diff"], row["baseline_mean"]) == (120.0 - 50.0, 50.0)
 
 
 def test_paired_ratio_columns_and_alignment(sweep_dir: tuple[Any, Path]) -> None:
@@ -267,7 +384,9 @@ def test_sweep_tables_fit_80_columns_with_whole_numbers() -> None:
     assert "64,052" in wide and ("64,052" in text or "6.41e4" in text)
     assert "1.28e6" in text or "1,281,046" in text
     assert "more columns in summary.csv" in text  # what did not fit is named
-    for n in _numbers(text) - _numbers(wide):  # a number in the narrow table is a whole one
+    title, body = text.split("\n", 1)  # the title counts the columns left out
+    assert re.search(r"\((\d+) more columns in summary\.csv\)", title)
+    for n in _numbers(body) - _numbers(wide):  # a number in the narrow table is a whole one
         assert re.fullmatch(r"[-+]?\d\.\d\de-?\d+", n), n  # ... or its compact form
     pair = {"method": "hbrl", "baseline": "sac", "metric": "final_reward", "align": "sac",
             "n": 8, "baseline_mean": 124_000.0, "diff": -38_558.2, "diff_ci95": 25_440.1,

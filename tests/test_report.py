@@ -361,9 +361,9 @@ def test_html_renders_in_headless_chromium(report: tuple[Path, dict[str, Any]],
 def test_real_small_sac_run(tmp_path: Path) -> None:
     training = pytest.importorskip("hbrl.training")
     cfg = Config.preset("small").override(
-        {"env": {"backend": BACKEND}, "explore": {"K_w": 2}, "train": {"K": 3}})
+        {"env": {"backend": BACKEND}, "explore": {"K_w": 2}, "train": {"K": 3, "method": "hbrl"}})
     run = tmp_path / "hbrl_1"
-    training.train(cfg, run, method="hbrl", seed=1)
+    training.train(cfg, run, seed=1)
     kw = {"episodes": 1, "seed": 7, "reference_episodes": 0}
     a = evaluate([run], out=tmp_path / "out", **kw)
     b = evaluate([run], **kw)
@@ -459,3 +459,93 @@ def test_planner_only_runs_are_labelled_with_their_planner() -> None:
     assign_labels(grid)
     assert [display_name(r.label) for r in grid] == ["Pure LGCP (ucb)", "Pure LGCP (random)"]
     assert display_name("lgcp [planner=ucb, T=100]") == "Pure LGCP (ucb) [T=100]"
+
+
+def _export(folder: Path, name: str, rewards: list[float], explore: int = 0) -> None:
+    rows = [{"episode": k + 1, "phase": "explore" if k < explore else "train", "reward": r,
+             "reward_mean": r / 50, "service": 1.0, "explore": 1.0, "overlap": 0.0,
+             "travel": 1.0, "mean_var": 0.5, "belief_corr": 0.5, "coverage": 0.5, "wall_s": 0.25}
+            for k, r in enumerate(rewards)]
+    write_metrics(folder / name, rows)
+
+
+def test_report_targets_each_run_at_its_grid_point(tmp_path: Path) -> None:
+    """``episodes_to_sac_final`` of each run is measured against the pure-SAC run of its own
+    grid point and seed (``p_loss=0.4`` against SAC at ``p_loss=0.4``), as the sweep does."""
+    folder = tmp_path / "export"
+    folder.mkdir()
+    for s in (0, 1):
+        _export(folder, f"sac-p_loss=0.0-seed{s}.csv", [10.0, 20.0, 30.0, 40.0])  # final 25
+        _export(folder, f"sac-p_loss=0.4-seed{s}.csv", [5.0, 5.0, 5.0, 5.0])  # final 5
+        _export(folder, f"hbrl-p_loss=0.0-seed{s}.csv", [0.0, 6.0, 26.0, 10.0], explore=1)
+        _export(folder, f"hbrl-p_loss=0.4-seed{s}.csv", [0.0, 6.0, 26.0, 10.0], explore=1)
+    summary = evaluate([folder], episodes=0, reference_episodes=0)
+    runs = {(r["label"], r["seed"]): r["metrics"] for r in summary["runs"]}
+    for s in (0, 1):
+        assert runs[("hbrl [p_loss=0.0]", s)]["sac_target"] == 25.0
+        assert runs[("hbrl [p_loss=0.0]", s)]["episodes_to_sac_final"] == 3  # 26 >= 25
+        assert runs[("hbrl [p_loss=0.4]", s)]["sac_target"] == 5.0
+        assert runs[("hbrl [p_loss=0.4]", s)]["episodes_to_sac_final"] == 2  # 6 >= 5
+        assert runs[("sac [p_loss=0.4]", s)]["episodes_to_sac_final"] == 1
+    groups = {g["label"]: g["metrics"] for g in summary["groups"]}
+    assert groups["hbrl [p_loss=0.4]"]["episodes_to_sac_final"]["mean"] == 2.0
+    assert groups["hbrl [p_loss=0.4]"]["episodes_to_sac_final"]["reached"] == "2/2"
+    assert "final_eval_return" not in groups["hbrl [p_loss=0.4]"]  # no evaluation rows
+
+
+def test_report_pairs_with_the_per_pair_sac_target(tmp_path: Path) -> None:
+    """The report's paired comparison is the sweep's: each run of a pair against the SAC run of
+    its seed cut as the pair is (at equal SAC episodes SAC's first 2 episodes, final 15)."""
+    from hbrl.comparison import group_rows
+    from hbrl.runs import assign_labels, load_runs
+
+    folder = tmp_path / "export"
+    folder.mkdir()
+    _export(folder, "sac-seed0.csv", [10.0, 20.0, 30.0, 40.0])
+    _export(folder, "hbrl-seed0.csv", [0.0, 0.0, 16.0, 26.0], explore=2)
+    runs = load_runs([folder])
+    assign_labels(runs)
+    groups = {"hbrl": [r for r in runs if r.method == "hbrl"],
+              "sac": [r for r in runs if r.method == "sac"]}
+    (total,) = group_rows(groups, "sac", "episodes_to_sac_final", "total")
+    (sac,) = group_rows(groups, "sac", "episodes_to_sac_final", "sac")
+    # total: SAC's final 25 is reached by HBRL at episode 4 and by SAC at 3
+    assert (total["diff"], total["baseline_mean"]) == (1.0, 3.0)
+    # sac: SAC keeps 10, 20 (final 15): HBRL reaches it at episode 3, SAC at 2
+    assert (sac["diff"], sac["baseline_mean"]) == (1.0, 2.0)
+    summary = evaluate([folder], episodes=0, reference_episodes=0, align="sac")
+    assert summary["paired"][0]["baseline_mean"] == pytest.approx(15.0)  # final reward, cut
+
+
+def test_report_shows_the_evaluation_during_training(tmp_path: Path) -> None:
+    """Runs with evaluation rows get ``final_eval_return`` and ``final_actor_return`` in the
+    Training table, and ``eval_episodes_to_baseline_final`` against the baseline group's run of
+    the same seed; the definitions say what they are."""
+    from hbrl.io import write_eval
+
+    folder = tmp_path / "export"
+    folder.mkdir()
+    for s, top in ((0, 100.0), (1, 200.0)):
+        _export(folder, f"sac-seed{s}.csv", [10.0, 20.0, 30.0, 40.0])
+        _export(folder, f"hbrl-seed{s}.csv", [0.0, 0.0, 16.0, 26.0], explore=2)
+        write_eval(folder / f"sac-seed{s}.eval.csv", [
+            {"episode": ep, "policy": "actor", "scenario": 0, "reward": r}
+            for ep, r in ((2, top / 2), (4, top))])
+        write_eval(folder / f"hbrl-seed{s}.eval.csv", [
+            {"episode": ep, "policy": pol, "scenario": 0, "reward": r}
+            for ep, pol, r in ((2, "planner", 0.96 * top), (4, "actor", top / 4),
+                               (4, "actor+planner", 1.5 * top))])
+    out = tmp_path / "report"
+    summary = evaluate([folder], out=out, episodes=0, reference_episodes=0, report=True)
+    runs = {(r["method"], r["seed"]): r["metrics"] for r in summary["runs"]}
+    assert runs[("hbrl", 1)]["final_eval_return"] == 300.0  # actor+planner at episode 4
+    assert runs[("hbrl", 1)]["final_actor_return"] == 50.0
+    # the planner's 96% of SAC's final (episode 2) already reaches 95% of it
+    assert runs[("hbrl", 0)]["eval_episodes_to_baseline_final"] == 2
+    assert runs[("sac", 0)]["eval_episodes_to_baseline_final"] == 4  # SAC's own: 50 then 100
+    md = (out / "report.md").read_text(encoding="utf-8")
+    assert "| final eval | final actor | eval ep. to base |" in md
+    assert "- **eval ep. to base**: first evaluation point" in md
+    hbrl_row = next(line for line in md.splitlines() if line.startswith("| HBRL | 2 | 21.0"))
+    # final eval (150 + 300) / 2, final actor (25 + 50) / 2, both seeds reach SAC's level at 2
+    assert hbrl_row.endswith("| 225.0 ± 953.0 | 37.5 ± 158.8 | 2.0 ± 0.0 [2/2] |")

@@ -185,9 +185,12 @@ def test_cli_sweep_paired_on_a_grid_axis_and_export(tmp_path: Path) -> None:
                         "--align", "sac", "--export", str(dest)], capture_output=True, text=True,
                        timeout=600, env={**os.environ, "COLUMNS": "80"})
     assert r.returncode == 0, r.stderr
-    names = sorted(p.name for p in dest.glob("*.csv"))
+    names = sorted(p.name for p in dest.glob("*.csv") if not p.name.endswith(".eval.csv"))
     assert names == ["lgcp-L=1-seed0.csv", "lgcp-L=1-seed1.csv", "lgcp-L=3-seed0.csv",
                      "lgcp-L=3-seed1.csv", "paired.csv", "summary.csv"]
+    # beside each run's metrics: its evaluation rows (the evaluation during training)
+    assert sorted(p.name for p in dest.glob("*.eval.csv")) == [
+        n.replace(".csv", ".eval.csv") for n in names[:4]]
     assert (dest / "report" / "report.md").is_file()
     assert (dest / "report" / "figures" / "learning_curves.png").stat().st_size > 10_000
     assert (dest / "report" / "figures" / "performance_profile.png").stat().st_size > 10_000

@@ -574,14 +574,7 @@ def sweep(
                                  if methods else None)
         folder = out_dir or Path("sweeps") / exp.name
         metrics = metrics or ["final_reward"]
-        for metric in metrics:
-            if metric not in sw.AGG_METRICS:
-                raise ConfigError(f"--metric {metric}: unknown metric (choose from "
-                                  f"{sw.AGG_METRICS})")
-        for b in baselines or []:  # before any run starts
-            sw.check_baseline(exp, b)
-        if align not in ("total", "sac"):
-            raise ConfigError(f"--align {align}: expected total or sac")
+        sw.check_comparisons(exp, baselines or [], metrics, align)  # before any run starts
         stop_by = sw.parse_deadline(deadline) if deadline is not None else None
         if stop_by is not None and (ray or ray_address):
             raise ConfigError("--deadline: works with the local executor only (not with --ray)")
@@ -694,48 +687,6 @@ def _dry_run_table(name: str, specs: list[Any], folder: Path, workers: int) -> N
     if unknown:
         out.print(f"{unknown} run(s) not estimated: no finished run of their method yet",
                   soft_wrap=True)
-
-
-def _paired_table(rows: list[dict[str, Any]]) -> None:
-    t = Table(title=f"paired {rows[0]['metric']} differences (same seeds): mean ± 95% CI; "
-              "MDE at 80% power")
-    fixed = {"method", "baseline", "metric", "n", "baseline_mean", "diff", "diff_ci95", "rel_pct",
-             "rel_ci95_pct", "mde_pct"}
-    axes = [k for k in dict.fromkeys(k for r in rows for k in r) if k not in fixed
-            and k.split(".", 1)[0] in Config.SECTIONS]
-    for col in ["method", "vs", *axes, "n", "difference", "% of baseline", "MDE %"]:
-        t.add_column(col, justify="left" if col in ("method", "vs") else "right")
-    for r in rows:
-        t.add_row(escape(r["method"]), escape(r["baseline"]), *(escape(str(r.get(a, ""))) for a in axes),
-                  str(r["n"]), _diff_stat(r["diff"], r["diff_ci95"]),
-                  _diff_stat(r["rel_pct"], r["rel_ci95_pct"], pct=True),
-                  "–" if r["mde_pct"] != r["mde_pct"] else f"{r['mde_pct']:.0f}")
-    out.print(t)
-
-
-def _diff_stat(mean: float, ci: float, pct: bool = False) -> str:
-    if mean != mean:
-        return "–"
-    unit = "%" if pct else ""
-    text = f"{mean:+.1f}{unit}" if pct else f"{mean:+.4g}"
-    return text if ci != ci else text + (f" ± {ci:.1f}{unit}" if pct else f" ± {ci:.2g}")
-
-
-def _sweep_table(name: str, rows: list[dict[str, Any]]) -> None:
-    from hbrl.sweep import AGG_METRICS, fmt_stat
-
-    if not rows:
-        out.print("no finished runs to aggregate")
-        return
-    t = Table(title=f"{name}: mean ± 95% CI over seeds")
-    keys = [k for k in rows[0] if k not in AGG_METRICS and not k.endswith("_ci95")]
-    metrics = [m for m in AGG_METRICS if any(r.get(m) is not None for r in rows)]
-    for k in keys + metrics:
-        t.add_column(k, justify="right")
-    for r in rows:
-        t.add_row(*(escape(str(r.get(k))) for k in keys),
-                  *(fmt_stat(r.get(m), r.get(f"{m}_ci95")) for m in metrics))
-    out.print(t)
 
 
 @config_app.command("show")

@@ -23,26 +23,17 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from hbrl.evaluation import (
-    Evaluations,
-    ReportError,
-    Run,
-    assign_labels,
-    evaluate_policies,
-    load_run,
-    load_runs,
-    method_rank,
-    reference_rewards,
-)
+from hbrl.comparison import RunIndex, group_rows, run_values
+from hbrl.evaluation import Evaluations, evaluate_policies, reference_rewards
 from hbrl.figures import DPI, display_name, figures
 from hbrl.io import atomic_write
+from hbrl.metric_registry import METRICS, sac_final
 from hbrl.metrics import (
     ALIGNMENTS,
     CONFIDENCE,
     CONVERGENCE_FRACTION,
     FINAL_WINDOW,
     Stat,
-    align_rows,
     convergence_episode,
     curve_stats,
     episodes_to_reach,
@@ -50,16 +41,13 @@ from hbrl.metrics import (
     fmt_num,
     learning_rows,
     mean_ci,
-    normalized_score,
-    paired_stats,
     performance_profiles,
-    ratio_stats,
     reach_threshold,
     run_metrics,
-    sac_target,
     score_aggregates,
 )
-from hbrl.tables import EVAL_COLUMNS, TRAIN_COLUMNS, fit_table, lead_tables, print_tables, seed_range, tables
+from hbrl.runs import ReportError, Run, assign_labels, load_run, load_runs, method_rank
+from hbrl.tables import fit_table, lead_tables, print_tables, seed_range, tables
 
 if TYPE_CHECKING:
     from rich.console import Console
@@ -76,9 +64,6 @@ def profile_taus(scores: dict[str, list[Any]], n: int = 81) -> tuple[float, ...]
     vals = [float(v) for vs in scores.values() for v in vs if v is not None and math.isfinite(v)]
     lo, hi = min([0.0, *vals]) - 0.05, max([1.0, *vals]) + 0.05
     return tuple(float(t) for t in np.round(np.linspace(lo, hi, n), 4))
-
-
-_METRIC_KEYS = [k for k, _, _ in TRAIN_COLUMNS + EVAL_COLUMNS] + ["pathmi_eval_reward"]
 
 
 def evaluate(runs: Sequence[str | Path], *, out: Path | None = None, episodes: int = 5,
@@ -121,7 +106,6 @@ def evaluate(runs: Sequence[str | Path], *, out: Path | None = None, episodes: i
         raise ReportError(f"baseline: {baseline!r} is not a group (groups: {labels})")
     if baseline is None and "sac" in groups:
         baseline = "sac"
-    per_run = _training_metrics(groups)
     notes = [f"{r.name}: status {r.status!r} (metrics up to episode {r.rows[-1]['episode']} of "
              f"K = {r.K})" for r in loaded if r.status != "complete"]
     eval_seeds = list(range(seed, seed + episodes))
@@ -131,13 +115,13 @@ def evaluate(runs: Sequence[str | Path], *, out: Path | None = None, episodes: i
     if episodes:
         ev = evaluate_policies(groups, eval_seeds, snap_at=snap_at,
                                gif_label=gif_label if report else None, notes=notes)
-        _add_eval_metrics(loaded, per_run, ev)
+        _add_rollouts(loaded, ev)
     if reference_episodes:
-        _add_normalized(loaded, per_run, reference_rewards(loaded, references, reference_episodes),
-                        notes)
+        _add_references(loaded, reference_rewards(loaded, references, reference_episodes), notes)
+    per_run = _run_metrics(groups, baseline)
     summary = _summary(loaded, groups, per_run, ev, eval_seeds, notes)
     summary["baseline"], summary["align"] = baseline, align
-    summary["paired"] = _paired(groups, baseline, align) if baseline else []
+    summary["paired"] = group_rows(groups, baseline, "final_reward", align) if baseline else []
     scores = {lab: [per_run[r.path].get("normalized_final_reward") for r in rs]
               for lab, rs in groups.items()}
     have_scores = any(v is not None for vs in scores.values() for v in vs)
@@ -200,48 +184,43 @@ def _groups(loaded: list[Run]) -> dict[str, list[Run]]:
             for lab in labels}
 
 
-def _sac_finals(groups: dict[str, list[Run]]) -> dict[int, float]:
-    """Pure SAC's final reward per seed: the target of ``episodes_to_sac_final``."""
-    sac = next((lab for lab, rs in groups.items() if rs[0].method == "sac"), None)
-    return {} if sac is None else {
-        r.seed: float(run_metrics(r.rows)["final_reward"]) for r in groups[sac]}  # type: ignore[arg-type]  # run rows are dicts of floats and strings; the metric reads the numbers
-
-
-def _training_metrics(groups: dict[str, list[Run]]) -> dict[Path, dict[str, Any]]:
-    finals = _sac_finals(groups)
+def _run_metrics(groups: dict[str, list[Run]], baseline: str | None
+                 ) -> dict[Path, dict[str, Any]]:
+    """Every run's metrics alone (`hbrl.comparison.run_values`: each run against the pure-SAC
+    final reward of its grid point and seed, and the final evaluation return of the baseline
+    group's run of its seed), with its pure-SAC target and its references."""
+    index = RunIndex(r for rs in groups.values() for r in rs)
+    base = {r.seed: r for r in groups[baseline]} if baseline is not None else {}
     per_run: dict[Path, dict[str, Any]] = {}
     for rs in groups.values():
         for r in rs:
-            target, kind = sac_target(finals, r.seed)
-            m: dict[str, Any] = dict(run_metrics(r.rows, target))
+            m = run_values(r, index, base.get(r.seed))
+            target, kind = index.sac_target(r)
             if target is not None:
                 m["sac_target"], m["sac_target_kind"] = target, kind
+            if r.reference is not None:
+                m["reference_random"], m["reference_oracle"] = (r.reference["random"],
+                                                                r.reference["oracle"])
             per_run[r.path] = m
     return per_run
 
 
-def _add_eval_metrics(loaded: list[Run], per_run: dict[Path, dict[str, Any]],
-                      ev: Evaluations) -> None:
+def _add_rollouts(loaded: list[Run], ev: Evaluations) -> None:
+    """Each evaluated run's rollout means (`Run.rollout`), with PathMI's on the same episodes."""
     for r in loaded:
         if r.path not in ev.runs:
             continue
-        m = per_run[r.path]
-        m.update(ev.runs[r.path].summary())
+        m = ev.runs[r.path].summary()
         base = ev.baseline[ev.baseline_of[r.path]].summary()
-        m["pathmi_eval_reward"] = base["eval_reward"]
-        m["eval_reward_vs_pathmi"] = m["eval_reward"] - base["eval_reward"]
+        r.rollout = {**m, "pathmi_eval_reward": base["eval_reward"],
+                     "eval_reward_vs_pathmi": m["eval_reward"] - base["eval_reward"]}
 
 
-def _add_normalized(loaded: list[Run], per_run: dict[Path, dict[str, Any]],
-                    refs: dict[Path, dict[str, float]], notes: list[str]) -> None:
+def _add_references(loaded: list[Run], refs: dict[Path, dict[str, float]],
+                    notes: list[str]) -> None:
+    """Each run's random and oracle references (`Run.reference`); a note for runs without."""
     for r in loaded:
-        ref = refs.get(r.path)
-        if ref is None:
-            continue
-        m = per_run[r.path]
-        m["reference_random"], m["reference_oracle"] = ref["random"], ref["oracle"]
-        m["normalized_final_reward"] = normalized_score(m["final_reward"], ref["random"],
-                                                        ref["oracle"])
+        r.reference = refs.get(r.path)
     missing = [r for r in loaded if r.path not in refs]
     if missing:
         why = ("an exported metrics file has no config" if all(r.config is None for r in missing)
@@ -249,15 +228,22 @@ def _add_normalized(loaded: list[Run], per_run: dict[Path, dict[str, Any]],
         notes.append(f"no normalised score for {len(missing)} of {len(loaded)} runs ({why})")
 
 
+def _sac_final_reward(groups: dict[str, list[Run]]) -> float | None:
+    """The mean final reward of the first pure-SAC group (None without one)."""
+    sac = next((rs for rs in groups.values() if rs[0].method == "sac"), None)
+    return None if sac is None else float(np.mean([sac_final(r) for r in sac]))
+
+
 def _summary(loaded: list[Run], groups: dict[str, list[Run]], per_run: dict[Path, dict[str, Any]],
              ev: Evaluations, eval_seeds: list[int], notes: list[str]) -> dict[str, Any]:
     summary_groups = []
     for lab, rs in groups.items():
-        stats = {k: mean_ci([per_run[r.path].get(k) for r in rs]).to_dict() for k in _METRIC_KEYS
+        stats = {k: mean_ci([per_run[r.path].get(k) for r in rs]).to_dict() for k in METRICS
                  if any(k in per_run[r.path] for r in rs)}
-        if "episodes_to_sac_final" in stats:
-            reached = sum(per_run[r.path].get("episodes_to_sac_final") is not None for r in rs)
-            stats["episodes_to_sac_final"]["reached"] = f"{reached}/{len(rs)}"
+        for k in stats:
+            if METRICS[k].reached:
+                reached = sum(per_run[r.path].get(k) is not None for r in rs)
+                stats[k]["reached"] = f"{reached}/{len(rs)}"
         summary_groups.append({
             "label": lab, "method": rs[0].method, "name": display_name(lab),
             "seeds": [r.seed for r in rs], "runs": [r.name for r in rs],
@@ -267,12 +253,11 @@ def _summary(loaded: list[Run], groups: dict[str, list[Run]], per_run: dict[Path
     if ev.baseline and not any(g["method"] == "lgcp" for g in summary_groups):
         vals = [b.summary() for b in ev.baseline.values()]
         pathmi_row = {k: mean_ci([v[k] for v in vals]).to_dict() for k in vals[0]}
-    finals = _sac_finals(groups)
     return {
         "hbrl_version": _version(),
         "eval_episodes": len(eval_seeds), "eval_seeds": eval_seeds, "confidence": CONFIDENCE,
         "final_window": FINAL_WINDOW, "convergence_fraction": CONVERGENCE_FRACTION,
-        "sac_final_reward": float(np.mean(list(finals.values()))) if finals else None,
+        "sac_final_reward": _sac_final_reward(groups),
         "groups": summary_groups,
         "pathmi_baseline": pathmi_row,
         "runs": [{"path": r.name, "label": r.label, "method": r.method, "seed": r.seed,
@@ -281,31 +266,6 @@ def _summary(loaded: list[Run], groups: dict[str, list[Run]], per_run: dict[Path
         "notes": notes,
         "figures": [],
     }
-
-
-def _paired(groups: dict[str, list[Run]], baseline: str, align: str,
-            metric: str = "final_reward") -> list[dict[str, Any]]:
-    """Every other group against ``baseline`` on the seeds both have: `paired_stats` and
-    `ratio_stats` of ``metric`` computed on the runs' rows cut by `align_rows`."""
-    base = {r.seed: r for r in groups[baseline]}
-    rows = []
-    for lab, rs in groups.items():
-        if lab == baseline:
-            continue
-        a, b = [], []
-        for r in rs:
-            if r.seed not in base:
-                continue
-            ra, rb = align_rows(r.rows, base[r.seed].rows, align)  # type: ignore[arg-type]  # run rows are dicts of floats and strings; align_rows reads the numbers
-            va, vb = run_metrics(ra)[metric], run_metrics(rb)[metric]
-            if va is not None and vb is not None:
-                a.append(float(va))
-                b.append(float(vb))
-        if a:
-            rows.append({"label": lab, "baseline": baseline, "metric": metric, "align": align,
-                         **paired_stats([x - y for x, y in zip(a, b, strict=True)], b),
-                         **ratio_stats(a, b)})
-    return rows
 
 
 def _version() -> str:
@@ -352,6 +312,26 @@ _DEFINITIONS = (
      "bootstrap interval (rliable); P(improvement): probability that the method's score on a "
      "seed exceeds the baseline's on a seed"),
 )
+#: Definitions of the metrics of the evaluation during training (``eval.csv``): listed when a
+#: group has them.
+_EVAL_DEFINITIONS = (
+    ("final_eval_return", "final eval", "mean return over the evaluation scenarios at the run's "
+     "last evaluation during training, with the policy it deploys: actor+planner where that was "
+     "evaluated, else the actor, else the planner"),
+    ("final_actor_return", "final actor", "the same with the actor alone (the planner for a "
+     "planner-only run)"),
+    ("eval_episodes_to_baseline_final", "eval ep. to base", "first evaluation point (episodes "
+     "completed, Phase 1 counted) at which the run's evaluation return, chosen as for final "
+     "eval, reaches 95% of the baseline run's final eval of the same seed; [k/n]: seeds that "
+     "reach it"),
+)
+
+
+def _definitions(summary: dict[str, Any]) -> list[tuple[str, str]]:
+    """The report's definitions: the tables' columns and statistics, and the metrics of the
+    evaluation during training that a group has."""
+    have = {k for g in summary["groups"] for k in g["metrics"]}
+    return [*_DEFINITIONS, *((head, text) for key, head, text in _EVAL_DEFINITIONS if key in have)]
 
 
 def _markdown(summary: dict[str, Any]) -> str:
@@ -362,7 +342,7 @@ def _markdown(summary: dict[str, Any]) -> str:
         lines += ["| " + " | ".join(r) + " |" for r in rows]
         lines.append("")
     lines += ["## Definitions", ""]
-    lines += [f"- **{k}**: {v}." for k, v in _DEFINITIONS]
+    lines += [f"- **{k}**: {v}." for k, v in _definitions(summary)]
     lines += ["", "## Runs", "", "| run | method | seed | status | episodes | final reward |",
               "|---|---|---:|---|---:|---:|"]
     for r in summary["runs"]:
@@ -415,7 +395,7 @@ def _html(summary: dict[str, Any], files: dict[str, bytes]) -> str:
                          + "".join(f"<td class='n'>{esc(c)}</td>" for c in r[1:]) + "</tr>")
         parts.append("</tbody></table>")
     parts.append("<h2>Definitions</h2><ul class='defs'>")
-    parts += [f"<li><b>{esc(k)}</b>: {esc(v)}.</li>" for k, v in _DEFINITIONS]
+    parts += [f"<li><b>{esc(k)}</b>: {esc(v)}.</li>" for k, v in _definitions(summary)]
     parts.append("</ul><h2>Runs</h2><table><thead><tr><th>run</th><th>method</th><th>seed</th>"
                  "<th>status</th><th>episodes</th><th>final reward</th></tr></thead><tbody>")
     for r in summary["runs"]:

@@ -1,54 +1,47 @@
-"""Tables of an evaluation summary: the paired comparisons (ratio first), the rliable aggregates,
-the training and evaluation tables, as rows of strings for Markdown and HTML (`hbrl.report`) and
-as rich tables that fit the terminal (`fit_table`: every number whole at any width).
+"""Tables of results: an evaluation summary's paired comparisons (ratio first), rliable
+aggregates, training and evaluation tables, as rows of strings for Markdown and HTML
+(`hbrl.report`) and as rich tables that fit the terminal (`fit_table`: every number whole at any
+width); the sweep's summary and paired tables for the console; and the Markdown tables of
+comparisons that the scripts under ``experiments/`` print (`paired_markdown`,
+`per_seed_markdown`, `summary_markdown`).
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import TYPE_CHECKING, Any
 
 from hbrl.config import Config
 from hbrl.methods import PLANNER_LABEL
+from hbrl.metric_registry import METRICS, SUMMARY
 from hbrl.metrics import fmt_num, fmt_stat
 
 if TYPE_CHECKING:
     from rich.console import Console
     from rich.table import Table
 
+    from hbrl.comparison import Comparison
+
 __all__ = ["EVAL_COLUMNS", "TRAIN_COLUMNS", "fit_table", "fmt_compact", "lead_tables",
-           "paired_cells", "paired_table", "print_tables", "seed_range", "summary_table", "tables"]
+           "paired_cells", "paired_markdown", "paired_table", "pct_text", "per_seed_markdown",
+           "print_tables", "ratio_text", "seed_range", "summary_markdown", "summary_table",
+           "tables"]
 
 
-def _fmt_ep(x: float) -> str:
-    return f"{x:.1f}"
-
-
-def _fmt_3(x: float) -> str:
-    return f"{x:.3f}"
-
-
-#: (key, heading, formatter) of the training and the evaluation tables; a formatter of None is
-#: the reward formatter, `fmt_num` (or a compact one in a narrow terminal).
+#: (key, heading, formatter) of the training and the evaluation tables, the metrics of
+#: `hbrl.metric_registry` with that ``table``; a formatter of None is the reward formatter,
+#: `fmt_num` (or a compact one in a narrow terminal).
 Columns = tuple[tuple[str, str, Callable[[float], str] | None], ...]
-TRAIN_COLUMNS: Columns = (
-    ("final_reward", "final reward", None),
-    ("normalized_final_reward", "norm. score", _fmt_3),
-    ("convergence_episode", "conv. ep.", _fmt_ep),
-    ("episodes_to_sac_final", "ep. to SAC", _fmt_ep),
-    ("mean_var", "mean σ²", _fmt_3),
-    ("belief_corr_final", "corr (final)", _fmt_3),
-    ("wall_s_per_episode", "s / episode", _fmt_3),
-)
-EVAL_COLUMNS: Columns = (
-    ("eval_reward", "eval reward", None),
-    ("eval_reward_vs_pathmi", "Δ vs PathMI", None),
-    ("eval_belief_corr", "corr (eval)", _fmt_3),
-    ("eval_mean_var", "mean σ² (eval)", _fmt_3),
-    ("eval_coverage", "coverage", _fmt_3),
-    ("eval_wall_s", "s / episode", _fmt_3),
-)
+
+
+def _columns(table: str) -> Columns:
+    return tuple((m.name, m.heading, None if m.fmt == "reward" else m.formatter())
+                 for m in METRICS.values() if m.table == table)
+
+
+TRAIN_COLUMNS: Columns = _columns("training")
+EVAL_COLUMNS: Columns = _columns("evaluation")
 
 def seed_range(summary: dict[str, Any]) -> str:
     s = summary["eval_seeds"]
@@ -228,29 +221,18 @@ def print_tables(summary: dict[str, Any], console: Console | None) -> None:
 
 # -- console tables -----------------------------------------------------------------------------
 
-#: Heading and number format of each metric in the console table, most important first: a
-#: narrow terminal drops columns from the end (they are all in summary.csv).
-_TABLE_METRICS: tuple[tuple[str, str, str], ...] = (
-    ("final_reward", "final reward", "reward"), ("normalized_final_reward", "norm. score", "3"),
-    ("episodes_to_sac_final", "ep. to SAC", "1"), ("convergence_episode", "conv. ep.", "1"),
-    ("final_service", "final service", "reward"), ("final_overlap", "final overlap", "reward"),
-    ("mean_var", "mean σ²", "3"), ("belief_corr_final", "corr (final)", "3"),
-    ("wall_s_per_episode", "s / episode", "3"), ("switch_dip", "switch dip", "3"),
-)
-
-
 def summary_table(name: str, rows: list[dict[str, Any]], width: int) -> Any:
     """The rich table of `aggregate`'s rows for a terminal ``width`` columns wide: mean ± 95% CI
     per metric, every number whole (`hbrl.tables.fit_table` chooses formats and columns)."""
     axes = [k for k in dict.fromkeys(k for r in rows for k in r)
             if "." in k and k.split(".", 1)[0] in Config.SECTIONS]
-    metrics = [m for m in _TABLE_METRICS if any(r.get(m[0]) is not None for r in rows)]
+    metrics = [METRICS[k] for k in SUMMARY if any(r.get(k) is not None for r in rows)]
 
     def build(reward_fmt: Any) -> tuple[list[str], list[list[str]]]:
-        fmts = {"reward": reward_fmt, "1": lambda x: f"{x:.1f}", "3": lambda x: f"{x:.3f}"}
-        head = ["method", *(a.split(".", 1)[1] for a in axes), "seeds", *(h for _, h, _ in metrics)]
+        head = ["method", *(a.split(".", 1)[1] for a in axes), "seeds", *(m.heading for m in metrics)]
         body = [[str(r["method"]), *(str(r.get(a, "")) for a in axes), str(r["seeds"]),
-                 *(fmt_stat(r.get(k), r.get(f"{k}_ci95"), fmts[f], "\n") for k, _, f in metrics)]
+                 *(fmt_stat(r.get(m.name), r.get(f"{m.name}_ci95"), m.formatter(reward_fmt), "\n")
+                   for m in metrics)]
                 for r in rows]
         return head, body
 
@@ -276,3 +258,88 @@ def paired_table(rows: list[dict[str, Any]], width: int) -> Any:
     return fit_table(f"paired {rows[0]['metric']} (same seeds, {align}): geometric-mean ratio "
                      "[95% CI], wins, sign test; difference ± 95% CI; MDE at 80% power", build,
                      width, keep=3 + len(axes), rest="paired.csv")
+
+
+# -- Markdown tables of comparisons (results folders, ``experiments/``) ---------------------------
+
+#: Row keys that are not grid fields: what, against what, and the statistics.
+_NOT_FIELDS = frozenset({"method", "baseline", "metric", "align", "n", "baseline_mean", "diff",
+                         "diff_ci95", "rel_pct", "rel_ci95_pct", "mde_pct", "ratio_pct",
+                         "ratio_ci_low_pct", "ratio_ci_high_pct", "n_ratio", "n_nonpositive",
+                         "wins", "sign_p", "poi", "poi_low", "poi_high", "mean", "ci95", "median"})
+
+
+def pct_text(x: float) -> str:
+    """A signed percentage to one decimal (``+9.3``), ``–`` when it is not finite."""
+    return "–" if not math.isfinite(x) else f"{x:+.1f}"
+
+
+def ratio_text(row: dict[str, Any]) -> str:
+    """``-34.4% [-48.2, -16.8], wins 0/8, sign p = 0.008`` (+ pairs left out, if any) of a
+    paired row (`hbrl.comparison.paired_rows`)."""
+    n = row["n_ratio"] + row["n_nonpositive"]
+    text = (f"{pct_text(row['ratio_pct'])}% [{pct_text(row['ratio_ci_low_pct'])}, "
+            f"{pct_text(row['ratio_ci_high_pct'])}], wins {row['wins']}/{n}, "
+            f"sign p = {row['sign_p']:.3g}")
+    if row["n_nonpositive"]:
+        text += f" ({row['n_nonpositive']} non-positive pair(s) left out of the ratio)"
+    return text
+
+
+def _row_label(row: dict[str, Any], fields: Sequence[str]) -> str:
+    parts = [f"{f}={row[f]}" for f in fields if f in row]
+    return " ".join([row["method"], *parts])
+
+
+def _fields(rows: Sequence[dict[str, Any]]) -> list[str]:
+    return [k for k in dict.fromkeys(k for r in rows for k in r) if k not in _NOT_FIELDS]
+
+
+def paired_markdown(rows: Sequence[dict[str, Any]]) -> str:
+    """A Markdown table of paired rows: the ratio first, then the difference in % of the
+    baseline's mean with its interval and MDE, and the pairs."""
+    fields = _fields(rows)
+    lines = ["| comparison | vs | geometric-mean ratio [95% CI], wins, sign p | "
+             "difference, % of baseline mean ± CI (MDE) | n |",
+             "| --- | --- | --- | --- | ---: |"]
+    for r in rows:
+        diff = (f"{pct_text(r['rel_pct'])}% ± {abs(r['rel_ci95_pct']):.1f}% "
+                f"(MDE {r['mde_pct']:.0f}%)" if math.isfinite(r["rel_ci95_pct"])
+                else f"{pct_text(r['rel_pct'])}%")
+        lines.append(f"| {_row_label(r, fields)} | {r['baseline']} | {ratio_text(r)} | {diff} "
+                     f"| {r['n']} |")
+    return "\n".join(lines)
+
+
+def per_seed_markdown(comparisons: Sequence[Comparison], baseline: str) -> str:
+    """A Markdown table of comparisons (`hbrl.comparison.compare`), one row per seed: the
+    baseline's value, then each comparison's value and its ratio to the baseline (``x``; "–"
+    when a side is not positive)."""
+    seeds = sorted({s for c in comparisons for s, _, _ in c.pairs})
+    cols = [(" ".join([c.method, *(f"{f}={v}" for f, v in c.point.items())]),
+             {s: (a, b) for s, a, b in c.pairs}) for c in comparisons]
+    head = "| seed | " + baseline + " | " + " | ".join(f"{c} | ratio" for c, _ in cols) + " |"
+    lines = [head, "| ---: " * (2 + 2 * len(cols)) + "|"]
+    for seed in seeds:
+        base = next((v[1] for _, d in cols for k, v in d.items() if k == seed), math.nan)
+        cells = [str(seed), fmt_num(base)]
+        for _, d in cols:
+            if seed in d:
+                a, b = d[seed]
+                cells += [fmt_num(a), f"{a / b:.2f}x" if a > 0 and b > 0 else "–"]
+            else:
+                cells += ["", ""]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def summary_markdown(rows: Sequence[dict[str, Any]]) -> str:
+    """A Markdown table of `hbrl.comparison.summary_rows`: n, mean ± 95% CI and median per run
+    group."""
+    fields = _fields(rows)
+    lines = ["| run group | n | mean ± 95% CI | median |", "| --- | ---: | ---: | ---: |"]
+    for r in rows:
+        med = "–" if r["median"] is None else fmt_num(r["median"])
+        lines.append(f"| {_row_label(r, fields)} | {r['n']} | {fmt_stat(r['mean'], r['ci95'])} "
+                     f"| {med} |")
+    return "\n".join(lines)
