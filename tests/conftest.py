@@ -2,11 +2,8 @@
 
 from __future__ import annotations
 
-import importlib.util
 import os
-import sys
 from pathlib import Path
-from types import ModuleType
 from typing import Any
 
 import numpy as np
@@ -32,17 +29,6 @@ def rewrite_npz(src: Path, dst: Path, **changes: object) -> Path:
             arrays[k] = v  # type: ignore[assignment]
     np.savez(dst, **arrays)  # type: ignore[arg-type]
     return dst
-
-
-def load_script(name: str) -> ModuleType:
-    """The script ``experiments/<name>.py`` imported as the module ``name``."""
-    path = Path(__file__).resolve().parents[1] / "experiments" / f"{name}.py"
-    spec = importlib.util.spec_from_file_location(name, path)
-    assert spec is not None and spec.loader is not None
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[name] = mod
-    spec.loader.exec_module(mod)
-    return mod
 
 
 class Stop:

@@ -1,24 +1,45 @@
-"""experiments/paired_from_raw.py: file names, pairing by seed and grid point, the statistics it
-takes from `hbrl.metrics`, its agreement with the sweep's committed paired.csv, and bad input."""
+"""Comparisons of an exported results folder (`hbrl.runs.load_folder`, `hbrl.comparison`) and
+experiments/paired_from_raw.py over them: file names, pairing by seed and grid point, the
+statistics taken from `hbrl.metrics`, agreement with the sweep's committed paired.csv, and bad
+input."""
 
 from __future__ import annotations
 
 import csv
 import math
+import subprocess
+import sys
 from pathlib import Path
 from typing import Any
 
 import pytest
 
-from conftest import load_script
+from hbrl.comparison import (
+    check_against,
+    compare,
+    paired_rows,
+    parse_baseline,
+    summary_rows,
+)
 from hbrl.io import write_metrics
 from hbrl.metrics import final_reward, paired_stats, ratio_stats
+from hbrl.runs import ReportError, Run, load_folder
+from hbrl.sweep import write_rows
+from hbrl.tables import per_seed_markdown
 
 ROOT = Path(__file__).resolve().parents[1]
 RAW = ROOT / "docs" / "results" / "raw"
+SCRIPT = ROOT / "experiments" / "paired_from_raw.py"
 
 
-pfr = load_script("paired_from_raw")
+def _paired(runs: list[Run], baseline: str, metric: str = "final_reward",
+            align: str = "total") -> list[dict[str, Any]]:
+    return paired_rows(runs, parse_baseline(baseline, runs), metric, align)
+
+
+def _script(*args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, str(SCRIPT), *args], capture_output=True, text=True,
+                          timeout=300)
 
 
 def _rows(rewards: list[float], phase: str = "train") -> list[dict[str, Any]]:
@@ -28,17 +49,6 @@ def _rows(rewards: list[float], phase: str = "train") -> list[dict[str, Any]]:
              "actor_loss": math.nan, "critic_loss": math.nan} for i, r in enumerate(rewards)]
 
 
-def test_parse_name() -> None:
-    assert pfr.parse_name("hbrl-seed3.csv") == ("hbrl", (), 3)
-    assert pfr.parse_name("hbrl_plus-demo_ratio=0.25-seed1000.csv") == (
-        "hbrl_plus", (("demo_ratio", "0.25"),), 1000)
-    # several fields, sorted; a value may hold a minus sign
-    assert pfr.parse_name("lgcp-w2=-0.5-planner=ucb-seed0.csv") == (
-        "lgcp", (("planner", "ucb"), ("w2", "-0.5")), 0)
-    assert pfr.parse_name("summary.csv") is None
-    assert pfr.parse_name("paired.csv") is None
-
-
 def _folder(tmp_path: Path, runs: dict[str, list[float]]) -> Path:
     for name, rewards in runs.items():
         write_metrics(tmp_path / name, _rows(rewards))
@@ -46,14 +56,25 @@ def _folder(tmp_path: Path, runs: dict[str, list[float]]) -> Path:
     return tmp_path
 
 
+def test_file_names_give_method_grid_point_and_seed(tmp_path: Path) -> None:
+    folder = _folder(tmp_path, {"hbrl-seed3.csv": [1.0], "hbrl_plus-demo_ratio=0.25-seed1000.csv":
+                                [1.0], "lgcp-w2=-0.5-planner=ucb-seed0.csv": [1.0]})
+    (folder / "paired.csv").write_text("method\nx\n")
+    got = [(r.method, r.point, r.seed) for r in load_folder(folder)]
+    # file-name order; several fields are sorted; a value may hold a minus sign
+    assert got == [("hbrl", {}, 3), ("hbrl_plus", {"demo_ratio": "0.25"}, 1000),
+                   ("lgcp", {"planner": "ucb", "w2": "-0.5"}, 0)]
+    assert list(got[2][1]) == ["planner", "w2"]
+
+
 def test_method_baseline_pairs_by_seed(tmp_path: Path) -> None:
-    # seed 2 of "a" has no baseline run: it is left out; pairs have equal lengths (K)
-    runs = {"a-seed0.csv": [1.0] * 5 + [30.0] * 20, "a-seed1.csv": [50.0] * 30,
-            "a-seed2.csv": [9.0] * 20, "sac-seed0.csv": [20.0] * 25,
+    # seed 2 of hbrl has no baseline run: it is left out; pairs have equal lengths (K)
+    runs = {"hbrl-seed0.csv": [1.0] * 5 + [30.0] * 20, "hbrl-seed1.csv": [50.0] * 30,
+            "hbrl-seed2.csv": [9.0] * 20, "sac-seed0.csv": [20.0] * 25,
             "sac-seed1.csv": [10.0] * 10 + [40.0] * 20}
-    rows = pfr.paired_rows(pfr.load_runs(_folder(tmp_path, runs)), "sac")
-    assert len(rows) == 1 and rows[0]["method"] == "a" and rows[0]["n"] == 2
-    a = [final_reward(runs["a-seed0.csv"]), final_reward(runs["a-seed1.csv"])]
+    rows = _paired(load_folder(_folder(tmp_path, runs)), "sac")
+    assert len(rows) == 1 and rows[0]["method"] == "hbrl" and rows[0]["n"] == 2
+    a = [final_reward(runs["hbrl-seed0.csv"]), final_reward(runs["hbrl-seed1.csv"])]
     b = [final_reward(runs["sac-seed0.csv"]), final_reward(runs["sac-seed1.csv"])]
     assert a == [30.0, 50.0] and b == [20.0, 40.0]
     want = {**paired_stats([x - y for x, y in zip(a, b, strict=True)], b), **ratio_stats(a, b)}
@@ -65,16 +86,17 @@ def test_method_baseline_pairs_by_seed(tmp_path: Path) -> None:
 def test_per_seed_table_lists_each_pair(tmp_path: Path) -> None:
     """--per-seed: one row per seed with the baseline's value, each method's and its ratio; a
     seed a method lacks is left blank, a non-positive side has no ratio."""
-    runs = {"a-seed0.csv": [30.0] * 20, "a-seed1.csv": [50.0] * 20, "b-seed0.csv": [-5.0] * 20,
-            "sac-seed0.csv": [20.0] * 20, "sac-seed1.csv": [40.0] * 20}
-    loaded = pfr.load_runs(_folder(tmp_path, runs))
-    pairs = pfr.seed_pairs(loaded, "sac")
-    assert [(m, per) for m, _, per in pairs] == [("a", [(0, 30.0, 20.0), (1, 50.0, 40.0)]),
-                                                  ("b", [(0, -5.0, 20.0)])]
-    lines = pfr.per_seed_markdown(pairs, "sac").splitlines()
-    assert lines[0] == "| seed | sac | a | ratio | b | ratio |"
-    assert lines[2] == "| 0 | 20.0 | 30.0 | 1.50x | -5.000 | – |"
-    assert lines[3] == "| 1 | 40.0 | 50.0 | 1.25x |  |  |"
+    runs = {"hbrl-seed0.csv": [30.0] * 20, "hbrl-seed1.csv": [50.0] * 20,
+            "bc-seed0.csv": [-5.0] * 20, "sac-seed0.csv": [20.0] * 20, "sac-seed1.csv": [40.0] * 20}
+    loaded = load_folder(_folder(tmp_path, runs))
+    pairs = compare(loaded, parse_baseline("sac", loaded))
+    # file-name order: bc before hbrl
+    assert [(c.method, c.pairs) for c in pairs] == [("bc", [(0, -5.0, 20.0)]),
+                                                     ("hbrl", [(0, 30.0, 20.0), (1, 50.0, 40.0)])]
+    lines = per_seed_markdown(pairs, "sac").splitlines()
+    assert lines[0] == "| seed | sac | bc | ratio | hbrl | ratio |"
+    assert lines[2] == "| 0 | 20.0 | -5.000 | – | 30.0 | 1.50x |"
+    assert lines[3] == "| 1 | 40.0 |  |  | 50.0 | 1.25x |"
     assert len(lines) == 4
 
 
@@ -86,7 +108,7 @@ def test_grid_baseline_same_method_and_other_fields(tmp_path: Path) -> None:
                 base = 100.0 + 10 * seed + (5 if ov == "high" else 0)
                 runs[f"hbrl-overlap={ov}-overlap_penalty={pen}-seed{seed}.csv"] = \
                     [base * (0.5 if pen == "fixed" and ov == "high" else 1.0)] * 20
-    rows = pfr.paired_rows(pfr.load_runs(_folder(tmp_path, runs)), "env.overlap_penalty=none")
+    rows = _paired(load_folder(_folder(tmp_path, runs)), "env.overlap_penalty=none")
     got = {r["overlap"]: r for r in rows}
     assert set(got) == {"none", "high"} and all(r["overlap_penalty"] == "fixed" for r in rows)
     assert got["high"]["ratio_pct"] == pytest.approx(-50.0)
@@ -96,15 +118,28 @@ def test_grid_baseline_same_method_and_other_fields(tmp_path: Path) -> None:
 
 def test_pairs_cut_to_equal_total_episodes(tmp_path: Path) -> None:
     # a run of 20 episodes against one of 30: both keep their first 20 (align total)
-    runs = {"a-seed0.csv": [30.0] * 20, "sac-seed0.csv": [10.0] * 10 + [40.0] * 20}
-    rows = pfr.paired_rows(pfr.load_runs(_folder(tmp_path, runs)), "sac")
+    runs = {"hbrl-seed0.csv": [30.0] * 20, "sac-seed0.csv": [10.0] * 10 + [40.0] * 20}
+    rows = _paired(load_folder(_folder(tmp_path, runs)), "sac")
     assert rows[0]["baseline_mean"] == pytest.approx(final_reward([10.0] * 10 + [40.0] * 10))
 
 
 def test_numeric_grid_values_match(tmp_path: Path) -> None:
     runs = {f"hbrl-N={n}-seed{s}.csv": [float(n * (s + 1))] * 20 for n in (2, 4) for s in (0, 1)}
-    rows = pfr.paired_rows(pfr.load_runs(_folder(tmp_path, runs)), "env.N=2.0")
+    rows = _paired(load_folder(_folder(tmp_path, runs)), "env.N=2.0")
     assert len(rows) == 1 and rows[0]["ratio_pct"] == pytest.approx(100.0)
+
+
+@pytest.mark.parametrize("baseline", ["train.bc_pretrain=true", "bc_pretrain=True",
+                                      'train.bc_pretrain="True"'])
+def test_boolean_and_quoted_grid_values_match(tmp_path: Path, baseline: str) -> None:
+    """A TOML value (``true``, a quoted string) names the value a file name spells in Python
+    (``True``): the form of the sweep's own ``--baseline``."""
+    runs = {f"hbrl_plus-bc_pretrain={v}-seed{s}.csv": [float(10 * (s + 1) * (2 if v == "False"
+                                                                              else 1))] * 20
+            for v in ("True", "False") for s in (0, 1)}
+    rows = _paired(load_folder(_folder(tmp_path, runs)), baseline)
+    assert [(r["bc_pretrain"], r["baseline"]) for r in rows] == [("False", baseline)]
+    assert rows[0]["ratio_pct"] == pytest.approx(100.0) and rows[0]["wins"] == 2
 
 
 @pytest.mark.parametrize(("folder", "baseline"), [
@@ -118,55 +153,66 @@ def test_agrees_with_the_sweeps_paired_csv(folder: str, baseline: str) -> None:
     if not (path / "paired.csv").is_file():
         pytest.skip(f"{path} not exported")
     metrics = {r["metric"] for r in csv.DictReader((path / "paired.csv").open())}
-    runs = pfr.load_runs(path)
-    rows = [r for m in sorted(metrics) for r in pfr.paired_rows(runs, baseline, m)]
-    compared, problems = pfr.check_against(rows, path / "paired.csv")
+    runs = load_folder(path)
+    rows = [r for m in sorted(metrics) for r in _paired(runs, baseline, m)]
+    compared, problems = check_against(rows, path / "paired.csv")
     assert problems == [] and compared >= 2
 
 
-def test_a_check_that_compares_nothing_fails(tmp_path: Path,
-                                             capsys: pytest.CaptureFixture[str]) -> None:
-    runs = {f"{m}-seed{s}.csv": [float(10 + s + (m == "a"))] * 20 for m in ("a", "sac")
+def test_a_check_that_compares_nothing_fails(tmp_path: Path) -> None:
+    runs = {f"{m}-seed{s}.csv": [float(10 + s + (m == "hbrl"))] * 20 for m in ("hbrl", "sac")
             for s in range(3)}
     folder = _folder(tmp_path, runs)
-    from hbrl.sweep import write_rows
-
-    write_rows(folder / "paired.csv", pfr.paired_rows(pfr.load_runs(folder), "sac"))
-    assert pfr.main([str(folder), "--baseline", "sac", "--check"]) == 0
-    assert pfr.main([str(folder), "--baseline", "a", "--check"]) == 1  # no row vs "a" in the file
-    assert "nothing checked" in capsys.readouterr().out
+    write_rows(folder / "paired.csv", _paired(load_folder(folder), "sac"))
+    ok = _script(str(folder), "--baseline", "sac", "--check")
+    assert ok.returncode == 0 and "check: 1 rows of" in ok.stdout, ok.stderr
+    assert "| hbrl | sac |" in ok.stdout
+    none = _script(str(folder), "--baseline", "hbrl", "--check")  # no row vs hbrl in the file
+    assert none.returncode == 1 and "nothing checked" in none.stdout
 
 
 def test_check_reports_a_disagreement(tmp_path: Path) -> None:
-    runs = {f"{m}-seed{s}.csv": [float(10 + s + (m == "a"))] * 20 for m in ("a", "sac")
+    runs = {f"{m}-seed{s}.csv": [float(10 + s + (m == "hbrl"))] * 20 for m in ("hbrl", "sac")
             for s in range(3)}
     folder = _folder(tmp_path, runs)
-    rows = pfr.paired_rows(pfr.load_runs(folder), "sac")
-    from hbrl.sweep import write_rows
-
-    bad = [{**rows[0], "ratio_pct": rows[0]["ratio_pct"] + 1.0}]
+    rows = _paired(load_folder(folder), "sac")
+    bad = [{**rows[0], "ratio_pct": rows[0]["ratio_pct"] + 1.0, "wins": 0}]
     write_rows(folder / "paired.csv", bad)
-    compared, problems = pfr.check_against(rows, folder / "paired.csv")
-    assert compared == 1 and len(problems) == 1 and "ratio_pct" in problems[0]
+    compared, problems = check_against(rows, folder / "paired.csv")
+    assert compared == 1 and len(problems) == 2
+    assert "ratio_pct" in problems[0] and "wins 3.0 here, 0.0 in the file" in problems[1]
     write_rows(folder / "paired.csv", rows)
-    assert pfr.check_against(rows, folder / "paired.csv") == (1, [])
+    assert check_against(rows, folder / "paired.csv") == (1, [])
 
 
-def test_bad_input_one_line_exit_2(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    assert pfr.main([str(tmp_path / "missing"), "--baseline", "sac"]) == 2
-    assert capsys.readouterr().err.strip().count("\n") == 0
-    folder = _folder(tmp_path, {"a-seed0.csv": [1.0] * 20, "sac-seed0.csv": [2.0] * 20})
-    assert pfr.main([str(folder), "--baseline", "bc"]) == 2
-    assert "bc" in capsys.readouterr().err
-    assert pfr.main([str(folder), "--baseline", "env.N=2"]) == 2
-    assert "N" in capsys.readouterr().err
-    assert pfr.main([str(folder), "--baseline", "sac", "--check"]) == 2  # no paired.csv
-    out = capsys.readouterr()
-    assert "paired.csv" in out.err
+def test_bad_input_one_line_exit_2(tmp_path: Path) -> None:
+    gone = _script(str(tmp_path / "missing"), "--baseline", "sac")
+    assert gone.returncode == 2 and gone.stderr.count("\n") == 1 and "not a folder" in gone.stderr
+    folder = _folder(tmp_path, {"hbrl-seed0.csv": [1.0] * 20, "sac-seed0.csv": [2.0] * 20})
+    runs = load_folder(folder)
+    with pytest.raises(ReportError, match="--baseline bc: no run of that method in the folder"):
+        parse_baseline("bc", runs)
+    with pytest.raises(ReportError, match=r"--baseline env\.N=2: N is not a grid field"):
+        parse_baseline("env.N=2", runs)
+    for args, needle in ((["--baseline", "bc"], "bc"), (["--baseline", "env.N=2"], "N"),
+                         (["--baseline", "sac", "--check"], "paired.csv")):
+        r = _script(str(folder), *args)
+        assert r.returncode == 2 and r.stderr.count("\n") == 1 and needle in r.stderr, args
+        assert r.stderr.startswith("error: ") and "Traceback" not in r.stderr
 
 
 def test_summary_median_and_mean(tmp_path: Path) -> None:
     runs = {f"lgcp-planner=x-seed{s}.csv": [float(v)] * 5 for s, v in enumerate((1, 2, 9))}
-    rows = pfr.summary_rows(pfr.load_runs(_folder(tmp_path, runs)), "final_reward")
+    rows = summary_rows(load_folder(_folder(tmp_path, runs)), "final_reward")
     assert rows[0]["median"] == 2.0 and rows[0]["mean"] == pytest.approx(4.0)
-    assert rows[0]["n"] == 3
+    assert rows[0]["n"] == 3 and rows[0]["planner"] == "x"
+
+
+def test_summary_of_episodes_to_sac_final_pairs_each_run_with_its_seed(tmp_path: Path) -> None:
+    # SAC's finals 40 (seed 0) and 10 (seed 1); hbrl reaches 40 at episode 3, 10 at episode 1
+    runs = {"sac-seed0.csv": [0.0] * 5 + [40.0] * 20, "sac-seed1.csv": [10.0] * 25,
+            "hbrl-seed0.csv": [0.0, 0.0, 41.0] + [5.0] * 22, "hbrl-seed1.csv": [12.0] * 25}
+    rows = {r["method"]: r for r in summary_rows(load_folder(_folder(tmp_path, runs)),
+                                                 "episodes_to_sac_final")}
+    assert rows["hbrl"]["n"] == 2 and rows["hbrl"]["mean"] == pytest.approx(2.0)
+    assert rows["sac"]["mean"] == pytest.approx((6 + 1) / 2)  # SAC reaches its own final

@@ -1,11 +1,14 @@
-"""The staged run's stopping rule (`hbrl.metrics.stopping_decision`, `pairs_for_power`) and
-experiments/staged_status.py: its tables against the sweep's committed paired.csv, the seeds it
-counts, the block it writes between markers, and bad input."""
+"""The staged run's stopping rule (`hbrl.metrics.stopping_decision`, `pairs_for_power`) and its
+status block (`hbrl.staged`, the command experiments/staged_status.py): its tables against the
+sweep's committed paired.csv, the seeds it counts, the block it writes between markers, and bad
+input."""
 
 from __future__ import annotations
 
 import json
 import math
+import subprocess
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -13,14 +16,22 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from conftest import load_script
+from hbrl.comparison import Baseline, check_against, compare, paired_rows
 from hbrl.io import write_metrics
 from hbrl.metrics import pairs_for_power, stopping_decision, t_quantile
+from hbrl.runs import ReportError, load_folder
+from hbrl.staged import BEGIN, END, machines_line, status, write_between
+from hbrl.tables import paired_markdown
 
 ROOT = Path(__file__).resolve().parents[1]
 PAPER = ROOT / "docs" / "results" / "raw" / "methods-paper"
+SCRIPT = ROOT / "experiments" / "staged_status.py"
+SAC = Baseline("sac", method="sac")
 
-ss = load_script("staged_status")
+
+def _script(*args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, str(SCRIPT), *args], capture_output=True, text=True,
+                          timeout=300)
 
 
 def _need(n: int, sd: float, effect: float) -> float:
@@ -89,19 +100,21 @@ def test_stopping_decision_takes_one_look() -> None:
 
 
 def test_status_of_the_committed_staged_run_matches_its_paired_csv() -> None:
-    block = ss.status(PAPER, "sac", look=20, workers=2)
-    runs = ss.pfr.load_runs(PAPER)
+    block = status(PAPER, "sac", look=20, workers=2)
+    runs = load_folder(PAPER)
     n_sac = sum(r.method == "sac" for r in runs)
     assert f"`sac` on {n_sac} seed(s) (0-{n_sac - 1})" in block
     for metric, align in (("final_reward", "total"), ("final_reward", "sac"),
                           ("episodes_to_sac_final", "total")):
-        rows = ss.pfr.paired_rows(runs, "sac", metric, align)
-        assert ss.pfr.markdown(rows) in block
-    compared, problems = ss.pfr.check_against(
-        ss.pfr.paired_rows(runs, "sac", "final_reward", "total"), PAPER / "paired.csv")
-    assert compared and not problems
+        rows = paired_rows(runs, SAC, metric, align)
+        assert paired_markdown(rows) in block
+    for metric in ("final_reward", "episodes_to_sac_final"):  # the sweep's committed numbers
+        compared, problems = check_against(paired_rows(runs, SAC, metric, "total"),
+                                           PAPER / "paired.csv")
+        assert compared == 2 and not problems
     assert "| hbrl vs sac |" in block and "| hbrl_plus vs sac |" in block
-    for method, _, per in ss.pfr.seed_pairs(runs, "sac", "final_reward", "total"):
+    for c in compare(runs, SAC, "final_reward", "total"):
+        method, per = c.method, c.pairs
         a, b = [x for _, x, _ in per], [y for _, _, y in per]
         d = stopping_decision(a, b, look=20)
         assert (d["decision"] == "wait") == (len(per) < 20)
@@ -122,7 +135,7 @@ def test_gaps_minutes_and_what_is_left(tmp_path: Path) -> None:
         write_metrics(tmp_path / f"sac-seed{seed}.csv", _rows([10.0 + seed] * 30, wall=20.0))
     for seed in (0, 1):
         write_metrics(tmp_path / f"hbrl-seed{seed}.csv", _rows([12.0] * 30, wall=40.0))
-    block = ss.status(tmp_path, "sac", look=4, workers=2)
+    block = status(tmp_path, "sac", look=4, workers=2)
     assert "`sac` on 3 seed(s) (0-1, 3)" in block
     assert "Seeds left out so far: `sac` 2; `hbrl` " not in block
     assert "`sac` 2" in block
@@ -141,7 +154,7 @@ def test_extend_asks_each_method_for_its_pairs_and_the_baseline_for_the_most(
         write_metrics(tmp_path / f"sac-seed{seed}.csv", _rows([100.0] * 30, wall=20.0))
         write_metrics(tmp_path / f"hbrl-seed{seed}.csv", _rows([100.0 * ratio] * 30, wall=40.0))
         write_metrics(tmp_path / f"hbrl_plus-seed{seed}.csv", _rows([150.0] * 30, wall=60.0))
-    block = ss.status(tmp_path, "sac", look=4, workers=2)
+    block = status(tmp_path, "sac", look=4, workers=2)
     assert "Every method has the 4 seeds of the first look." in block
     d = stopping_decision([60.0, 160.0, 60.0, 160.0], [100.0] * 4, look=4)
     n = d["n_needed"]
@@ -171,7 +184,7 @@ def test_the_extension_counts_toward_the_looks_target_without_a_new_look(tmp_pat
     now = stopping_decision([100.0 * r for r in ratios], [100.0] * 6, look=6)  # a look now
     assert now["n_needed"] < target
     _write_pairs(tmp_path, ratios)
-    block = ss.status(tmp_path, "sac", look=4, workers=2)
+    block = status(tmp_path, "sac", look=4, workers=2)
     assert "| hbrl vs sac | 6 |" in block and f"| extend (6 of {target}) | {target} |" in block
     assert f"(`hbrl` {target}): {target - 6} more seed(s) of `sac`" in block
 
@@ -189,7 +202,7 @@ def test_at_the_target_the_rule_gives_its_verdict_on_all_pairs(
     # the interval of all pairs, judged as a look at the target would judge it
     d = stopping_decision([100.0 * r for r in ratios], [100.0] * target, look=target)
     assert d["decision"] == (expected if expected != "inconclusive" else "extend")
-    block = ss.status(tmp_path, "sac", look=4, workers=2)
+    block = status(tmp_path, "sac", look=4, workers=2)
     assert f"| hbrl vs sac | {target} |" in block and f"| {expected} | {target} |" in block
     assert "To extend" not in block
 
@@ -198,7 +211,7 @@ def test_nothing_to_extend_before_the_look(tmp_path: Path) -> None:
     for seed, ratio in enumerate([0.6, 1.6, 0.6]):
         write_metrics(tmp_path / f"sac-seed{seed}.csv", _rows([100.0] * 30))
         write_metrics(tmp_path / f"hbrl-seed{seed}.csv", _rows([100.0 * ratio] * 30))
-    block = ss.status(tmp_path, "sac", look=4, workers=2)
+    block = status(tmp_path, "sac", look=4, workers=2)
     assert "| wait |" in block and "To extend" not in block
 
 
@@ -212,16 +225,16 @@ def test_machines_of_each_method_from_the_manifest(tmp_path: Path) -> None:
         write_metrics(tmp_path / name, _rows([10.0] * 30))
         runs[name] = {"run": f"{method}-x{seed}", "method": method, "seed": seed,
                       **({} if machines is None else {"machines": machines})}
-    assert ss.machines_line(tmp_path, ["sac", "hbrl"]) == ""  # no manifest: no line
+    assert machines_line(tmp_path, ["sac", "hbrl"]) == ""  # no manifest: no line
     (tmp_path / "runs.json").write_text(json.dumps({"experiment": "e", "runs": runs}))
-    line = ss.status(tmp_path, "sac", look=4, workers=2).splitlines()[-1]
+    line = status(tmp_path, "sac", look=4, workers=2).splitlines()[-1]
     assert line == (
         "Machines (`runs.json`): AMD EPYC 7B13 (core avx2, torch AVX2): `sac` 0-1; "
         "AMD EPYC 7B13 (core avx2, torch AVX2) then Intel Xeon (core avx512, torch AVX512): "
         "`hbrl` 0; Intel Xeon (core avx512, torch AVX512): `sac` 2; not recorded: `hbrl` 1-2.")
     (tmp_path / "runs.json").write_text(json.dumps({"runs": {"sac-seed0.csv": {"run": "x"}}}))
-    with pytest.raises(ss.pfr.InputError, match=r"runs\.json: not a sweep manifest"):
-        ss.machines_line(tmp_path, ["sac"])
+    with pytest.raises(ReportError, match=r"runs\.json: not a sweep manifest"):
+        machines_line(tmp_path, ["sac"])
 
 
 def test_write_between_markers_keeps_the_prose(tmp_path: Path) -> None:
@@ -229,29 +242,34 @@ def test_write_between_markers_keeps_the_prose(tmp_path: Path) -> None:
         write_metrics(tmp_path / f"sac-seed{seed}.csv", _rows([10.0] * 30))
         write_metrics(tmp_path / f"hbrl-seed{seed}.csv", _rows([12.0] * 30))
     doc = tmp_path / "doc.md"
-    doc.write_text(f"intro\n{ss.BEGIN}\nold block\n{ss.END}\noutro\n")
-    assert ss.main([str(tmp_path), "--write", str(doc), "--look", "2"]) == 0
+    doc.write_text(f"intro\n{BEGIN}\nold block\n{END}\noutro\n")
+    write_between(doc, status(tmp_path, "sac", look=2, workers=2))
     text = doc.read_text()
-    assert text.startswith(f"intro\n{ss.BEGIN}\nExported: ") and text.endswith(f"{ss.END}\noutro\n")
+    assert text.startswith(f"intro\n{BEGIN}\nExported: ") and text.endswith(f"{END}\noutro\n")
     assert "old block" not in text
     assert "| hbrl vs sac | 2 | +20.0% [+20.0, +20.0] | effect |" in text
-    # twice gives the same file
-    assert ss.main([str(tmp_path), "--write", str(doc), "--look", "2"]) == 0
-    assert doc.read_text() == text
+    # the command writes the same block, and twice gives the same file
+    for _ in range(2):
+        r = _script(str(tmp_path), "--write", str(doc), "--look", "2")
+        assert r.returncode == 0 and r.stdout == "", r.stderr
+        assert doc.read_text() == text
 
 
-def test_bad_input_one_line_exit_2(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+def test_bad_input_one_line_exit_2(tmp_path: Path) -> None:
     write_metrics(tmp_path / "sac-seed0.csv", _rows([10.0] * 30))
     doc = tmp_path / "doc.md"
     doc.write_text("no markers here\n")
-    assert ss.main([str(tmp_path), "--write", str(doc)]) == 2
-    err = capsys.readouterr().err
-    assert err.count("\n") == 1 and "doc.md: needs one <!-- staged-status:begin -->" in err
+    with pytest.raises(ReportError, match=r"doc\.md: needs one <!-- staged-status:begin -->"):
+        write_between(doc, "block")
     assert doc.read_text() == "no markers here\n"
-    assert ss.main([str(tmp_path), "--baseline", "lgcp"]) == 2
-    assert "no run of the baseline 'lgcp'" in capsys.readouterr().err
-    assert ss.main([str(tmp_path / "missing")]) == 2
-    assert "not a folder" in capsys.readouterr().err
-    write_metrics(tmp_path / "sac-decay=0.9-seed0.csv", _rows([10.0] * 30))
-    assert ss.main([str(tmp_path)]) == 2
-    assert "grid values" in capsys.readouterr().err
+    grid = tmp_path / "grid"
+    grid.mkdir()
+    write_metrics(grid / "sac-decay=0.9-seed0.csv", _rows([10.0] * 30))
+    for args, needle in (([str(tmp_path), "--write", str(doc)], "doc.md: needs one <!-- "),
+                         ([str(tmp_path), "--baseline", "lgcp"], "no run of the baseline 'lgcp'"),
+                         ([str(tmp_path / "missing")], "not a folder"),
+                         ([str(grid)], "grid values"), ([str(tmp_path), "--look", "1"], "--look")):
+        r = _script(*args)
+        assert r.returncode == 2 and r.stderr.count("\n") == 1 and needle in r.stderr, args
+        assert r.stderr.startswith("error: ")
+    assert doc.read_text() == "no markers here\n"
