@@ -257,13 +257,13 @@ def test_critic_first_warmup_freezes_the_actor_while_the_planner_flies(tmp_path:
 
 
 def test_config_checks_of_the_new_fields() -> None:
-    with pytest.raises(ConfigError, match="train.eval_episodes"):
+    with pytest.raises(ConfigError, match=r"train\.eval_episodes"):
         small(eval_episodes=0)
-    with pytest.raises(ConfigError, match="train.select_rule"):
+    with pytest.raises(ConfigError, match=r"train\.select_rule"):
         small(select_rule="best")
-    with pytest.raises(ConfigError, match="train.target_critics"):
+    with pytest.raises(ConfigError, match=r"train\.target_critics"):
         small(n_critics=2, target_critics=3)
-    with pytest.raises(ConfigError, match="train.target_entropy_scale"):
+    with pytest.raises(ConfigError, match=r"train\.target_entropy_scale"):
         small(target_entropy_scale="half")
     assert small(target_entropy_scale=0.5).train.target_entropy_scale == 0.5
 
