@@ -286,7 +286,8 @@ def test_export_then_import_continues_a_sweep_elsewhere(tmp_path: Path) -> None:
     assert b[0]["seeds"] == 1 and b[0]["final_reward"] == a[0]["final_reward"]
     assert aggregate(more, tmp_path / "b")[0]["seeds"] == 2
     export(more, tmp_path / "b", dest)
-    assert sorted(p.name for p in dest.glob("lgcp-*.csv")) == ["lgcp-seed0.csv", "lgcp-seed1.csv"]
+    assert sorted(p.name for p in dest.glob("lgcp-*.csv")) == [
+        "lgcp-seed0.csv", "lgcp-seed0.eval.csv", "lgcp-seed1.csv", "lgcp-seed1.eval.csv"]
     runs = json.loads((dest / "runs.json").read_text())["runs"]
     assert set(runs) == {"lgcp-seed0.csv", "lgcp-seed1.csv"}
     assert runs["lgcp-seed0.csv"]["machines"] == runs["lgcp-seed1.csv"]["machines"] == here
@@ -422,3 +423,65 @@ def test_cli_sweep_deadline(tmp_path: Path) -> None:
     assert run_status(run) == "partial"
     assert json.loads((run / "run.json").read_text())["status"] == "interrupted"
     assert not (run / "error.txt").exists()
+
+
+def test_the_pipeline_checks_every_option_before_it_writes(tmp_path: Path) -> None:
+    """`hbrl.sweep_pipeline.run` is the whole command: a bad metric, alignment, baseline or
+    deadline is a `ConfigError` naming the option before any folder is made; a dry run writes
+    nothing either."""
+    import io
+
+    from rich.console import Console
+
+    from hbrl.sweep_pipeline import SweepOptions, run
+
+    f = tmp_path / "p.toml"
+    f.write_text('name = "p"\npreset = "small"\nmethods = ["lgcp"]\nseeds = 2\nepisodes = 2\n'
+                 '[grid]\n"env.L" = [1, 3]\n')
+    out = tmp_path / "o"
+    con = Console(file=io.StringIO(), width=100)
+    for bad, needle in ((dict(metrics=("reward",)), "--metric reward: unknown metric"),
+                        (dict(align="half"), "--align half: expected one of total, sac"),
+                        (dict(baselines=("env.L=7",)), "--baseline env.L=7"),
+                        (dict(baselines=("sac",)), "--baseline sac: not a method of p"),
+                        (dict(deadline="+1h", ray=True), "--deadline: works with the local")):
+        with pytest.raises(ConfigError, match=needle):
+            run(SweepOptions(f, out=out, **bad), con)  # type: ignore[arg-type]
+        assert not out.exists()
+    assert run(SweepOptions(f, out=out, dry_run=True), con) == {}
+    assert not out.exists() and "4 new (nothing was run)" in con.file.getvalue()  # type: ignore[attr-defined]
+
+
+def test_the_pipeline_runs_aggregates_pairs_and_exports(tmp_path: Path) -> None:
+    import csv
+    import io
+
+    from rich.console import Console
+
+    from hbrl.sweep_pipeline import SweepOptions, run
+
+    f = tmp_path / "p.toml"
+    f.write_text('name = "p"\npreset = "small"\nmethods = ["lgcp"]\nseeds = 2\nepisodes = 2\n'
+                 '[grid]\n"env.L" = [1, 3]\n')
+    out, dest = tmp_path / "o", tmp_path / "export"
+    con = Console(file=io.StringIO(), width=200)
+    opts = SweepOptions(f, out=out, workers=2, report=False, baselines=("env.L=1",),
+                        metrics=("final_reward", "mean_var"), reference_episodes=0, export=dest)
+    counts = run(opts, con)
+    assert (counts["total"], counts["complete"], counts["failed"]) == (4, 4, 0)
+    text = con.file.getvalue()  # type: ignore[attr-defined]
+    assert "4 runs: 4 ran, 0 already finished, 0 failed" in text and "exported" in text
+    with (out / "paired.csv").open() as fh:
+        rows = list(csv.DictReader(fh))
+    assert [(r["metric"], r["env.L"], r["baseline"]) for r in rows] == [
+        ("final_reward", "3", "env.L=1"), ("mean_var", "3", "env.L=1")]
+    assert rows == paired_rows_of(load_experiment(f), out)
+    assert (dest / "paired.csv").read_bytes() == (out / "paired.csv").read_bytes()
+    again = run(opts, Console(file=io.StringIO(), width=200))  # all finished: nothing runs
+    assert (again["complete"], again["skipped"]) == (0, 4)
+
+
+def paired_rows_of(exp: Any, out: Path) -> list[dict[str, str]]:
+    """`paired` of both metrics as the CSV's strings."""
+    rows = [r for m in ("final_reward", "mean_var") for r in paired(exp, out, "env.L=1", m)]
+    return [{k: "" if v is None else str(v) for k, v in r.items()} for r in rows]

@@ -18,7 +18,7 @@ import contextlib
 import sys
 import time
 import warnings
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -566,127 +566,36 @@ def sweep(
 ) -> None:
     """Run an experiment grid (methods x overrides x seeds), skip finished runs, aggregate."""
     with _errors():
-        from hbrl import sweep as sw
+        from hbrl.sweep_pipeline import SweepOptions, run
 
-        exp = sw.load_experiment(experiment, seeds=seeds, episodes=episodes,
-                                 overrides=overrides or [], grid=grid or [],
-                                 methods=[m.strip() for m in methods.split(",") if m.strip()]
-                                 if methods else None)
-        folder = out_dir or Path("sweeps") / exp.name
-        metrics = metrics or ["final_reward"]
-        sw.check_comparisons(exp, baselines or [], metrics, align)  # before any run starts
-        stop_by = sw.parse_deadline(deadline) if deadline is not None else None
-        if stop_by is not None and (ray or ray_address):
-            raise ConfigError("--deadline: works with the local executor only (not with --ray)")
-        specs = exp.runs()
-        if dry_run:
-            _dry_run_table(exp.name, specs, folder, workers)
-            return
-        if import_dir is not None:
-            n = sw.import_exported(exp, folder, import_dir)
-            out.print(f"imported {n} finished runs from {import_dir}")
-        if not no_run:
-            from hbrl.resources import check_sweep
-
-            check_sweep(((s.config, s.method) for s in specs), workers)  # before any run starts
-        t0 = time.perf_counter()
-        with _progress("sweep") as bar:
-            task = bar.add_task(f"sweep {exp.name}", total=len(specs), reward="-", rate="")
-            finished = sum(sw.run_status(folder / "runs" / s.name) == "complete" for s in specs)
-            bar.update(task, completed=finished)
-
-            def tick(result: dict[str, Any]) -> None:
-                bar.update(task, advance=1, reward=result["status"], rate="")
-                if result["status"] == "failed":
-                    err.print(f"[red]run {result['name']} failed:[/] {escape(result['error'])}",
-                              highlight=False, soft_wrap=True)
-
-            try:
-                if no_run:
-                    done = sum(sw.run_status(folder / "runs" / s.name) == "complete"
-                               for s in specs)
-                    counts = {"total": len(specs), "complete": 0, "skipped": done,
-                              "failed": 0, "not_run": len(specs) - done}
-                else:
-                    counts = sw.run_sweep(exp, folder, workers=workers, use_ray=ray,
-                                          ray_address=ray_address, retry_failed=retry_failed,
-                                          on_done=tick, deadline=stop_by)
-            except KeyboardInterrupt:
-                raise Interrupted(f"sweep interrupted; finished runs are kept in {folder}/runs. "
-                                  f"Run the same command again to continue.") from None
-        table = sw.aggregate(exp, folder, reference_episodes=reference_episodes)
-        out.print(sw.summary_table(exp.name, table, out.width) if table
-                  else "no finished runs to aggregate")
-        pairs = [row for m in metrics for b in baselines or [] for row in sw.paired(
-            exp, folder, b, m, align=align, reference_episodes=reference_episodes)]
-        for m in metrics:
-            if any(r["metric"] == m for r in pairs):
-                out.print(sw.paired_table([r for r in pairs if r["metric"] == m], out.width))
-        if pairs:
-            sw.write_rows(folder / "paired.csv", pairs)
-        out.print(f"{counts['total']} runs: {counts['complete']} ran, {counts['skipped']} already "
-                  f"finished, {counts['failed']} failed ({time.perf_counter() - t0:.0f} s); "
-                  f"summary in {folder / 'summary.csv'}")
-        if counts.get("not_run"):
-            out.print(f"--no-run: {counts['not_run']} unfinished runs were left out")
-        if counts.get("interrupted") and stop_by is not None:
-            out.print(f"--deadline: {counts['interrupted']} runs were checkpointed at the "
-                      f"deadline; the same command resumes them")
-        if counts.get("deferred"):
-            out.print(f"--deadline: {counts['deferred']} runs were not started (expected to end "
-                      f"after the deadline); the same command runs them")
-        if counts.get("claimed"):
-            out.print(f"{counts['claimed']} runs were skipped: another sweep process on "
-                      f"{folder} is running them")
-        if counts["failed"]:
-            out.print("failed runs keep error.txt in their folder; retry with --retry-failed")
-        if report and table:
-            from hbrl.report import evaluate as run_evaluate
-
-            dirs = [folder / "runs" / s.name for s in specs
-                    if sw.run_status(folder / "runs" / s.name) == "complete"]
-            run_evaluate(dirs, out=folder / "report", episodes=exp.eval_episodes
-                         if eval_episodes is None else eval_episodes, report=True, console=out,
-                         align=align, reference_episodes=reference_episodes,
-                         references=folder / sw.REFERENCES,
-                         baseline=next((b for b in baselines or [] if b in exp.methods
-                                        and len(exp.grid) == 0), None))
-        if export_dir is not None:
-            files = sw.export(exp, folder, export_dir, paired=bool(pairs), report=report)
-            out.print(f"exported {len(files)} files to {export_dir}")
-        if counts["failed"]:
+        counts = run(SweepOptions(
+            experiment, out=out_dir, workers=workers, ray=ray, ray_address=ray_address,
+            retry_failed=retry_failed, report=report, seeds=seeds, episodes=episodes,
+            overrides=tuple(overrides or ()), grid=tuple(grid or ()),
+            methods=tuple(m.strip() for m in methods.split(",") if m.strip()) if methods else None,
+            baselines=tuple(baselines or ()), metrics=tuple(metrics or ("final_reward",)),
+            eval_episodes=eval_episodes, no_run=no_run, dry_run=dry_run, export=export_dir,
+            import_from=import_dir, deadline=deadline,
+            align=align, reference_episodes=reference_episodes), out, _sweep_progress)
+        if counts.get("failed"):
             raise typer.Exit(1)
 
 
-def _dry_run_table(name: str, specs: list[Any], folder: Path, workers: int) -> None:
-    from hbrl.sweep import run_estimates, run_status
+@contextlib.contextmanager
+def _sweep_progress(description: str, total: int, finished: int
+                    ) -> Iterator[Callable[[dict[str, Any]], None]]:
+    """The sweep's progress bar (on stderr, when it is a terminal); a failed run is one line."""
+    with _progress("sweep") as bar:
+        task = bar.add_task(description, total=total, reward="-", rate="")
+        bar.update(task, completed=finished)
 
-    estimate = run_estimates(specs, folder / "runs")
-    t = Table(title=f"{name}: {len(specs)} runs in {folder}")
-    for col in ("run", "method", "seed", "grid point", "status", "min left"):
-        t.add_column(col, justify="right" if col == "min left" else "left")
-    counts: dict[str, int] = {}
-    left, unknown = 0.0, 0
-    for s in specs:
-        status = run_status(folder / "runs" / s.name)
-        counts[status] = counts.get(status, 0) + 1
-        point = ", ".join(f"{k}={v}" for k, v in s.overrides.items())
-        est = None if status in ("complete", "failed") else estimate(s)
-        if est is not None:
-            left += est
-        elif status not in ("complete", "failed"):
-            unknown += 1
-        t.add_row(s.name, s.method, str(s.seed), escape(point), status,
-                  "" if est is None else f"{est / 60:.0f}")
-    out.print(t)
-    out.print(", ".join(f"{n} {k}" for k, n in sorted(counts.items())) + " (nothing was run)")
-    if left > 0:
-        out.print(f"about {left / 3600:.1f} h of runs left, {left / 3600 / workers:.1f} h with "
-                  f"{workers} worker(s) (from the median wall time of the finished runs of each "
-                  f"method)", soft_wrap=True)
-    if unknown:
-        out.print(f"{unknown} run(s) not estimated: no finished run of their method yet",
-                  soft_wrap=True)
+        def tick(result: dict[str, Any]) -> None:
+            bar.update(task, advance=1, reward=result["status"], rate="")
+            if result["status"] == "failed":
+                err.print(f"[red]run {result['name']} failed:[/] {escape(result['error'])}",
+                          highlight=False, soft_wrap=True)
+
+        yield tick
 
 
 @config_app.command("show")
