@@ -36,6 +36,7 @@ from hbrl.belief import LGCPBelief
 from hbrl.config import EnvConfig
 from hbrl.env import MultiUAVEnv
 from hbrl.grid import footprint_cells
+from hbrl.pathmi import PathMIParams, ServiceTerms
 from hbrl.planners import make_planner, pathmi_scores, pathmi_service_scores
 
 PAPER = dict(tau=1.0, beta=0.2, n_newton=3, n_pcg=8, gamma_v=0.002, sigma2_min=0.01,
@@ -99,8 +100,9 @@ def pathmi_case(n: int, backend: str, reps: int) -> float:
     bounds = np.array([[0, n * delta, 0, n * delta]] * 2, dtype=float)
     kw = dict(delta=delta, r_c=5 * delta, d_max=15.0, L=5, omega_s=0.1, s_max=200.0)
     if backend == "rust":  # the core function itself, without the Python-side validation
-        return median_time(lambda: _core.pathmi_scores(var, visits, stale, mask, pos, bounds,
-                                                       *kw.values()), reps)
+        params = PathMIParams(**kw)  # type: ignore[arg-type]
+        return median_time(lambda: _core.pathmi(var, visits, stale, mask, pos, bounds, params),
+                           reps)
     return median_time(lambda: pathmi_scores(var, visits, stale, mask, pos, bounds, **kw,
                                              backend="numpy"), reps)
 
@@ -119,8 +121,10 @@ def service_case(n: int, backend: str, reps: int) -> float:
     kw = dict(delta=delta, r_c=5 * delta, d_max=15.0, L=5, omega_s=0.1, s_max=200.0,
               service_weight=1.0, w1=5.0, n_s=100.0, pi_req=0.05, hover=True)
     if backend == "rust":
-        return median_time(lambda: _core.pathmi_service_scores(var, visits, stale, u, mask, pos,
-                                                               bounds, *kw.values()), reps)
+        terms = ServiceTerms(kw["service_weight"], kw["w1"], kw["n_s"], kw["pi_req"], kw["hover"])
+        params = PathMIParams(delta, 5 * delta, 15.0, 5, 0.1, 200.0, terms)
+        return median_time(lambda: _core.pathmi(var, visits, stale, mask, pos, bounds, params, u),
+                           reps)
     return median_time(lambda: pathmi_service_scores(var, visits, stale, u, mask, pos, bounds,
                                                      **kw, backend="numpy"), reps)
 

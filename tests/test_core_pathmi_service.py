@@ -13,6 +13,7 @@ from hbrl.belief import U_BOUND
 from hbrl.config import Config, ConfigError, EnvConfig
 from hbrl.env import MultiUAVEnv
 from hbrl.explore import planner_policy, run_episode
+from hbrl.pathmi import PathMIParams, ServiceTerms
 from hbrl.planners import (
     DIRECTIONS,
     HOVER,
@@ -21,8 +22,8 @@ from hbrl.planners import (
     pathmi_actions,
     pathmi_scores,
     pathmi_service_scores,
-    pathmi_service_scores_reference,
 )
+from hbrl.reference.pathmi import pathmi_service_scores_reference
 
 SVC = dict(w1=5.0, n_s=100.0, pi_req=0.05)
 
@@ -101,12 +102,16 @@ def test_weight_zero_without_hover_is_pathmi_bit_for_bit(seed, n, L, levels, d_c
         hov = pathmi_service_scores(var, visits, stale, u, mask, pos, bounds, backend=backend,
                                     service_weight=0.0, hover=True, **SVC, **base)
         np.testing.assert_array_equal(hov[:, :8], want)  # the hover column only adds a column
-    args = (var, visits, stale, mask, pos, bounds, delta, 25.0, d_cells * delta, L, 0.2, 30.0)
-    acts = _core.pathmi_actions(*args)
-    sacts = _core.pathmi_service_actions(*args[:3], u, *args[3:], 0.0, *SVC.values(), False)
+    args = (var, visits, stale, mask, pos, bounds)
+    plain = PathMIParams(delta, 25.0, d_cells * delta, L, 0.2, 30.0)
+    zero = PathMIParams(delta, 25.0, d_cells * delta, L, 0.2, 30.0, ServiceTerms(0.0, **SVC,
+                                                                                  hover=False))
+    acts = _core.pathmi(*args, plain, actions=True)
+    sacts = _core.pathmi(*args, zero, u, actions=True)
     np.testing.assert_array_equal(sacts, acts)
-    scores = _core.pathmi_service_scores(*args[:3], u, *args[3:], 0.7, *SVC.values(), True)
-    sacts = _core.pathmi_service_actions(*args[:3], u, *args[3:], 0.7, *SVC.values(), True)
+    svc = PathMIParams(delta, 25.0, d_cells * delta, L, 0.2, 30.0, ServiceTerms(0.7, **SVC))
+    scores = _core.pathmi(*args, svc, u)
+    sacts = _core.pathmi(*args, svc, u, actions=True)
     np.testing.assert_array_equal(sacts, pathmi_actions(scores, pos, bounds, d_cells * delta))
 
 
@@ -122,9 +127,10 @@ def test_hover_is_chosen_on_the_demand_peak() -> None:
     s = pathmi_service_scores(var, visits, stale, u, mask, pos, bounds, service_weight=1.0,
                               hover=True, **kw)
     assert s.argmax() == 8  # the ninth candidate
-    args = (var, visits, stale, u, mask, pos, bounds, *kw.values())
-    np.testing.assert_array_equal(_core.pathmi_service_actions(*args[:13], 1.0, *SVC.values(),
-                                                                True), [[0.0, 0.0]])
+    params = PathMIParams(delta, 40.0, 15.0, 4, 0.1, 200.0, ServiceTerms(1.0, **SVC))
+    np.testing.assert_array_equal(
+        _core.pathmi(var, visits, stale, mask, pos, bounds, params, u, actions=True),
+        [[0.0, 0.0]])
     # without service, the same agent leaves the (well-known) peak
     s0 = pathmi_service_scores(var, visits, stale, u, mask, pos, bounds, service_weight=0.0,
                                hover=True, **kw)
@@ -148,10 +154,13 @@ def test_bad_service_arguments_name_the_field() -> None:
     with pytest.raises(ValueError, match="u"):
         pathmi_service_scores(var, visits, stale, bad_u, mask, pos, bounds, service_weight=1.0,
                               **kw)
+    params = PathMIParams(10.0, 25.0, 10.0, 3, 0.1, 50.0, ServiceTerms(1.0, **SVC))
     with pytest.raises(ValueError, match=r"^u"):  # the core checks the cells its paths read
-        _core.pathmi_service_scores(var, visits, stale, np.full_like(u, np.nan), mask, pos,
-                                    bounds, 10.0, 25.0, 10.0, 3, 0.1, 50.0, 1.0, *SVC.values(),
-                                    True)
+        _core.pathmi(var, visits, stale, mask, pos, bounds, params, np.full_like(u, np.nan))
+    with pytest.raises(ValueError, match=r"^u"):  # and needs u at all
+        _core.pathmi(var, visits, stale, mask, pos, bounds, params)
+    with pytest.raises(ValueError, match="L"):
+        PathMIParams(10.0, 25.0, 10.0, 0, 0.1, 50.0)
     with pytest.raises(ValueError, match="service_weight"):
         PathMIService(service_weight=-0.5)
 

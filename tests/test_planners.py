@@ -12,7 +12,9 @@ from hypothesis import strategies as st
 from hbrl.config import EnvConfig
 from hbrl.env import MultiUAVEnv
 from hbrl.explore import planner_policy, run_episode
-from hbrl.planners import DIRECTIONS, make_planner, pathmi_scores, pathmi_scores_reference
+from hbrl.pathmi import PathMIParams
+from hbrl.planners import DIRECTIONS, make_planner, pathmi_scores
+from hbrl.reference.pathmi import pathmi_scores_reference
 
 
 def brute_force_scores(var, visits, stale, mask, positions, bounds, delta, r_c, d_max, L,
@@ -80,11 +82,11 @@ def test_core_actions_equal_argmax_of_scores(seed: int, n: int, L: int, levels: 
     pos = rng.uniform([0, 0], [gx * delta, gy * delta], (n, 2))
     if on_edge:
         pos[0] = [bounds[0, 1], bounds[0, 2]]
-    args = (var, visits, stale, mask, pos, bounds, delta, 2.0 * delta, d_cells * delta, L, 0.4,
-            20.0)
-    scores = _core.pathmi_scores(*args)
+    args = (var, visits, stale, mask, pos, bounds)
+    params = PathMIParams(delta, 2.0 * delta, d_cells * delta, L, 0.4, 20.0)
+    scores = _core.pathmi(*args, params)
     want = pathmi_actions(scores, pos, bounds, d_cells * delta)
-    got = _core.pathmi_actions(*args)
+    got = _core.pathmi(*args, params, actions=True)
     assert np.array_equal(got, want)
     assert np.all(np.abs(got) <= 1.0)
 

@@ -8,7 +8,7 @@ operational grid G is the set of cells where the mask is true; cells outside G n
 Every invalid argument raises ``ValueError`` whose message starts with the argument's name
 (a wrong dtype or a non-array raises ``TypeError`` from the conversion); a numerical failure (a
 solver breakdown, a non-finite result) raises ``RuntimeError``. Non-C-contiguous arrays
-are rejected (use ``numpy.ascontiguousarray``). ``step``, ``pathmi_*`` and ``footprint_cells``
+are rejected (use ``numpy.ascontiguousarray``). ``step``, ``pathmi`` and ``footprint_cells``
 release the GIL (``EnvStep.step`` around its two parts). Results are bit-identical for every thread count.
 """
 
@@ -204,27 +204,65 @@ class EnvStep:
         mean visits)`` over G after the step.
         """
 
-def pathmi_scores(
+class _ServiceParams(Protocol):
+    """The service-aware part of `_PathMIParams` (``hbrl.pathmi.ServiceTerms``)."""
+
+    @property
+    def weight(self) -> float: ...  #: weight of the expected service along a path, ``>= 0``
+    @property
+    def w1(self) -> float: ...  #: the reward's service weight, ``>= 0``
+    @property
+    def n_s(self) -> float: ...  #: sampling trials per cell and step, ``>= 0``
+    @property
+    def pi_req(self) -> float: ...  #: request probability, ``>= 0``
+    @property
+    def hover(self) -> bool: ...  #: add the ninth, hovering candidate
+
+class _PathMIParams(Protocol):
+    """What `pathmi` reads of its parameters (``hbrl.pathmi.PathMIParams``), by attribute."""
+
+    @property
+    def delta(self) -> float: ...  #: cell size in metres, ``> 0``
+    @property
+    def r_c(self) -> float: ...  #: footprint radius in metres, ``> 0``
+    @property
+    def d_max(self) -> float: ...  #: waypoint spacing in metres, ``>= 0``
+    @property
+    def L(self) -> int: ...  #: waypoints per path, ``>= 1``
+    @property
+    def omega_s(self) -> float: ...  #: staleness weight, ``>= 0``
+    @property
+    def s_max(self) -> float: ...  #: staleness normaliser (episode length T), ``> 0``
+    @property
+    def service(self) -> _ServiceParams | None: ...  #: None: the paper's PathMI
+
+def pathmi(
     var: NDArray[np.float64],
     visits: NDArray[np.float64],
     staleness: NDArray[np.float64],
     mask: NDArray[np.bool_],
     positions: NDArray[np.float64],
     bounds: NDArray[np.float64],
-    delta: float,
-    r_c: float,
-    d_max: float,
-    L: int,
-    omega_s: float,
-    s_max: float,
+    params: _PathMIParams,
+    u: NDArray[np.float64] | None = None,
+    actions: bool = False,
 ) -> NDArray[np.float64]:
-    """PathMI scores, ``(N, 8)`` float64.
+    """PathMI in one call: scores ``(N, 8)`` float64, or with ``actions`` ``(N, 2)`` in
+    ``[-1, 1]``.
 
     Directions in this order: ``(1,0) (-1,0) (0,1) (0,-1) (1,1) (1,-1) (-1,1) (-1,-1)`` (not
     normalised). Waypoint ``l = 1..L`` of agent ``i`` is ``p_i + l*d_max*d`` clipped to
     ``bounds[i]``; a path observes the union of its waypoints' footprints (cells of G within
     ``r_c``, each once) and scores ``sum (1/(1+n_c) + omega_s*min(s_c/s_max, 1)) * var_c``,
-    summed in ascending flat index order.
+    summed in ascending flat index order. With ``params.service`` (the service-aware planner)
+    each score adds ``weight * w1 * n_s * pi_req * sum_{l=1..L} sum_{c in footprint(waypoint l)}
+    E[rho_c]``, ``E[rho_c] = exp(clamp(u_c + var_c / 2, -U_BOUND, U_BOUND))`` over the cells of G
+    (each waypoint's footprint on its own: the service reward is earned at every step); with
+    ``hover`` a ninth candidate, last, stays at ``clip(p_i, bounds[i])`` (scores ``(N, 9)``).
+    A weight of 0 skips the service term: without ``hover`` the result is the paper's PathMI bit
+    for bit. Actions: per agent the best candidate (argmax, ties to the first), ``dp`` = its first
+    waypoint minus the position, action ``dp / max(||dp||, 1e-6)`` clipped per component (hover:
+    the zero vector for an agent inside its bounds).
 
     Args:
         var, visits, staleness: ``(Gy, Gx)`` float64; finite and ``>= 0`` on the cells of G a
@@ -232,94 +270,11 @@ def pathmi_scores(
         mask: ``(Gy, Gx)`` bool, G.
         positions: ``(N, 2)`` float64, ``(x, y)`` metres.
         bounds: ``(N, 4)`` float64, ``xmin, xmax, ymin, ymax`` metres per agent.
-        delta: cell size in metres, ``> 0``.
-        r_c: footprint radius in metres, ``> 0``.
-        d_max: waypoint spacing in metres, ``>= 0``.
-        L: waypoints per path, ``>= 1``.
-        omega_s: staleness weight, ``>= 0``.
-        s_max: staleness normaliser (episode length T), ``> 0``.
+        params: the parameters, read by attribute (`_PathMIParams`).
+        u: ``(Gy, Gx)`` float64 posterior mean log-intensity, finite on the cells of G read;
+            required with ``params.service``.
+        actions: return the actions instead of the scores.
     """
-
-def pathmi_actions(
-    var: NDArray[np.float64],
-    visits: NDArray[np.float64],
-    staleness: NDArray[np.float64],
-    mask: NDArray[np.bool_],
-    positions: NDArray[np.float64],
-    bounds: NDArray[np.float64],
-    delta: float,
-    r_c: float,
-    d_max: float,
-    L: int,
-    omega_s: float,
-    s_max: float,
-) -> NDArray[np.float64]:
-    """PathMI actions, ``(N, 2)`` float64 in ``[-1, 1]``.
-
-    Per agent: best direction = argmax of its scores (ties to the first); ``dp`` = first waypoint
-    of that path minus the position; action ``dp / max(||dp||, 1e-6)`` clipped per component.
-    Arguments as in :func:`pathmi_scores`.
-    """
-
-def pathmi_service_scores(
-    var: NDArray[np.float64],
-    visits: NDArray[np.float64],
-    staleness: NDArray[np.float64],
-    u: NDArray[np.float64],
-    mask: NDArray[np.bool_],
-    positions: NDArray[np.float64],
-    bounds: NDArray[np.float64],
-    delta: float,
-    r_c: float,
-    d_max: float,
-    L: int,
-    omega_s: float,
-    s_max: float,
-    service_weight: float,
-    w1: float,
-    n_s: float,
-    pi_req: float,
-    hover: bool,
-) -> NDArray[np.float64]:
-    """Service-aware PathMI scores, ``(N, 8)``, or ``(N, 9)`` with ``hover`` (hover last).
-
-    PathMI's score (see :func:`pathmi_scores`) plus ``service_weight * w1 * n_s * pi_req *
-    sum_{l=1..L} sum_{c in footprint(waypoint l)} E[rho_c]`` with
-    ``E[rho_c] = exp(clamp(u_c + var_c / 2, -U_BOUND, U_BOUND))`` over the cells of G; each
-    waypoint's footprint is summed on its own (the service reward is earned at every step). The
-    hover candidate's waypoints all sit at ``clip(p_i, bounds[i])``. ``service_weight = 0``
-    skips the service term: without ``hover`` the result equals :func:`pathmi_scores` bit for bit.
-
-    Args:
-        u: ``(Gy, Gx)`` float64 posterior mean log-intensity, finite on the cells of G read.
-        service_weight, w1, n_s, pi_req: finite and ``>= 0``.
-        hover: add the ninth, hovering candidate.
-        Others as in :func:`pathmi_scores`.
-    """
-
-def pathmi_service_actions(
-    var: NDArray[np.float64],
-    visits: NDArray[np.float64],
-    staleness: NDArray[np.float64],
-    u: NDArray[np.float64],
-    mask: NDArray[np.bool_],
-    positions: NDArray[np.float64],
-    bounds: NDArray[np.float64],
-    delta: float,
-    r_c: float,
-    d_max: float,
-    L: int,
-    omega_s: float,
-    s_max: float,
-    service_weight: float,
-    w1: float,
-    n_s: float,
-    pi_req: float,
-    hover: bool,
-) -> NDArray[np.float64]:
-    """Service-aware PathMI actions, ``(N, 2)`` float64 in ``[-1, 1]``: as
-    :func:`pathmi_actions` over the candidates of :func:`pathmi_service_scores` (hover: the zero
-    vector for an agent inside its bounds)."""
 
 def footprint_cells(
     mask: NDArray[np.bool_], positions: NDArray[np.float64], delta: float, r_c: float

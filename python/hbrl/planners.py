@@ -6,12 +6,8 @@ joint action ``(2N,)`` float32 in ``[-1, 1]``, reading the unwrapped `hbrl.env.M
 (positions, subregions, belief). A new planner is one class plus an entry in `PLANNERS` (or
 `LAZY_PLANNERS` for a class of another module); `make_planner` builds every one through it.
 
-`pathmi_scores` is the SPEC section 6 function: PathMI scores of the 8 straight candidate paths of
-every agent (eqs. candidate_path, path_coverage, pathmi_score, xi_definition), computed by the Rust
-core; `pathmi_scores_reference` is the NumPy transcription it is tested against.
-
-The module is longer than the others (about 570 lines) because each core function has its NumPy
-reference and its argument checks beside it, where a reader compares them.
+PathMI's scoring is `hbrl.pathmi` (`pathmi_scores` is the SPEC section 6 function, importable from
+here too); its NumPy references are in `hbrl.reference.pathmi`.
 """
 
 from __future__ import annotations
@@ -25,7 +21,18 @@ from typing import TYPE_CHECKING, Any, ClassVar
 import numpy as np
 from numpy.typing import NDArray
 
-from hbrl.grid import cell_centres, footprint_cells
+from hbrl.grid import footprint_cells
+from hbrl.pathmi import (
+    DIRECTIONS,
+    HOVER,
+    PathMIParams,
+    ServiceTerms,
+    _toward,
+    core_pathmi,
+    pathmi_actions,
+    pathmi_scores,
+    pathmi_service_scores,
+)
 
 if TYPE_CHECKING:
     from hbrl.config import ExploreConfig
@@ -45,248 +52,11 @@ __all__ = [
     "make_planner",
     "pathmi_actions",
     "pathmi_scores",
-    "pathmi_scores_reference",
     "pathmi_service_scores",
-    "pathmi_service_scores_reference",
     "planner_class",
     "planner_names",
 ]
 
-#: The 8 candidate directions, in this order; ties go to the first (SPEC section 5).
-DIRECTIONS = np.array(
-    [(1, 0), (-1, 0), (0, 1), (0, -1), (1, 1), (1, -1), (-1, 1), (-1, -1)], dtype=np.float64
-)
-EPS = 1e-6  #: epsilon of eq. (pathmi_action)
-
-
-def _as_f64(name: str, a: Any, shape: tuple[int, ...] | None = None, finite: bool = True
-            ) -> NDArray[np.float64]:
-    arr = np.ascontiguousarray(a, dtype=np.float64)
-    if shape is not None and arr.shape != shape:
-        raise ValueError(f"{name}: expected shape {shape}, got {arr.shape}")
-    if finite and not np.isfinite(arr).all():
-        raise ValueError(f"{name}: values must be finite")
-    return arr
-
-
-_PathArgs = tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64], NDArray[np.bool_],
-                  NDArray[np.float64], NDArray[np.float64]]
-
-
-def _check_pathmi_args(var: Any, visits: Any, staleness: Any, mask: Any, positions: Any,
-                       bounds: Any, finite: bool = True) -> _PathArgs:
-    """Shapes, dtypes and bounds of the PathMI inputs; with ``finite``, also that every value is
-    finite (the core checks the cells its paths read either way)."""
-    m = np.asarray(mask)
-    if m.ndim != 2:
-        raise ValueError(f"mask: expected a (Gy, Gx) array, got shape {m.shape}")
-    shape = (int(m.shape[0]), int(m.shape[1]))
-    m = np.ascontiguousarray(m, dtype=bool)
-    var = _as_f64("var", var, shape, finite)
-    visits = _as_f64("visits", visits, shape, finite)
-    staleness = _as_f64("staleness", staleness, shape, finite)
-    pos = _as_f64("positions", positions)
-    if pos.ndim != 2 or pos.shape[1] != 2:
-        raise ValueError(f"positions: expected shape (N, 2), got {pos.shape}")
-    b = _as_f64("bounds", bounds, (pos.shape[0], 4))
-    if (b[:, 0] > b[:, 1]).any() or (b[:, 2] > b[:, 3]).any():
-        raise ValueError("bounds: each row must be xmin <= xmax, ymin <= ymax")
-    return var, visits, staleness, m, pos, b
-
-
-def _check_scalars(*, delta: float, r_c: float, d_max: float, L: int, omega_s: float,
-                   s_max: float) -> None:
-    if isinstance(L, bool) or not isinstance(L, (int, np.integer)) or L < 1:
-        raise ValueError(f"L: must be an integer >= 1, got {L!r}")
-    for name, v in (("delta", delta), ("r_c", r_c), ("s_max", s_max)):
-        if not np.isfinite(v) or v <= 0:
-            raise ValueError(f"{name}: must be a finite number > 0, got {v!r}")
-    for name, v in (("d_max", d_max), ("omega_s", omega_s)):
-        if not np.isfinite(v) or v < 0:
-            raise ValueError(f"{name}: must be a finite number >= 0, got {v!r}")
-
-
-def pathmi_scores(
-    var: NDArray[np.float64],
-    visits: NDArray[np.float64],
-    staleness: NDArray[np.float64],
-    mask: NDArray[np.bool_],
-    positions: NDArray[np.float64],
-    bounds: NDArray[np.float64],
-    *,
-    delta: float,
-    r_c: float,
-    d_max: float,
-    L: int,
-    omega_s: float,
-    s_max: float,
-    backend: str = "rust",
-) -> NDArray[np.float64]:
-    """PathMI score of each agent's 8 candidate paths, eq. (pathmi_score).
-
-    Args:
-        var, visits, staleness: ``(Gy, Gx)`` belief arrays (sigma^2, n, s).
-        mask: ``(Gy, Gx)`` bool operational grid G.
-        positions: ``(N, 2)`` agent positions (m). bounds: ``(N, 4)`` subregions
-            ``xmin, xmax, ymin, ymax`` (m) that clip the waypoints.
-        delta: cell size (m); r_c: footprint radius (m); d_max: step length (m); L: horizon;
-        omega_s: staleness weight; s_max: staleness normaliser (the paper: T).
-
-    Returns:
-        ``(N, 8)`` float64, directions in `DIRECTIONS` order.
-    """
-    _check_scalars(delta=delta, r_c=r_c, d_max=d_max, L=L, omega_s=omega_s, s_max=s_max)
-    args = _check_pathmi_args(var, visits, staleness, mask, positions, bounds)
-    if backend == "numpy":
-        return pathmi_scores_reference(*args, delta=delta, r_c=r_c, d_max=d_max, L=int(L),
-                                       omega_s=omega_s, s_max=s_max)
-    from hbrl import _core
-
-    return _core.pathmi_scores(*args, float(delta), float(r_c), float(d_max), int(L),
-                               float(omega_s), float(s_max))
-
-
-def _waypoints(pos: NDArray[np.float64], bound: NDArray[np.float64], d_max: float, L: int,
-               dirs: NDArray[np.float64] = DIRECTIONS) -> NDArray[np.float64]:
-    """``(K, L, 2)`` waypoints ``clip(p + l d_max d, A_i)`` of the K directions ``dirs``, eq.
-    (candidate_path)."""
-    steps = np.arange(1, L + 1, dtype=np.float64)[None, :, None] * d_max * dirs[:, None, :]
-    w = pos[None, None, :] + steps
-    w[..., 0] = np.clip(w[..., 0], bound[0], bound[1])
-    w[..., 1] = np.clip(w[..., 1], bound[2], bound[3])
-    return w
-
-
-def _union_scores(var, visits, staleness, mask, positions, bounds, dirs, *, delta, r_c, d_max, L,
-                  omega_s, s_max) -> NDArray[np.float64]:
-    """Eq. (pathmi_score) of the paths along ``dirs``: ``(N, len(dirs))``."""
-    gy, gx = mask.shape
-    cx, cy = cell_centres(gx, gy, delta)
-    # per-cell weight (xi_c + omega_s min(s_c / s_max, 1)) sigma_c^2
-    weight = (1.0 / (1.0 + visits) + omega_s * np.minimum(staleness / s_max, 1.0)) * var
-    out = np.zeros((positions.shape[0], len(dirs)))
-    for i, (pos, bound) in enumerate(zip(positions, bounds, strict=True)):
-        for k, path in enumerate(_waypoints(pos, bound, d_max, L, dirs)):
-            seen = np.zeros((gy, gx), dtype=bool)  # eq. (path_coverage): union, each cell once
-            for wx, wy in path:
-                dx, dy = cx[None, :] - wx, cy[:, None] - wy
-                seen |= dx * dx + dy * dy <= r_c * r_c
-            out[i, k] = weight[seen & mask].sum()
-    return out
-
-
-def pathmi_scores_reference(
-    var: NDArray[np.float64], visits: NDArray[np.float64], staleness: NDArray[np.float64],
-    mask: NDArray[np.bool_], positions: NDArray[np.float64], bounds: NDArray[np.float64], *,
-    delta: float, r_c: float, d_max: float, L: int, omega_s: float, s_max: float,
-) -> NDArray[np.float64]:
-    """NumPy transcription of eqs. (candidate_path)-(xi_definition); same result as the core."""
-    return _union_scores(var, visits, staleness, mask, positions, bounds, DIRECTIONS, delta=delta,
-                         r_c=r_c, d_max=d_max, L=L, omega_s=omega_s, s_max=s_max)
-
-
-#: The hover candidate's direction (zero motion): its waypoints all sit at the agent's position.
-HOVER = np.zeros(2)
-
-
-def _check_service_args(u: Any, shape: tuple[int, int], service_weight: float, w1: float,
-                        n_s: float, pi_req: float, finite: bool = True) -> NDArray[np.float64]:
-    for name, v in (("service_weight", service_weight), ("w1", w1), ("n_s", n_s),
-                    ("pi_req", pi_req)):
-        if isinstance(v, bool) or not np.isfinite(v) or v < 0:
-            raise ValueError(f"{name}: must be a finite number >= 0, got {v!r}")
-    return _as_f64("u", u, shape, finite)
-
-
-def pathmi_service_scores(
-    var: NDArray[np.float64], visits: NDArray[np.float64], staleness: NDArray[np.float64],
-    u: NDArray[np.float64], mask: NDArray[np.bool_], positions: NDArray[np.float64],
-    bounds: NDArray[np.float64], *, delta: float, r_c: float, d_max: float, L: int,
-    omega_s: float, s_max: float, service_weight: float, w1: float, n_s: float, pi_req: float,
-    hover: bool = True, backend: str = "rust",
-) -> NDArray[np.float64]:
-    """Service-aware PathMI scores: PathMI's score (eq. pathmi_score) plus the expected service
-    along the path under the current posterior (docs/model.md, "Service-aware PathMI"):
-
-        ``score_k = pathmi_k + service_weight * w1 * n_s * pi_req
-                    * sum_{l=1..L} sum_{c in footprint(waypoint l)} E[rho_c]``,
-
-    ``E[rho_c] = exp(clip(u_c + var_c / 2, -U_BOUND, U_BOUND))`` over the cells of G (the
-    log-normal mean, with the belief's exponent clamp). The sum is per waypoint, since the
-    service reward is earned at every step. With ``hover`` a ninth candidate stays in place (all
-    its waypoints at ``clip(p, A_i)``). ``service_weight = 0`` without ``hover`` gives
-    `pathmi_scores` bit for bit.
-
-    Arguments as `pathmi_scores`, and ``u`` ``(Gy, Gx)`` the posterior mean of the log-intensity;
-        ``service_weight, w1, n_s, pi_req`` finite and ``>= 0``.
-
-    Returns:
-        ``(N, 8)`` float64, or ``(N, 9)`` with ``hover`` (the hover candidate last).
-    """
-    _check_scalars(delta=delta, r_c=r_c, d_max=d_max, L=L, omega_s=omega_s, s_max=s_max)
-    va, vi, st, ma, po, bo = _check_pathmi_args(var, visits, staleness, mask, positions, bounds)
-    uu = _check_service_args(u, (va.shape[0], va.shape[1]), service_weight, w1, n_s, pi_req)
-    if backend == "numpy":
-        return pathmi_service_scores_reference(
-            va, vi, st, uu, ma, po, bo, delta=delta, r_c=r_c, d_max=d_max, L=int(L),
-            omega_s=omega_s, s_max=s_max, service_weight=float(service_weight), w1=float(w1),
-            n_s=float(n_s), pi_req=float(pi_req), hover=bool(hover))
-    from hbrl import _core
-
-    return _core.pathmi_service_scores(va, vi, st, uu, ma, po, bo, float(delta), float(r_c),
-                                       float(d_max), int(L), float(omega_s), float(s_max),
-                                       float(service_weight), float(w1), float(n_s),
-                                       float(pi_req), bool(hover))
-
-
-def pathmi_service_scores_reference(
-    var: NDArray[np.float64], visits: NDArray[np.float64], staleness: NDArray[np.float64],
-    u: NDArray[np.float64], mask: NDArray[np.bool_], positions: NDArray[np.float64],
-    bounds: NDArray[np.float64], *, delta: float, r_c: float, d_max: float, L: int,
-    omega_s: float, s_max: float, service_weight: float, w1: float, n_s: float, pi_req: float,
-    hover: bool = True,
-) -> NDArray[np.float64]:
-    """NumPy transcription of `pathmi_service_scores`; same result as the core (to 1e-10)."""
-    from hbrl.belief import U_BOUND
-
-    kw = dict(delta=delta, r_c=r_c, d_max=d_max, L=L, omega_s=omega_s, s_max=s_max)
-    dirs = np.vstack([DIRECTIONS, HOVER]) if hover else DIRECTIONS
-    pm = _union_scores(var, visits, staleness, mask, positions, bounds, dirs, **kw)
-    if service_weight == 0:
-        return pm
-    gy, gx = mask.shape
-    cx, cy = cell_centres(gx, gy, delta)
-    erho = np.where(mask, np.exp(np.clip(u + var / 2.0, -U_BOUND, U_BOUND)), 0.0)
-    coef = service_weight * w1 * n_s * pi_req
-    out = pm.copy()
-    for i, (pos, bound) in enumerate(zip(positions, bounds, strict=True)):
-        for k, path in enumerate(_waypoints(pos, bound, d_max, L, dirs)):
-            total = 0.0
-            for wx, wy in path:  # per waypoint: the reward is earned at every step
-                dx, dy = cx[None, :] - wx, cy[:, None] - wy
-                total += float(erho[(dx * dx + dy * dy <= r_c * r_c) & mask].sum())
-            out[i, k] = pm[i, k] + coef * total
-    return out
-
-
-def _toward(target: NDArray[np.float64], pos: NDArray[np.float64]) -> NDArray[np.float64]:
-    """Eq. (pathmi_action): unit vector toward ``target``, clipped to [-1, 1]^2."""
-    dp = target - pos
-    norm = np.maximum(np.linalg.norm(dp, axis=-1, keepdims=True), EPS)
-    return np.clip(dp / norm, -1.0, 1.0)
-
-
-def pathmi_actions(scores: NDArray[np.float64], positions: NDArray[np.float64],
-                   bounds: NDArray[np.float64], d_max: float) -> NDArray[np.float64]:
-    """Actions ``(N, 2)`` toward the first waypoint of each agent's best path, eqs. (best_path),
-    (pathmi_action). ``np.argmax`` gives ties to the first direction. ``scores`` ``(N, 8)``, or
-    ``(N, 9)`` with the hover candidate last (its action is the zero vector)."""
-    dirs = np.vstack([DIRECTIONS, HOVER]) if scores.shape[1] == 9 else DIRECTIONS
-    best = np.argmax(scores, axis=1)
-    first = positions + d_max * dirs[best]
-    first[:, 0] = np.clip(first[:, 0], bounds[:, 0], bounds[:, 1])
-    first[:, 1] = np.clip(first[:, 1], bounds[:, 2], bounds[:, 3])
-    return _toward(first, positions)
 
 
 class Planner(abc.ABC):
@@ -326,15 +96,10 @@ class PathMI(Planner):
         cfg, b = env.cfg, env.belief
         bounds = env.grid.subregions
         if cfg.backend == "rust":  # scores, argmax and eq. (pathmi_action) in one core call
-            from hbrl import _core
-
             # the belief's arrays are finite by its invariants, and the core checks the cells
             # its paths read: no second pass over the grid here
-            args = _check_pathmi_args(b.var, b.visits, b.staleness, env.grid.mask,
-                                      env.positions, bounds, finite=False)
-            acts = _core.pathmi_actions(*args, float(cfg.delta), float(cfg.r_c),
-                                        float(cfg.d_max), int(cfg.L), float(cfg.omega_s),
-                                        float(cfg.staleness_max))
+            acts = core_pathmi(b.var, b.visits, b.staleness, env.grid.mask, env.positions,
+                               bounds, PathMIParams.of(cfg), actions=True, finite=False)
             return acts.astype(np.float32).ravel()
         scores = pathmi_scores(
             b.var, b.visits, b.staleness, env.grid.mask, env.positions, bounds,
@@ -367,16 +132,9 @@ class PathMIService(PathMI):
         w, w1, n_s, pi_req = (float(self.service_weight), float(cfg.w1), float(cfg.n_s),
                               float(cfg.pi_req))
         if cfg.backend == "rust":  # scores, argmax and eq. (pathmi_action) in one core call
-            from hbrl import _core
-
-            var, visits, stale, mask, pos, bnd = _check_pathmi_args(
-                b.var, b.visits, b.staleness, env.grid.mask, env.positions, bounds, finite=False)
-            u = _check_service_args(b.u, (var.shape[0], var.shape[1]), w, w1, n_s, pi_req,
-                                    finite=False)
-            acts = _core.pathmi_service_actions(
-                var, visits, stale, u, mask, pos, bnd, float(cfg.delta), float(cfg.r_c),
-                float(cfg.d_max), int(cfg.L), float(cfg.omega_s), float(cfg.staleness_max),
-                w, w1, n_s, pi_req, bool(self.hover))
+            params = PathMIParams.of(cfg, ServiceTerms(w, w1, n_s, pi_req, bool(self.hover)))
+            acts = core_pathmi(b.var, b.visits, b.staleness, env.grid.mask, env.positions,
+                               bounds, params, b.u, actions=True, finite=False)
             return acts.astype(np.float32).ravel()
         scores = pathmi_service_scores(
             b.var, b.visits, b.staleness, b.u, env.grid.mask, env.positions, bounds,
@@ -416,9 +174,12 @@ class UCB(Planner):
 
 def _waypoints_all(positions: NDArray[np.float64], bounds: NDArray[np.float64],
                    d_max: float) -> NDArray[np.float64]:
-    """First waypoints of the 8 directions for all agents, ``(N, 8, 2)``."""
-    return np.stack([_waypoints(p, b, d_max, 1)[:, 0] for p, b in zip(positions, bounds,
-                                                                        strict=True)])
+    """First waypoints of the 8 directions for all agents, ``(N, 8, 2)``: ``clip(p + d_max d,
+    A_i)``, eq. (candidate_path) with l = 1."""
+    w = positions[:, None, :] + d_max * DIRECTIONS[None, :, :]
+    w[..., 0] = np.clip(w[..., 0], bounds[:, None, 0], bounds[:, None, 1])
+    w[..., 1] = np.clip(w[..., 1], bounds[:, None, 2], bounds[:, None, 3])
+    return w
 
 
 class Lawnmower(Planner):

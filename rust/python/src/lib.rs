@@ -283,326 +283,129 @@ impl Belief {
     }
 }
 
-/// Shared argument handling of `pathmi_scores` and `pathmi_actions`.
-struct PathMiArgs<'a> {
-    gy: usize,
-    gx: usize,
+/// The PathMI parameters, read by name from a `hbrl.pathmi.PathMIParams` (or any object with these
+/// attributes): `delta`, `r_c`, `d_max`, `L`, `omega_s`, `s_max` and `service`, None for the
+/// paper's PathMI or an object with `weight`, `w1`, `n_s`, `pi_req` and `hover` for the
+/// service-aware planner. Validated by the core.
+#[derive(FromPyObject)]
+struct PathMiArg {
+    #[pyo3(attribute)]
     delta: f64,
-    mask: &'a [bool],
-    var: &'a [f64],
-    visits: &'a [f64],
-    staleness: &'a [f64],
-    positions: Vec<[f64; 2]>,
-    bounds: Vec<[f64; 4]>,
-    params: PathMiParams,
+    #[pyo3(attribute)]
+    r_c: f64,
+    #[pyo3(attribute)]
+    d_max: f64,
+    #[pyo3(attribute("L"))]
+    l: i64,
+    #[pyo3(attribute)]
+    omega_s: f64,
+    #[pyo3(attribute)]
+    s_max: f64,
+    #[pyo3(attribute)]
+    service: Option<ServiceArg>,
 }
 
-impl<'a> PathMiArgs<'a> {
-    #[allow(clippy::too_many_arguments)]
-    fn new(
-        var: &'a PyReadonlyArray2<'_, f64>,
-        visits: &'a PyReadonlyArray2<'_, f64>,
-        staleness: &'a PyReadonlyArray2<'_, f64>,
-        mask: &'a PyReadonlyArray2<'_, bool>,
-        positions: &PyReadonlyArray2<'_, f64>,
-        bounds: &PyReadonlyArray2<'_, f64>,
-        delta: f64,
-        params: PathMiParams,
-    ) -> BindResult<Self> {
-        let shape = mask.shape();
-        let (gy, gx) = (shape[0], shape[1]);
-        let positions = rows::<2>("positions", positions, None)?;
-        let bounds = rows::<4>("bounds", bounds, Some(positions.len()))?;
-        Ok(Self {
-            gy,
-            gx,
-            delta,
-            mask: contiguous("mask", mask)?,
-            var: grid_slice("var", var, gy, gx)?,
-            visits: grid_slice("visits", visits, gy, gx)?,
-            staleness: grid_slice("staleness", staleness, gy, gx)?,
-            positions,
-            bounds,
-            params,
-        })
-    }
+/// The service-aware part of `PathMiArg`.
+#[derive(FromPyObject, Clone, Copy)]
+struct ServiceArg {
+    #[pyo3(attribute)]
+    weight: f64,
+    #[pyo3(attribute)]
+    w1: f64,
+    #[pyo3(attribute)]
+    n_s: f64,
+    #[pyo3(attribute)]
+    pi_req: f64,
+    #[pyo3(attribute)]
+    hover: bool,
+}
 
-    fn grid(&self) -> hbrl_core::Result<GridRef<'a>> {
-        GridRef::new(self.gy, self.gx, self.delta, self.mask)
-    }
-
-    fn fields(&self) -> PathMiFields<'a> {
-        PathMiFields {
-            var: self.var,
-            visits: self.visits,
-            staleness: self.staleness,
-        }
+impl PathMiArg {
+    fn core(&self) -> BindResult<(PathMiParams, Option<ServiceParams>)> {
+        let params = PathMiParams {
+            r_c: self.r_c,
+            d_max: self.d_max,
+            l: count("L", self.l)?,
+            omega_s: self.omega_s,
+            s_max: self.s_max,
+        };
+        let service = self.service.map(|s| ServiceParams {
+            service_weight: s.weight,
+            w1: s.w1,
+            n_s: s.n_s,
+            pi_req: s.pi_req,
+            hover: s.hover,
+        });
+        Ok((params, service))
     }
 }
 
-/// What a PathMI call returns.
-#[derive(Clone, Copy)]
-enum PathMiOut {
-    /// The scores, `(N, 8)`.
-    Scores,
-    /// The actions, `(N, 2)`.
-    Actions,
-}
-
-/// The service-aware part of a PathMI call: `u` and the service parameters.
-struct ServiceArg<'py> {
-    u: PyReadonlyArray2<'py, f64>,
-    params: ServiceParams,
-}
-
-/// The one body of `pathmi_scores`, `pathmi_actions` and their service-aware forms: checks the
-/// arguments, runs the core with the GIL released and shapes the result.
+/// PathMI in one call: the scores of every agent's candidate paths, `(N, 8)` (`(N, 9)` for the
+/// service-aware planner with `hover`, the hover candidate last), or with `actions` each agent's
+/// action in `[-1, 1]^2` toward the first waypoint of its best path, `(N, 2)`. `u` (the posterior
+/// mean of the log-intensity) is required by the service-aware planner and read only by it.
+/// Arrays are checked here; the core runs with the GIL released.
+#[pyfunction]
+#[pyo3(signature = (var, visits, staleness, mask, positions, bounds, params, u=None,
+                    actions=false))]
 #[allow(clippy::too_many_arguments)]
-fn pathmi_call<'py>(
+fn pathmi<'py>(
     py: Python<'py>,
-    out: PathMiOut,
     var: PyReadonlyArray2<'py, f64>,
     visits: PyReadonlyArray2<'py, f64>,
     staleness: PyReadonlyArray2<'py, f64>,
     mask: PyReadonlyArray2<'py, bool>,
     positions: PyReadonlyArray2<'py, f64>,
     bounds: PyReadonlyArray2<'py, f64>,
-    delta: f64,
-    params: PathMiParams,
-    service: Option<ServiceArg<'py>>,
+    params: PathMiArg,
+    u: Option<PyReadonlyArray2<'py, f64>>,
+    actions: bool,
 ) -> BindResult<Bound<'py, PyArray2<f64>>> {
-    let a = PathMiArgs::new(
-        &var, &visits, &staleness, &mask, &positions, &bounds, delta, params,
-    )?;
-    let n = a.positions.len();
-    let svc = match &service {
-        Some(s) => Some((grid_slice("u", &s.u, a.gy, a.gx)?, s.params)),
+    let shape = mask.shape();
+    let (gy, gx) = (shape[0], shape[1]);
+    let (prm, service) = params.core()?;
+    let pos = rows::<2>("positions", &positions, None)?;
+    let bnd = rows::<4>("bounds", &bounds, Some(pos.len()))?;
+    let m = contiguous("mask", &mask)?;
+    let fields = PathMiFields {
+        var: grid_slice("var", &var, gy, gx)?,
+        visits: grid_slice("visits", &visits, gy, gx)?,
+        staleness: grid_slice("staleness", &staleness, gy, gx)?,
+    };
+    let svc = match service {
+        Some(sp) => {
+            let u = u.as_ref().ok_or_else(|| {
+                arg_err("u", "the service-aware planner needs the posterior mean u")
+            })?;
+            Some((grid_slice("u", u, gy, gx)?, sp))
+        }
         None => None,
     };
+    let n = pos.len();
+    let delta = params.delta;
     let (flat, cols) = py.detach(|| {
-        let (grid, fields) = (a.grid()?, a.fields());
-        let (pos, bnd, prm) = (&a.positions, &a.bounds, &a.params);
-        hbrl_core::Result::Ok(match (out, svc) {
-            (PathMiOut::Scores, None) => (
-                hbrl_core::pathmi_scores(&grid, &fields, pos, bnd, prm)?,
+        let grid = GridRef::new(gy, gx, delta, m)?;
+        hbrl_core::Result::Ok(match (actions, svc) {
+            (false, None) => (
+                hbrl_core::pathmi_scores(&grid, &fields, &pos, &bnd, &prm)?,
                 hbrl_core::pathmi::N_DIRECTIONS,
             ),
-            (PathMiOut::Actions, None) => {
-                let acts = hbrl_core::pathmi_actions(&grid, &fields, pos, bnd, prm)?;
+            (true, None) => {
+                let acts = hbrl_core::pathmi_actions(&grid, &fields, &pos, &bnd, &prm)?;
                 (acts.into_iter().flatten().collect(), 2)
             }
-            (PathMiOut::Scores, Some((u, sp))) => (
-                hbrl_core::pathmi_service_scores(&grid, &fields, u, pos, bnd, prm, &sp)?,
+            (false, Some((u, sp))) => (
+                hbrl_core::pathmi_service_scores(&grid, &fields, u, &pos, &bnd, &prm, &sp)?,
                 sp.directions().len(),
             ),
-            (PathMiOut::Actions, Some((u, sp))) => {
+            (true, Some((u, sp))) => {
                 let acts =
-                    hbrl_core::pathmi_service_actions(&grid, &fields, u, pos, bnd, prm, &sp)?;
+                    hbrl_core::pathmi_service_actions(&grid, &fields, u, &pos, &bnd, &prm, &sp)?;
                 (acts.into_iter().flatten().collect(), 2)
             }
         })
     })?;
     to_grid_array(py, flat, n, cols)
-}
-
-/// PathMI scores of the 8 directions per agent, `(N, 8)`.
-#[pyfunction]
-#[pyo3(signature = (var, visits, staleness, mask, positions, bounds, delta, r_c, d_max, L,
-                    omega_s, s_max))]
-#[allow(non_snake_case, clippy::too_many_arguments)]
-fn pathmi_scores<'py>(
-    py: Python<'py>,
-    var: PyReadonlyArray2<'py, f64>,
-    visits: PyReadonlyArray2<'py, f64>,
-    staleness: PyReadonlyArray2<'py, f64>,
-    mask: PyReadonlyArray2<'py, bool>,
-    positions: PyReadonlyArray2<'py, f64>,
-    bounds: PyReadonlyArray2<'py, f64>,
-    delta: f64,
-    r_c: f64,
-    d_max: f64,
-    L: i64,
-    omega_s: f64,
-    s_max: f64,
-) -> BindResult<Bound<'py, PyArray2<f64>>> {
-    let params = PathMiParams {
-        r_c,
-        d_max,
-        l: count("L", L)?,
-        omega_s,
-        s_max,
-    };
-    pathmi_call(
-        py,
-        PathMiOut::Scores,
-        var,
-        visits,
-        staleness,
-        mask,
-        positions,
-        bounds,
-        delta,
-        params,
-        None,
-    )
-}
-
-/// PathMI actions in `[-1, 1]^2` per agent, `(N, 2)`.
-#[pyfunction]
-#[pyo3(signature = (var, visits, staleness, mask, positions, bounds, delta, r_c, d_max, L,
-                    omega_s, s_max))]
-#[allow(non_snake_case, clippy::too_many_arguments)]
-fn pathmi_actions<'py>(
-    py: Python<'py>,
-    var: PyReadonlyArray2<'py, f64>,
-    visits: PyReadonlyArray2<'py, f64>,
-    staleness: PyReadonlyArray2<'py, f64>,
-    mask: PyReadonlyArray2<'py, bool>,
-    positions: PyReadonlyArray2<'py, f64>,
-    bounds: PyReadonlyArray2<'py, f64>,
-    delta: f64,
-    r_c: f64,
-    d_max: f64,
-    L: i64,
-    omega_s: f64,
-    s_max: f64,
-) -> BindResult<Bound<'py, PyArray2<f64>>> {
-    let params = PathMiParams {
-        r_c,
-        d_max,
-        l: count("L", L)?,
-        omega_s,
-        s_max,
-    };
-    pathmi_call(
-        py,
-        PathMiOut::Actions,
-        var,
-        visits,
-        staleness,
-        mask,
-        positions,
-        bounds,
-        delta,
-        params,
-        None,
-    )
-}
-
-/// Service-aware PathMI scores, `(N, 8)` or `(N, 9)` with `hover` (the hover candidate last).
-#[pyfunction]
-#[pyo3(signature = (var, visits, staleness, u, mask, positions, bounds, delta, r_c, d_max, L,
-                    omega_s, s_max, service_weight, w1, n_s, pi_req, hover))]
-#[allow(non_snake_case, clippy::too_many_arguments)]
-fn pathmi_service_scores<'py>(
-    py: Python<'py>,
-    var: PyReadonlyArray2<'py, f64>,
-    visits: PyReadonlyArray2<'py, f64>,
-    staleness: PyReadonlyArray2<'py, f64>,
-    u: PyReadonlyArray2<'py, f64>,
-    mask: PyReadonlyArray2<'py, bool>,
-    positions: PyReadonlyArray2<'py, f64>,
-    bounds: PyReadonlyArray2<'py, f64>,
-    delta: f64,
-    r_c: f64,
-    d_max: f64,
-    L: i64,
-    omega_s: f64,
-    s_max: f64,
-    service_weight: f64,
-    w1: f64,
-    n_s: f64,
-    pi_req: f64,
-    hover: bool,
-) -> BindResult<Bound<'py, PyArray2<f64>>> {
-    let params = PathMiParams {
-        r_c,
-        d_max,
-        l: count("L", L)?,
-        omega_s,
-        s_max,
-    };
-    let service = ServiceArg {
-        u,
-        params: ServiceParams {
-            service_weight,
-            w1,
-            n_s,
-            pi_req,
-            hover,
-        },
-    };
-    pathmi_call(
-        py,
-        PathMiOut::Scores,
-        var,
-        visits,
-        staleness,
-        mask,
-        positions,
-        bounds,
-        delta,
-        params,
-        Some(service),
-    )
-}
-
-/// Service-aware PathMI actions in `[-1, 1]^2` per agent, `(N, 2)` (hover: the zero vector).
-#[pyfunction]
-#[pyo3(signature = (var, visits, staleness, u, mask, positions, bounds, delta, r_c, d_max, L,
-                    omega_s, s_max, service_weight, w1, n_s, pi_req, hover))]
-#[allow(non_snake_case, clippy::too_many_arguments)]
-fn pathmi_service_actions<'py>(
-    py: Python<'py>,
-    var: PyReadonlyArray2<'py, f64>,
-    visits: PyReadonlyArray2<'py, f64>,
-    staleness: PyReadonlyArray2<'py, f64>,
-    u: PyReadonlyArray2<'py, f64>,
-    mask: PyReadonlyArray2<'py, bool>,
-    positions: PyReadonlyArray2<'py, f64>,
-    bounds: PyReadonlyArray2<'py, f64>,
-    delta: f64,
-    r_c: f64,
-    d_max: f64,
-    L: i64,
-    omega_s: f64,
-    s_max: f64,
-    service_weight: f64,
-    w1: f64,
-    n_s: f64,
-    pi_req: f64,
-    hover: bool,
-) -> BindResult<Bound<'py, PyArray2<f64>>> {
-    let params = PathMiParams {
-        r_c,
-        d_max,
-        l: count("L", L)?,
-        omega_s,
-        s_max,
-    };
-    let service = ServiceArg {
-        u,
-        params: ServiceParams {
-            service_weight,
-            w1,
-            n_s,
-            pi_req,
-            hover,
-        },
-    };
-    pathmi_call(
-        py,
-        PathMiOut::Actions,
-        var,
-        visits,
-        staleness,
-        mask,
-        positions,
-        bounds,
-        delta,
-        params,
-        Some(service),
-    )
 }
 
 /// Per agent, the flat indices (ascending, int64) of the cells of G within `r_c` of it.
@@ -800,10 +603,7 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("U_BOUND", hbrl_core::U_BOUND)?;
     m.add_class::<Belief>()?;
     m.add_class::<EnvStep>()?;
-    m.add_function(wrap_pyfunction!(pathmi_scores, m)?)?;
-    m.add_function(wrap_pyfunction!(pathmi_actions, m)?)?;
-    m.add_function(wrap_pyfunction!(pathmi_service_scores, m)?)?;
-    m.add_function(wrap_pyfunction!(pathmi_service_actions, m)?)?;
+    m.add_function(wrap_pyfunction!(pathmi, m)?)?;
     m.add_function(wrap_pyfunction!(footprint_cells, m)?)?;
     m.add_function(wrap_pyfunction!(set_num_threads, m)?)?;
     m.add_function(wrap_pyfunction!(num_threads, m)?)?;
