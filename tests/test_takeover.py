@@ -308,3 +308,29 @@ def test_train_env_stack_records_unscaled_rewards() -> None:
     model = make_model(tuned(cfg, method="sac"), DummyVecEnv([lambda: env]), seed=0)
     assert model.target_entropy == -4.0 and not model.plus
     assert set(METRIC_COLUMNS) >= {"entropy", "entropy_tanh", "saturation", "q_gap"}
+
+
+def test_experiment_files_set_fields_per_method(tmp_path: Path) -> None:
+    """A ``[method.<name>]`` table sets fields of that method's runs only; unknown methods and
+    fields are errors naming the file."""
+    from hbrl.experiment import load_experiment
+
+    f = tmp_path / "e.toml"
+    f.write_text('name = "e"\npreset = "small"\nmethods = ["hbrl", "lgcp"]\nseeds = 2\n'
+                 '[method.lgcp]\nexplore = { planner = "pathmi_service" }\n')
+    runs = load_experiment(f).runs()
+    planners = {(r.method, r.seed): r.config.explore.planner for r in runs}
+    assert planners == {("hbrl", 0): "auto", ("hbrl", 1): "auto",
+                        ("lgcp", 0): "pathmi_service", ("lgcp", 1): "pathmi_service"}
+    plain = tmp_path / "p.toml"
+    plain.write_text('name = "e"\npreset = "small"\nmethods = ["hbrl", "lgcp"]\nseeds = 2\n')
+    names = {(r.method, r.seed): r.name for r in load_experiment(plain).runs()}
+    assert all(names[(r.method, r.seed)] == r.name for r in runs if r.method == "hbrl")
+    assert all(names[(r.method, r.seed)] != r.name for r in runs if r.method == "lgcp")
+    f.write_text(f.read_text().replace("[method.lgcp]", "[method.nope]"))
+    with pytest.raises(ConfigError, match=r"method\.nope"):
+        load_experiment(f)
+    f.write_text(f.read_text().replace("[method.nope]", "[method.lgcp]")
+                 .replace("planner =", "plannr ="))
+    with pytest.raises(ConfigError, match=r"explore\.plannr"):
+        load_experiment(f)

@@ -48,6 +48,10 @@ class Experiment:
     episodes: int | None = None
     eval_episodes: int = 5
     path: Path | None = None
+    #: per method, fields set for its runs only (the file's ``[method.<name>]`` tables), after
+    #: the base and before the grid point: e.g. the planner alone flying the warm start's
+    #: demonstrator while the paper's HBRL keeps PathMI
+    per_method: dict[str, dict[str, dict[str, Any]]] = field(default_factory=dict)
 
     def runs(self) -> list[RunSpec]:
         """Every (grid point, method, seed), in a stable order."""
@@ -61,12 +65,15 @@ class Experiment:
                 section, fname = dotted.split(".", 1)
                 nested.setdefault(section, {})[fname] = value
             for method in self.methods:
+                own = self.per_method.get(method, {})
+                base = (self.base.override(own, f" in {self.path or 'experiment'} [method.{method}]")
+                        if own else self.base)
                 for seed in self.seeds:
                     values = {k: dict(v) for k, v in nested.items()}
                     values.setdefault("train", {})["method"] = method
                     if self.episodes is not None:
                         values["train"]["K"] = self.episodes
-                    cfg = self.base.override(values, f" in {self.path or 'experiment'} grid")
+                    cfg = base.override(values, f" in {self.path or 'experiment'} grid")
                     if cfg.env.scenario_seed < 0:  # paired seeds: one scenario per seed
                         cfg = cfg.override({"env": {"scenario_seed": seed}})
                     text = cfg.to_toml()
@@ -123,7 +130,7 @@ def load_experiment(path: str | Path, *, seeds: int | None = None, episodes: int
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{p}: not valid TOML ({exc})") from None
     known = {"name", "preset", "config", "methods", "seeds", "episodes", "base", "grid",
-             "evaluate", "description"}
+             "evaluate", "description", "method"}
     for key in data:
         if key not in known:
             raise ConfigError(f"{p}: {key}: unknown experiment field (fields: {sorted(known)})")
@@ -175,8 +182,18 @@ def load_experiment(path: str | Path, *, seeds: int | None = None, episodes: int
     n_eval = ev.get("episodes", 5)
     if isinstance(n_eval, bool) or not isinstance(n_eval, int) or n_eval < 0:
         raise ConfigError(f"{p}: evaluate.episodes: expected an integer >= 0, got {n_eval!r}")
+    per_method: Any = data.get("method", {})
+    if not isinstance(per_method, dict) or not all(
+            isinstance(v, dict) and all(isinstance(t, dict) for t in v.values())
+            for v in per_method.values()):
+        raise ConfigError(f"{p}: method: expected tables such as [method.lgcp] with sections, "
+                          'e.g. explore = { planner = "pathmi_service" }')
+    for m in per_method:
+        if m not in METHODS:
+            raise ConfigError(f"{p}: method.{m}: unknown method (choose from "
+                              f"{', '.join(METHODS)})")
     exp = Experiment(data.get("name", p.stem), base, list(methods), list(seed_list), dict(axes),
-                     k_total, n_eval, p)
+                     k_total, n_eval, p, dict(per_method))
     exp.runs()  # validate every grid point now, before anything runs
     return exp
 
