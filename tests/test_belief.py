@@ -26,32 +26,42 @@ def random_step(rng: np.random.Generator, mask: np.ndarray, cover: float = 0.3):
     return y, e
 
 
+#: The seed of each case of `test_rust_matches_numpy_over_100_steps`: fixed, so every run
+#: draws the same masks and counts (Python's hash() of a string changes from run to run).
+EQUIVALENCE_SEEDS = {("cumulative", (12, 17)): 1217, ("cumulative", (30, 30)): 3030,
+                     ("instant", (12, 17)): 51217, ("instant", (30, 30)): 53030}
+
+
 @pytest.mark.parametrize("likelihood", ["cumulative", "instant"])
 @pytest.mark.parametrize("shape", [(12, 17), (30, 30)])
 def test_rust_matches_numpy_over_100_steps(likelihood: str, shape: tuple[int, int]) -> None:
-    rng = np.random.default_rng(hash((likelihood, shape)) % 2**32)
+    seed = EQUIVALENCE_SEEDS[(likelihood, shape)]
+    rng = np.random.default_rng(seed)
     mask = random_mask(rng, shape)
     rs = LGCPBelief(mask, **PAPER, backend="rust", likelihood=likelihood)
     ref = LGCPBelief(mask, **PAPER, backend="numpy", likelihood=likelihood)
-    for _ in range(100):
+    for t in range(100):
         y, e = random_step(rng, mask)
         a_pred, a_post = rs.step(y, e)
         b_pred, b_post = ref.step(y, e)
-        np.testing.assert_allclose(a_pred, b_pred, rtol=1e-10, atol=1e-12)
-        np.testing.assert_allclose(a_post, b_post, rtol=1e-10, atol=1e-12)
-    np.testing.assert_allclose(rs.u, ref.u, rtol=1e-10, atol=1e-10)
-    np.testing.assert_allclose(rs.var, ref.var, rtol=1e-10, atol=1e-12)
-    np.testing.assert_array_equal(rs.visits, ref.visits)
-    np.testing.assert_array_equal(rs.staleness, ref.staleness)
-    np.testing.assert_allclose(rs.counts, ref.counts, rtol=0, atol=0)
-    np.testing.assert_allclose(rs.exposure, ref.exposure, rtol=0, atol=0)
-    np.testing.assert_allclose(rs.summary(), ref.summary(), rtol=1e-10)
-    assert np.abs(rs.u).max() > 0.1  # the test moved the belief
+        where = f"seed {seed}, step {t}"
+        np.testing.assert_allclose(a_pred, b_pred, rtol=1e-10, atol=1e-12, err_msg=where)
+        np.testing.assert_allclose(a_post, b_post, rtol=1e-10, atol=1e-12, err_msg=where)
+    where = f"seed {seed}, after 100 steps"
+    np.testing.assert_allclose(rs.u, ref.u, rtol=1e-10, atol=1e-10, err_msg=where)
+    np.testing.assert_allclose(rs.var, ref.var, rtol=1e-10, atol=1e-12, err_msg=where)
+    np.testing.assert_array_equal(rs.visits, ref.visits, err_msg=where)
+    np.testing.assert_array_equal(rs.staleness, ref.staleness, err_msg=where)
+    np.testing.assert_allclose(rs.counts, ref.counts, rtol=0, atol=0, err_msg=where)
+    np.testing.assert_allclose(rs.exposure, ref.exposure, rtol=0, atol=0, err_msg=where)
+    np.testing.assert_allclose(rs.summary(), ref.summary(), rtol=1e-10, err_msg=where)
+    assert np.abs(rs.u).max() > 0.1, where  # the test moved the belief
 
 
 @pytest.mark.parametrize("solver", ["cholesky", "pcg_tol"])
 def test_exact_and_tolerance_solvers_match_numpy(solver: str) -> None:
-    rng = np.random.default_rng(3)
+    seed = 3
+    rng = np.random.default_rng(seed)
     mask = random_mask(rng, (15, 11))
     rs = LGCPBelief(mask, **PAPER, backend="rust", solver=solver)
     ref = LGCPBelief(mask, **PAPER, backend="numpy", solver=solver)
@@ -59,13 +69,14 @@ def test_exact_and_tolerance_solvers_match_numpy(solver: str) -> None:
         y, e = random_step(rng, mask)
         rs.step(y, e)
         ref.step(y, e)
-    np.testing.assert_allclose(rs.u, ref.u, rtol=1e-8, atol=1e-9)
-    np.testing.assert_allclose(rs.var, ref.var, rtol=1e-8, atol=1e-10)
+    np.testing.assert_allclose(rs.u, ref.u, rtol=1e-8, atol=1e-9, err_msg=f"seed {seed}")
+    np.testing.assert_allclose(rs.var, ref.var, rtol=1e-8, atol=1e-10, err_msg=f"seed {seed}")
 
 
 def test_pcg_converges_to_cholesky_mode() -> None:
     """With many PCG iterations and Newton steps the mode equals the exact Newton solution."""
-    rng = np.random.default_rng(4)
+    seed = 4
+    rng = np.random.default_rng(seed)
     mask = random_mask(rng, (10, 10))
     many = dict(PAPER, n_newton=20, n_pcg=200)
     a = LGCPBelief(mask, **many, backend="rust")
@@ -74,7 +85,7 @@ def test_pcg_converges_to_cholesky_mode() -> None:
         y, e = random_step(rng, mask, cover=0.5)
         a.step(y, e)
         b.step(y, e)
-    np.testing.assert_allclose(a.u, b.u, rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(a.u, b.u, rtol=1e-9, atol=1e-9, err_msg=f"seed {seed}")
 
 
 def test_single_cell_newton_solves_the_paper_equations() -> None:
@@ -135,7 +146,8 @@ def test_visits_staleness_and_mask() -> None:
 
 
 def test_state_round_trip_is_exact() -> None:
-    rng = np.random.default_rng(5)
+    seed = 5
+    rng = np.random.default_rng(seed)
     mask = random_mask(rng, (9, 9))
     a = LGCPBelief(mask)
     for _ in range(20):
@@ -144,9 +156,9 @@ def test_state_round_trip_is_exact() -> None:
     b = LGCPBelief(mask)
     b.set_state(state)
     for k, v in state.items():
-        np.testing.assert_array_equal(b.get_state()[k], v, err_msg=k)
+        np.testing.assert_array_equal(b.get_state()[k], v, err_msg=f"{k}, seed {seed}")
     y, e = random_step(rng, mask)
-    np.testing.assert_array_equal(a.step(y, e)[1], b.step(y, e)[1])
+    np.testing.assert_array_equal(a.step(y, e)[1], b.step(y, e)[1], err_msg=f"seed {seed}")
 
 
 def test_precision_matrix_structure() -> None:
@@ -186,7 +198,8 @@ def test_invalid_arguments_raise_value_error(backend: str) -> None:
 
 
 def test_params_object_and_keywords_build_the_same_belief() -> None:
-    rng = np.random.default_rng(11)
+    seed = 11
+    rng = np.random.default_rng(seed)
     mask = random_mask(rng, (9, 13))
     cfg = EnvConfig.preset("small", tau=2.0, beta=0.3, n_pcg=5, likelihood="instant")
     params = cfg.belief_params()
@@ -200,8 +213,8 @@ def test_params_object_and_keywords_build_the_same_belief() -> None:
         y, e = random_step(rng, mask)
         for b in (by_kw, by_params, ref):
             b.step(y, e)
-    np.testing.assert_array_equal(by_kw.u, by_params.u)
-    np.testing.assert_allclose(by_params.u, ref.u, rtol=1e-10, atol=1e-10)
+    np.testing.assert_array_equal(by_kw.u, by_params.u, err_msg=f"seed {seed}")
+    np.testing.assert_allclose(by_params.u, ref.u, rtol=1e-10, atol=1e-10, err_msg=f"seed {seed}")
     with pytest.raises(ValueError, match="params"):
         LGCPBelief(mask, {"tau": 1.0})  # type: ignore[arg-type]
 
@@ -212,7 +225,7 @@ def test_params_validation_names_the_field_in_python_and_in_the_core() -> None:
     with pytest.raises(ValueError, match=r"^solver"):
         BeliefParams(solver="lu")  # type: ignore[arg-type]
     with pytest.raises(ConfigError, match=r"^env\.sigma2_min"):
-        EnvConfig(sigma2_min=2.0)
+        EnvConfig.preset("paper", sigma2_min=2.0)
     from hbrl import _core
 
     class Raw:  # bypasses the dataclass: the core's BeliefParams::validate still refuses

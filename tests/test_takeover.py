@@ -334,3 +334,29 @@ def test_experiment_files_set_fields_per_method(tmp_path: Path) -> None:
                  .replace("planner =", "plannr ="))
     with pytest.raises(ConfigError, match=r"explore\.plannr"):
         load_experiment(f)
+
+
+def test_belief_parameters_are_one_object_of_the_env_config() -> None:
+    """The belief's parameters live once, in BeliefParams, nested in EnvConfig; keywords, TOML
+    and attributes keep the paper's flat symbols; the PCG tolerance and cap are settable and reach
+    the belief."""
+    from hbrl.config import BeliefParams, EnvConfig
+
+    cfg = EnvConfig.preset("small", tau=2.0, solver="pcg_tol", pcg_tol=1e-6, pcg_max_iter=40)
+    assert cfg.belief == BeliefParams(tau=2.0, solver="pcg_tol", pcg_tol=1e-6, pcg_max_iter=40)
+    assert (cfg.tau, cfg.pcg_tol, cfg.pcg_max_iter) == (2.0, 1e-6, 40)
+    flat = EnvConfig.preset("small").to_dict()
+    table = {"tau": 2.0, "solver": "pcg_tol", "pcg_tol": 1e-6, "pcg_max_iter": 40}
+    others = {k: v for k, v in flat.items() if k not in BeliefParams.__dataclass_fields__}
+    assert EnvConfig.from_dict({**others, "belief": table}) == cfg
+    with pytest.raises(ConfigError, match=r"^env\.tau: given both"):
+        EnvConfig.from_dict({**flat, "belief": table})
+    text = Config.preset("small").override({"env": {"pcg_tol": 1e-6}}).to_toml()
+    assert "pcg_tol = 1e-06" in text and "[env.belief]" not in text  # flat in [env]
+    assert Config.from_toml(text).env.pcg_tol == 1e-6
+    env = MultiUAVEnv(cfg)
+    assert env.belief.params.pcg_max_iter == 40
+    with pytest.raises(ConfigError, match=r"^env\.pcg_max_iter"):
+        EnvConfig.preset("small", pcg_max_iter=0)
+    with pytest.raises(ConfigError, match=r"^env\.taux.*'tau'"):
+        EnvConfig.preset("small", taux=1.0)

@@ -23,9 +23,7 @@ part and keep their prior values.
 
 from __future__ import annotations
 
-import dataclasses
-from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any, Literal
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -40,57 +38,9 @@ __all__ = ["U_BOUND", "BeliefParams", "LGCPBelief", "NumpyBelief", "precision_ma
 #: never binds for counts below ~1e13).
 U_BOUND = 30.0
 
-Likelihood = Literal["cumulative", "instant"]
-Solver = Literal["pcg", "pcg_tol", "cholesky"]
-Backend = Literal["rust", "numpy"]
+from hbrl.config import Backend, BeliefParams, Likelihood, Solver  # noqa: E402 - after U_BOUND
 
 STATE_KEYS = ("u", "var", "visits", "staleness", "counts", "exposure")
-
-
-@dataclass(frozen=True)
-class BeliefParams:
-    """The belief's 12 parameters (SPEC section 2; defaults are the paper's Table), validated once
-    here on construction (and once more in the core, ``BeliefParams::validate``).
-
-    Every invalid value raises ``ValueError`` whose message starts with the field's name.
-    `hbrl.config.EnvConfig.belief_params` builds one from a config; `LGCPBelief` and `NumpyBelief`
-    take one (the core's ``Belief`` reads its attributes by name).
-    """
-
-    tau: float = 1.0  #: prior precision per cell, > 0
-    beta: float = 0.2  #: spatial smoothness (Laplacian weight), >= 0
-    n_newton: int = 3  #: Newton iterations per step, >= 1
-    n_pcg: int = 8  #: Jacobi-PCG iterations per Newton iteration (solver "pcg"), >= 1
-    gamma_v: float = 0.002  #: variance growth per step, >= 0 (0: temporal decay off)
-    sigma2_min: float = 0.01  #: variance floor, 0 < sigma2_min <= sigma2_max
-    sigma2_max: float = 1.0  #: variance ceiling and prior variance
-    likelihood: Likelihood = "cumulative"  #: "cumulative" (default) or "instant"
-    solver: Solver = "pcg"  #: "pcg" (paper), "pcg_tol" or "cholesky"
-    pcg_tol: float = 1e-10  #: relative residual tolerance of "pcg_tol", > 0
-    pcg_max_iter: int = 1000  #: iteration cap of "pcg_tol", >= 1
-    backend: Backend = "rust"  #: "rust" (the compiled core) or "numpy" (the reference)
-
-    def __post_init__(self) -> None:
-        for name in ("tau", "sigma2_min", "sigma2_max", "pcg_tol"):
-            _positive(name, getattr(self, name))
-        for name in ("beta", "gamma_v"):
-            _nonnegative(name, getattr(self, name))
-        for name in ("n_newton", "n_pcg", "pcg_max_iter"):
-            _positive_int(name, getattr(self, name))
-        if self.sigma2_min > self.sigma2_max:
-            raise ValueError(f"sigma2_min: must be <= sigma2_max ({self.sigma2_min} > "
-                             f"{self.sigma2_max})")
-        _one_of("likelihood", self.likelihood, ("cumulative", "instant"))
-        _one_of("solver", self.solver, ("pcg", "pcg_tol", "cholesky"))
-        _one_of("backend", self.backend, ("rust", "numpy"))
-        for f in dataclasses.fields(self):  # plain Python numbers from here on
-            v = getattr(self, f.name)
-            if not isinstance(v, str):
-                object.__setattr__(self, f.name, int(v) if f.type == "int" else float(v))
-
-    def replace(self, **changes: Any) -> BeliefParams:
-        """A copy with ``changes`` (validated again)."""
-        return dataclasses.replace(self, **changes)
 
 
 def precision_matrix(mask: NDArray[np.bool_], tau: float, beta: float) -> sp.csr_matrix:
@@ -476,23 +426,3 @@ class LGCPBelief:
             if (arrays[k][on] < 0).any():
                 raise ValueError(f"state[{k!r}]: values must be >= 0")
         self._impl.set_state(*(arrays[k] for k in STATE_KEYS))
-
-
-def _positive(name: str, v: float) -> None:
-    if not isinstance(v, (int, float)) or isinstance(v, bool) or not np.isfinite(v) or v <= 0:
-        raise ValueError(f"{name}: must be a finite number > 0, got {v!r}")
-
-
-def _nonnegative(name: str, v: float) -> None:
-    if not isinstance(v, (int, float)) or isinstance(v, bool) or not np.isfinite(v) or v < 0:
-        raise ValueError(f"{name}: must be a finite number >= 0, got {v!r}")
-
-
-def _positive_int(name: str, v: int) -> None:
-    if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
-        raise ValueError(f"{name}: must be an integer >= 1, got {v!r}")
-
-
-def _one_of(name: str, v: str, allowed: tuple[str, ...]) -> None:
-    if v not in allowed:
-        raise ValueError(f"{name}: expected one of {', '.join(map(repr, allowed))}, got {v!r}")

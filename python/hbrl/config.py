@@ -27,7 +27,9 @@ import math
 import tomllib
 from dataclasses import dataclass, field, fields
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, ClassVar, TypeVar
+from typing import Any, ClassVar, Literal, TypeVar
+
+import numpy as np
 
 __all__ = ["PRESETS", "Config", "ConfigError", "EnvConfig", "ExploreConfig", "TrainConfig"]
 
@@ -41,10 +43,64 @@ MIN_LENGTH, MAX_LENGTH = 1e-6, 1e12
 MIN_PARAM, MAX_PARAM = 1e-12, 1e12
 MAX_SCALED_REWARD = 1e38  #: bound on a learner's scaled reward (float32 replay buffer: 3.4e38)
 
-if TYPE_CHECKING:
-    from hbrl.belief import BeliefParams
-
 T = TypeVar("T", bound="_Section")
+
+Likelihood = Literal["cumulative", "instant"]
+Solver = Literal["pcg", "pcg_tol", "cholesky"]
+Backend = Literal["rust", "numpy"]
+
+
+@dataclass(frozen=True)
+class BeliefParams:
+    """The belief's 12 parameters (SPEC section 2; defaults are the paper's Table), validated once
+    here on construction (and once more in the core, ``BeliefParams::validate``).
+
+    Every invalid value raises ``ValueError`` whose message starts with the field's name.
+    It is the ``belief`` field of `EnvConfig` (whose TOML keeps these fields flat in ``[env]``,
+    the paper's symbols); `hbrl.belief.LGCPBelief` and ``NumpyBelief`` take one (the core's
+    ``Belief`` reads its attributes by name).
+    """
+
+    tau: float = 1.0  #: prior precision per cell, > 0
+    beta: float = 0.2  #: spatial smoothness (Laplacian weight), >= 0
+    n_newton: int = 3  #: Newton iterations per step, >= 1
+    n_pcg: int = 8  #: Jacobi-PCG iterations per Newton iteration (solver "pcg"), >= 1
+    gamma_v: float = 0.002  #: variance growth per step, >= 0 (0: temporal decay off)
+    sigma2_min: float = 0.01  #: variance floor, 0 < sigma2_min <= sigma2_max
+    sigma2_max: float = 1.0  #: variance ceiling and prior variance
+    likelihood: Likelihood = "cumulative"  #: "cumulative" (default) or "instant"
+    solver: Solver = "pcg"  #: "pcg" (paper), "pcg_tol" or "cholesky"
+    pcg_tol: float = 1e-10  #: relative residual tolerance of "pcg_tol", > 0
+    pcg_max_iter: int = 1000  #: iteration cap of "pcg_tol", >= 1
+    backend: Backend = "rust"  #: "rust" (the compiled core) or "numpy" (the reference)
+
+    def __post_init__(self) -> None:
+        for name in ("tau", "sigma2_min", "sigma2_max", "pcg_tol"):
+            _positive(name, getattr(self, name))
+        for name in ("beta", "gamma_v"):
+            _nonnegative(name, getattr(self, name))
+        for name in ("n_newton", "n_pcg", "pcg_max_iter"):
+            _positive_int(name, getattr(self, name))
+        if self.sigma2_min > self.sigma2_max:
+            raise ValueError(f"sigma2_min: must be <= sigma2_max ({self.sigma2_min} > "
+                             f"{self.sigma2_max})")
+        _one_of("likelihood", self.likelihood, ("cumulative", "instant"))
+        _one_of("solver", self.solver, ("pcg", "pcg_tol", "cholesky"))
+        _one_of("backend", self.backend, ("rust", "numpy"))
+        for f in dataclasses.fields(self):  # plain Python numbers from here on
+            v = getattr(self, f.name)
+            if not isinstance(v, str):
+                object.__setattr__(self, f.name, int(v) if f.type == "int" else float(v))
+
+    def replace(self, **changes: Any) -> BeliefParams:
+        """A copy with ``changes`` (validated again)."""
+        return dataclasses.replace(self, **changes)
+
+
+#: The belief's fields: `EnvConfig` holds them as one `BeliefParams`, its TOML and keywords flat.
+BELIEF_FIELDS: tuple[str, ...] = tuple(f.name for f in fields(BeliefParams))
+
+
 
 
 class _Section:
@@ -130,17 +186,10 @@ class EnvConfig(_Section):
     # sensing, eq. (observation_model)
     n_s: int = 100  #: sampling trials per cell and step
     pi_req: float = 0.05  #: request probability
-    # belief (SPEC section 2)
-    tau: float = 1.0  #: prior precision
-    beta: float = 0.2  #: spatial smoothness
-    n_newton: int = 3  #: Newton iterations per step
-    n_pcg: int = 8  #: PCG iterations per Newton step
-    gamma_v: float = 0.002  #: variance growth rate (0: temporal decay off)
-    sigma2_max: float = 1.0  #: maximum variance
-    sigma2_min: float = 0.01  #: minimum variance
-    likelihood: str = "cumulative"  #: "cumulative" (default) or "instant" (eq. log_posterior)
-    solver: str = "pcg"  #: "pcg" (paper), "pcg_tol" or "cholesky"
-    backend: str = "rust"  #: belief backend: "rust" or "numpy" (reference)
+    # the belief (SPEC section 2): one BeliefParams; keywords and TOML give its fields flat
+    # (tau, beta, n_newton, n_pcg, gamma_v, sigma2_min, sigma2_max, likelihood, solver, pcg_tol,
+    # pcg_max_iter, backend), in this place of [env]
+    belief: BeliefParams = field(default_factory=BeliefParams)
     # PathMI planner (section "PathMI Information Score Planning")
     L: int = 5  #: planning horizon (waypoints)
     omega_s: float = 0.1  #: staleness weight
@@ -178,21 +227,72 @@ class EnvConfig(_Section):
         return float(self.T) if self.s_max == 0 else self.s_max
 
     def belief_params(self) -> BeliefParams:
-        """The belief's parameters (`hbrl.belief.BeliefParams`) of this config."""
-        from hbrl.belief import BeliefParams
+        """The belief's parameters (the ``belief`` field)."""
+        return self.belief
 
+    # the belief's fields by their paper symbols (read-only; set them as keywords or in TOML)
+    tau = property(lambda self: self.belief.tau, doc="prior precision")
+    beta = property(lambda self: self.belief.beta, doc="spatial smoothness")
+    n_newton = property(lambda self: self.belief.n_newton, doc="Newton iterations per step")
+    n_pcg = property(lambda self: self.belief.n_pcg, doc="PCG iterations per Newton step")
+    gamma_v = property(lambda self: self.belief.gamma_v, doc="variance growth rate")
+    sigma2_min = property(lambda self: self.belief.sigma2_min, doc="minimum variance")
+    sigma2_max = property(lambda self: self.belief.sigma2_max, doc="maximum variance")
+    likelihood = property(lambda self: self.belief.likelihood, doc="cumulative or instant")
+    solver = property(lambda self: self.belief.solver, doc="pcg, pcg_tol or cholesky")
+    pcg_tol = property(lambda self: self.belief.pcg_tol, doc="pcg_tol's relative residual")
+    pcg_max_iter = property(lambda self: self.belief.pcg_max_iter, doc="pcg_tol's iteration cap")
+    backend = property(lambda self: self.belief.backend, doc="the belief backend: rust or numpy")
+
+    @classmethod
+    def from_dict(cls, values: dict[str, Any], where: str = "") -> EnvConfig:
+        """As `_Section.from_dict`, with the belief's fields given flat (``tau = 2.0``) or as a
+        ``belief`` table; they build the one `BeliefParams`, whose errors name ``env.<field>``."""
+        values = dict(values)
+        given = values.pop("belief", None)
+        belief: dict[str, Any] = {}
+        if isinstance(given, BeliefParams):
+            belief = dataclasses.asdict(given)
+        elif isinstance(given, dict):
+            belief = dict(given)
+        elif given is not None:
+            raise ConfigError(f"env.belief: expected a table of the belief's fields{where}")
+        for key in BELIEF_FIELDS:
+            if key in values:
+                if given is not None and key in belief:
+                    raise ConfigError(f"env.{key}: given both flat and in the belief table{where}")
+                belief[key] = values.pop(key)
+        for key in belief:
+            if key not in BELIEF_FIELDS:
+                hint = _closest(key, set(BELIEF_FIELDS))
+                raise ConfigError(f"env.{key}: unknown field{where}"
+                                  + (f" (did you mean {hint!r}?)" if hint else ""))
+        coerced = {f.name: _coerce("env", f, belief[f.name]) for f in fields(BeliefParams)
+                   if f.name in belief}
         try:
-            return BeliefParams(
-                tau=self.tau, beta=self.beta, n_newton=self.n_newton, n_pcg=self.n_pcg,
-                gamma_v=self.gamma_v, sigma2_min=self.sigma2_min, sigma2_max=self.sigma2_max,
-                likelihood=self.likelihood, solver=self.solver, backend=self.backend,  # type: ignore[arg-type]  # the str fields were validated against the Literal choices above
-            )
+            params = BeliefParams(**coerced)
         except ValueError as exc:  # the message starts with the field's name
             raise ConfigError(f"env.{exc}") from None
+        names = {f.name for f in fields(cls)} | set(BELIEF_FIELDS)
+        for key in values:
+            if key not in names:
+                hint = _closest(key, names)
+                raise ConfigError(f"env.{key}: unknown field{where}"
+                                  + (f" (did you mean {hint!r}?)" if hint else ""))
+        return cls(**values, belief=params)
+
+    def to_dict(self) -> dict[str, Any]:
+        """The fields, the belief's flat in its place (after ``pi_req``), as TOML holds them."""
+        out: dict[str, Any] = {}
+        for key, value in super().to_dict().items():
+            if key == "belief":
+                out.update(dataclasses.asdict(self.belief))
+            else:
+                out[key] = value
+        return out
 
     def validate(self) -> None:
         s = "env"
-        self.belief_params()  # the belief's fields: validated by BeliefParams alone
         for name in ("Lx", "Ly", "delta", "r_c", "kde_bandwidth", "sigma_j_min", "sigma_j_max"):
             _check(s, name, getattr(self, name) > 0, "must be > 0")
         for name in ("d_max", "sigma_h", "r_b", "omega_s", "w1", "w2", "w3", "delta_t", "s_max"):
@@ -658,6 +758,14 @@ def _coerce(section: str, f: dataclasses.Field[Any], value: Any) -> Any:
         if not (isinstance(value, bool) or value == "auto"):
             raise ConfigError(f'{name}: expected true, false or "auto", got {value!r}')
         return value
+    if kind == "BeliefParams":  # EnvConfig.from_dict builds it; a direct value must be one
+        if not isinstance(value, BeliefParams):
+            raise ConfigError(f"{name}: expected the belief's parameters, got {_short(value)}")
+        return value
+    if kind in ("Likelihood", "Solver", "Backend"):  # choices, checked by BeliefParams
+        if not isinstance(value, str):
+            raise ConfigError(f"{name}: expected a string, got {value!r}")
+        return value
     if f.name == "subregions":
         def number(x: Any) -> bool:
             return isinstance(x, (int, float)) and not isinstance(x, bool) and (
@@ -685,3 +793,23 @@ def _short(value: Any) -> str:
     """``repr`` of a value cut to 60 characters (a huge integer or list stays one short line)."""
     text = repr(value)
     return text if len(text) <= 60 else text[:57] + "..."
+
+
+def _positive(name: str, v: float) -> None:
+    if not isinstance(v, (int, float)) or isinstance(v, bool) or not np.isfinite(v) or v <= 0:
+        raise ValueError(f"{name}: must be a finite number > 0, got {v!r}")
+
+
+def _nonnegative(name: str, v: float) -> None:
+    if not isinstance(v, (int, float)) or isinstance(v, bool) or not np.isfinite(v) or v < 0:
+        raise ValueError(f"{name}: must be a finite number >= 0, got {v!r}")
+
+
+def _positive_int(name: str, v: int) -> None:
+    if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
+        raise ValueError(f"{name}: must be an integer >= 1, got {v!r}")
+
+
+def _one_of(name: str, v: str, allowed: tuple[str, ...]) -> None:
+    if v not in allowed:
+        raise ValueError(f"{name}: expected one of {', '.join(map(repr, allowed))}, got {v!r}")
