@@ -57,8 +57,9 @@ from hbrl.metrics import (
 from hbrl.runs import ReportError, Run
 
 __all__ = ["STAT_KEYS", "Baseline", "Comparison", "RunIndex", "aggregate_rows", "canonical",
-           "check_against", "compare", "comparison_rows", "cut", "pair_stats", "pair_values", "paired_rows",
-           "parse_baseline", "point_key", "run_values", "same_value", "summary_rows"]
+           "check_against", "compare", "comparison_rows", "cut", "group_rows", "pair_stats",
+           "pair_values", "paired_rows", "parse_baseline", "point_key", "run_values", "same_value",
+           "summary_rows"]
 
 #: The statistics of a row of ``paired.csv`` (besides its method, baseline, metric, align and
 #: grid fields, and the probability of improvement of normalised scores).
@@ -148,9 +149,8 @@ class RunIndex:
     given twice: a report's runs come in group order), and the pure-SAC targets of each run."""
 
     def __init__(self, runs: Iterable[Run]) -> None:
-        self.runs = list(runs)
         self._by: dict[tuple[str, PointKey, int], Run] = {}
-        for r in self.runs:
+        for r in runs:
             self._by.setdefault((r.method, point_key(r.point), r.seed), r)
         self._sac_finals: dict[PointKey, dict[int, float]] = {}
 
@@ -203,7 +203,8 @@ def run_values(run: Run, index: RunIndex, baseline: Run | None = None,
     targets = Targets(sac_final=index.sac_target(run)[0],
                       baseline_eval=None if baseline is None
                       else final_eval_return(baseline.eval_rows))
-    return {m.name: m.compute(run, targets) for m in metrics or METRICS.values()
+    return {m.name: m.compute(run, targets)
+            for m in (METRICS.values() if metrics is None else metrics)
             if m.available(run, targets)}
 
 

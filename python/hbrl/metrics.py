@@ -3,13 +3,18 @@
 Pure functions on numbers, shared by `hbrl.report`, `hbrl.sweep` and the CLI. The definitions are
 those of docs/report.md (per run) and docs/sweep.md (paired comparisons):
 
-- `run_metrics`: final reward, convergence episode, episodes to the pure-SAC final reward, ...
+- `run_metrics`: final reward, convergence episode, episodes to the pure-SAC final reward, ...,
+  one function per metric over a run's metrics rows (`run_final_reward`, `final_service`, ...);
+  `hbrl.metric_registry` names them.
+- `final_eval_return`, `final_actor_return`, `eval_returns`, `eval_episodes_to_reach`: over a
+  run's evaluation rows (the evaluation during training, `hbrl.train_eval`).
 - `mean_ci`: mean and Student-t interval over seeds (`Stat`); `fmt_stat` formats any mean ± CI.
 - `paired_stats`: the paired difference, its interval and MDE, in % of the baseline mean.
 - `ratio_stats`: the per-seed log ratio ``log(a / b)``: its back-transformed mean and t-interval in
   %, the wins and the exact two-sided sign test.
 - `normalized_score`: ``(R - R_random) / (R_oracle - R_random)``.
-- `align_rows`: cut two runs' episodes to equal total or equal SAC (Phase-2) episodes.
+- `align_rows`: cut two runs' episodes to equal total or equal SAC (Phase-2) episodes
+  (`eval_rows_within`: their evaluation rows to the episodes kept).
 - `switch_dip`: the worst of the first SAC episodes after the switch, over the Phase-1 mean.
 - `warmstart_scorecard`: per seed, a warm start against pure SAC and its demonstrator alone.
 """
