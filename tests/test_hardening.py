@@ -9,6 +9,7 @@ import subprocess
 import sys
 import time
 import zipfile
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -21,10 +22,45 @@ from hbrl import buffer
 from hbrl.belief import U_BOUND, LGCPBelief
 from hbrl.io import OutputError, atomic_write
 
+PROBES = str(Path(__file__).resolve().parent / "probes.py")  #: hbrl with event hooks (probes.py)
+TIMEOUT_S = 900.0  #: how long a test waits for an event before it fails, saying which
 
-def hbrl(*args: str, cwd: Path | None = None, timeout: float = 300) -> subprocess.CompletedProcess[str]:
+
+def hbrl(*args: str, cwd: Path | None = None, timeout: float = 900) -> subprocess.CompletedProcess[str]:
     return subprocess.run([sys.executable, "-m", "hbrl.cli", *args], capture_output=True, text=True,
                           cwd=cwd, timeout=timeout)
+
+
+def read_line(proc: subprocess.Popen[str], what: str) -> str:
+    """The next line of the command's stdout, or a failure naming ``what`` (and what the command
+    said) when it ends or says nothing for `TIMEOUT_S`."""
+    import selectors
+
+    assert proc.stdout is not None
+    sel = selectors.DefaultSelector()
+    sel.register(proc.stdout, selectors.EVENT_READ)
+    if not sel.select(timeout=TIMEOUT_S):
+        proc.kill()
+        pytest.fail(f"no line for {what} within {TIMEOUT_S:.0f} s")
+    line = proc.stdout.readline()
+    if not line:
+        _, err = proc.communicate()
+        pytest.fail(f"the command ended (exit {proc.returncode}) before {what}: {err}")
+    return line.strip()
+
+
+def wait_for(what: str, ready: Callable[[], bool], proc: subprocess.Popen[str]) -> None:
+    """Wait until ``ready()``; fail naming ``what`` if the command ends first or `TIMEOUT_S`
+    passes (a poll that gives up silently would let the test go on as if it had happened)."""
+    end = time.monotonic() + TIMEOUT_S
+    while not ready():
+        if proc.poll() is not None:
+            _, err = proc.communicate()
+            pytest.fail(f"the command ended (exit {proc.returncode}) before {what}: {err}")
+        if time.monotonic() > end:
+            proc.kill()
+            pytest.fail(f"no {what} within {TIMEOUT_S:.0f} s")
+        time.sleep(0.2)
 
 
 @pytest.fixture(scope="module")
@@ -138,6 +174,7 @@ def _bad_inputs(tmp: Path, buf: Path) -> list[tuple[str, list[str], str]]:
             for name, args, needle in cases]
 
 
+@pytest.mark.slow
 def test_every_bad_input_exits_2_with_one_line_naming_it(tmp_path: Path, good_buffer: Path) -> None:
     from concurrent.futures import ThreadPoolExecutor
 
@@ -156,6 +193,7 @@ def test_every_bad_input_exits_2_with_one_line_naming_it(tmp_path: Path, good_bu
     assert not (tmp_path / "out.npz").exists() and not (tmp_path / "run" / "model.pt").exists()
 
 
+@pytest.mark.slow
 def test_debug_shows_the_traceback(tmp_path: Path) -> None:
     r = hbrl("--debug", "explore", "--preset", "large")
     assert r.returncode != 0 and "Traceback" in r.stderr
@@ -168,18 +206,21 @@ def _like_a_terminal() -> None:
     signal.signal(signal.SIGINT, signal.SIG_DFL)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(("sig", "code"), [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
 def test_a_stop_signal_in_explore_keeps_finished_episodes(tmp_path: Path, sig: int,
                                                           code: int) -> None:
     """Ctrl-C and SIGTERM both stop explore after its last finished episode, which is saved;
     the exit code is 128 + the signal."""
     out = tmp_path / "b.npz"
-    proc = subprocess.Popen([sys.executable, "-m", "hbrl.cli", "explore", "--preset", "small",
-                             "--episodes", "2000", "--out", str(out)], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, preexec_fn=_like_a_terminal)
-    time.sleep(6.0)
+    proc = subprocess.Popen([sys.executable, PROBES, "--print-episodes", "--", "explore",
+                             "--preset", "small", "--episodes", "2000", "--out", str(out)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=_like_a_terminal)
+    first = read_line(proc, "the first finished episode")
+    assert first == "episode 1", first
     proc.send_signal(sig)
-    _, stderr = proc.communicate(timeout=120)
+    _, stderr = proc.communicate(timeout=TIMEOUT_S)
     assert proc.returncode == code, stderr
     assert "interrupted after" in stderr and "Traceback" not in stderr
     buf = buffer.load(out)
@@ -188,6 +229,7 @@ def test_a_stop_signal_in_explore_keeps_finished_episodes(tmp_path: Path, sig: i
     assert buf.config.explore.K_w == k
 
 
+@pytest.mark.slow
 def test_read_only_folder_gives_a_clear_error(tmp_path: Path) -> None:
     if os.geteuid() == 0:
         # root ignores permission bits; a path under a regular file is unwritable for anyone
@@ -221,6 +263,7 @@ def test_full_disk_leaves_no_partial_file(tmp_path: Path) -> None:
     assert not target.exists() and not list(tmp_path.iterdir())
 
 
+@pytest.mark.slow
 def test_concurrent_writers_never_leave_a_corrupt_file(tmp_path: Path) -> None:
     out = tmp_path / "same.npz"
     cmd = [sys.executable, "-m", "hbrl.cli", "explore", "--preset", "small", "--episodes", "3",
@@ -271,6 +314,7 @@ def test_fuzz_core_no_panic_finite_bounded(shape, seed, density, scale, tau, bet
             raise AssertionError("u out of bounds")
 
 
+@pytest.mark.slow
 def test_kill_9_during_train_then_resume(tmp_path: Path) -> None:
     """SIGKILL in the middle of training: --resume continues from the last complete checkpoint,
     every file is readable, and the metrics have each episode exactly once."""
@@ -281,10 +325,8 @@ def test_kill_9_during_train_then_resume(tmp_path: Path) -> None:
     cfg.write_text('preset = "small"\n[train]\nK = 14\ncheckpoint_every = 2\n')
     proc = subprocess.Popen([sys.executable, "-m", "hbrl.cli", "train", "--config", str(cfg),
                              "--out", str(run)], stdout=subprocess.DEVNULL,
-                            stderr=subprocess.DEVNULL)
-    deadline = time.time() + 240
-    while time.time() < deadline and len(list((run / "checkpoints").glob("*.replay.npz"))) < 2:
-        time.sleep(0.2)
+                            stderr=subprocess.PIPE, text=True)
+    wait_for("two checkpoints", lambda: len(list((run / "checkpoints").glob("*.pt"))) >= 2, proc)
     proc.kill()  # SIGKILL: no handler runs
     proc.wait(timeout=60)
     assert proc.returncode == -signal.SIGKILL
@@ -302,6 +344,7 @@ def test_kill_9_during_train_then_resume(tmp_path: Path) -> None:
     assert (run / "model.pt").is_file()
 
 
+@pytest.mark.slow
 def test_sigterm_during_train_checkpoints_then_resumes(tmp_path: Path) -> None:
     """SIGTERM (a scheduler's time limit, ``kill``) stops training as Ctrl-C does: a checkpoint
     of the last finished episode, the resume command on stderr, exit 143; --resume finishes
@@ -314,12 +357,16 @@ def test_sigterm_during_train_checkpoints_then_resumes(tmp_path: Path) -> None:
     proc = subprocess.Popen([sys.executable, "-m", "hbrl.cli", "train", "--config", str(cfg),
                              "--out", str(run)], stdout=subprocess.DEVNULL,
                             stderr=subprocess.PIPE, text=True)
-    deadline = time.time() + 240
-    while time.time() < deadline and not (
-            (run / "metrics.csv").is_file() and len(read_metrics(run / "metrics.csv")) >= 3):
-        time.sleep(0.2)
+
+    def three_episodes() -> bool:
+        try:
+            return len(read_metrics(run / "metrics.csv")) >= 3
+        except (OSError, ValueError):
+            return False
+
+    wait_for("three finished episodes", three_episodes, proc)
     proc.send_signal(signal.SIGTERM)
-    _, stderr = proc.communicate(timeout=120)
+    _, stderr = proc.communicate(timeout=TIMEOUT_S)
     assert proc.returncode == 143, stderr
     assert "training interrupted" in stderr and "--resume" in stderr, stderr
     assert "Traceback" not in stderr
@@ -354,6 +401,7 @@ def test_long_run_memory_stays_flat() -> None:
     assert samples[-1] - samples[1] < 8 * 1024, samples  # < 8 MiB growth after warm-up
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(("sig", "group", "code"),
                          [(signal.SIGINT, True, 130), (signal.SIGTERM, False, 143)])
 def test_a_stop_signal_in_sweep_keeps_finished_runs_and_resumes(tmp_path: Path, sig: int,
@@ -364,25 +412,212 @@ def test_a_stop_signal_in_sweep_keeps_finished_runs_and_resumes(tmp_path: Path, 
     from hbrl.sweep import load_experiment, run_status
 
     f = tmp_path / "e.toml"
-    f.write_text('name = "e"\npreset = "small"\nmethods = ["lgcp"]\nseeds = 6\nepisodes = 40\n')
+    f.write_text('name = "e"\npreset = "small"\nmethods = ["lgcp"]\nseeds = 2\nepisodes = 6\n'
+                 "[base]\ntrain = { checkpoint_every = 1 }\n")
     out = tmp_path / "o"
-    proc = subprocess.Popen([sys.executable, "-m", "hbrl.cli", "sweep", str(f), "--out", str(out),
-                             "--no-report"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True, start_new_session=True, preexec_fn=_like_a_terminal)
     exp = load_experiment(f)
-    deadline = time.time() + 180
-    while time.time() < deadline and not any(
-            run_status(out / "runs" / r.name) == "complete" for r in exp.runs()):
-        time.sleep(0.2)
+    first, second = exp.runs()  # seed 0 runs first and finishes; seed 1 holds after episode 3
+    proc = subprocess.Popen([sys.executable, PROBES, "--hold-runs-after", "3", "--", "sweep",
+                             str(f), "--out", str(out), "--no-report", "--reference-episodes",
+                             "0"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True, preexec_fn=_like_a_terminal)
+    wait_for("the first run finished and the second one in its work",
+             lambda: run_status(out / "runs" / first.name) == "complete"
+             and (out / "runs" / second.name / "held").is_file(), proc)
     if group:
         os.killpg(proc.pid, sig)
     else:
         proc.send_signal(sig)
-    _, stderr = proc.communicate(timeout=180)
+    _, stderr = proc.communicate(timeout=TIMEOUT_S)
     assert proc.returncode == code, stderr
     assert "interrupted" in stderr and "Traceback" not in stderr
-    statuses = [run_status(out / "runs" / r.name) for r in exp.runs()]
-    assert "complete" in statuses and "failed" not in statuses
-    r = hbrl("sweep", str(f), "--out", str(out), "--no-report")
+    assert run_status(out / "runs" / first.name) == "complete"
+    assert run_status(out / "runs" / second.name) == "partial"  # checkpointed, not failed
+    assert json.loads((out / "runs" / second.name / "run.json").read_text())["status"] == \
+        "interrupted"
+    r = hbrl("sweep", str(f), "--out", str(out), "--no-report", "--reference-episodes", "0")
     assert r.returncode == 0, r.stderr
     assert all(run_status(out / "runs" / x.name) == "complete" for x in exp.runs())
+    from hbrl.io import read_metrics
+
+    assert [row["episode"] for row in read_metrics(out / "runs" / second.name / "metrics.csv")] \
+        == [1, 2, 3, 4, 5, 6]
+
+
+# -- checkpoints read back: damaged, edited or mixed up, and a full disk ---------------------------
+
+QUICK = ('preset = "small"\n[env]\nT = 25\n[train]\nK = 5\ncheckpoint_every = 1\n'
+         "learning_starts = 10\nhidden = [32, 32]\nbatch_size = 32\n")
+
+
+@pytest.fixture(scope="module")
+def stopped_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A SAC run stopped after 3 of its 5 episodes: checkpoints after episodes 2 and 3."""
+    from conftest import Stop
+    from hbrl.config import Config
+    from hbrl.training import TrainInterrupted, train
+
+    out = tmp_path_factory.mktemp("stopped") / "run"
+    with pytest.raises(TrainInterrupted):
+        train(Config.from_toml(QUICK).override({"train": {"method": "sac"}}), out, seed=2,
+              on_episode=Stop(3))
+    return out
+
+
+def _copy(run: Path, tmp_path: Path) -> Path:
+    import shutil
+
+    shutil.copytree(run, tmp_path / "run")
+    return tmp_path / "run"
+
+
+def _episodes(run: Path) -> list[int]:
+    from hbrl.io import read_metrics
+
+    return [r["episode"] for r in read_metrics(run / "metrics.csv")]
+
+
+@pytest.mark.slow
+def test_a_damaged_newest_checkpoint_is_skipped_with_a_warning(stopped_run: Path,
+                                                               tmp_path: Path) -> None:
+    """A byte flipped in a weight of the newest ``.pt`` (which ``torch.load`` would read as a
+    number): the resume names it, goes on from the checkpoint before, and the metrics hold
+    every episode once."""
+    from hbrl.training import train
+
+    run = _copy(stopped_run, tmp_path)
+    newest = run / "checkpoints" / "step000000075.pt"
+    raw = bytearray(newest.read_bytes())
+    raw[len(raw) // 2] ^= 0x20  # inside the tensors' records
+    newest.write_bytes(bytes(raw))
+    with pytest.warns(UserWarning, match=r"skipping checkpoint: .*step000000075\.pt: not a "
+                                         r"readable checkpoint \(.*damaged"):
+        train(None, run, resume=True)  # type: ignore[arg-type]
+    assert _episodes(run) == [1, 2, 3, 4, 5]
+
+
+@pytest.mark.slow
+def test_a_checkpoint_that_cannot_be_used_stops_the_resume_and_changes_nothing(
+        stopped_run: Path, tmp_path: Path) -> None:
+    """Every checkpoint damaged, a replay archive rewritten with its hash updated but actions
+    outside [-1, 1], another method's checkpoint, metrics that lack episodes the checkpoint
+    covers: each is a `FileCheckError` naming the file and what is wrong, raised before the
+    run's files are touched, so a resume after the fix continues as if nothing happened."""
+    import hashlib
+    import shutil
+
+    import torch as th
+
+    from hbrl.config import Config
+    from hbrl.filecheck import FileCheckError
+    from hbrl.training import train
+
+    def resume_fails(run: Path, match: str) -> None:
+        before = {p.name: p.read_bytes() for p in run.iterdir() if p.is_file()}
+        with pytest.raises(FileCheckError, match=match):
+            train(None, run, resume=True)  # type: ignore[arg-type]
+        after = {p.name: p.read_bytes() for p in run.iterdir() if p.is_file()}
+        assert {k: v for k, v in after.items() if k != "run.json"} == {
+            k: v for k, v in before.items() if k != "run.json"}
+
+    run = _copy(stopped_run, tmp_path / "a")
+    for p in (run / "checkpoints").glob("*.replay.npz"):
+        p.write_bytes(p.read_bytes()[:100])
+    resume_fails(run, r"step000000075\.replay\.npz: does not match its checkpoint \(and the 1 "
+                      r"older one\(s\) cannot be read either\); delete .*checkpoints")
+
+    run = _copy(stopped_run, tmp_path / "b")
+    pt = run / "checkpoints" / "step000000075.pt"
+    blob = th.load(pt, weights_only=True)
+    state = json.loads(blob["state_json"])
+    npz = pt.with_name(state["replay_file"])
+    with np.load(npz) as z:
+        arrays = {k: z[k] for k in z.files}
+    arrays["actions"][0, 0, 0] = 3.0  # a row the ring holds
+    np.savez(npz, **arrays)
+    state["replay_sha256"] = hashlib.sha256(npz.read_bytes()).hexdigest()
+    blob["state_json"] = json.dumps(state)
+    th.save(blob, pt)
+    resume_fails(run, r"step000000075\.replay\.npz: actions holds actions outside \[-1, 1\]")
+
+    run = _copy(stopped_run, tmp_path / "c")  # the checkpoints of another config's run
+    other = tmp_path / "other"
+    from conftest import Stop
+    from hbrl.training import TrainInterrupted
+
+    with pytest.raises(TrainInterrupted):
+        train(Config.from_toml(QUICK.replace("[32, 32]", "[16]")).override(
+            {"train": {"method": "sac"}}), other, seed=2, on_episode=Stop(3))
+    shutil.rmtree(run / "checkpoints")
+    shutil.copytree(other / "checkpoints", run / "checkpoints")
+    resume_fails(run, r"step000000075\.replay\.npz|step000000075\.pt: policy: does not fit")
+
+    run = _copy(stopped_run, tmp_path / "d")
+    lines = (run / "metrics.csv").read_text().splitlines()
+    (run / "metrics.csv").write_text("\n".join(lines[:3]) + "\n")  # episodes 1 and 2 only
+    resume_fails(run, r"metrics\.csv: holds episodes up to 2, where the checkpoint in .* needs "
+                      r"episodes 1 to 3")
+    (run / "metrics.csv").write_text("\n".join(lines) + "\n")
+    train(None, run, resume=True)  # type: ignore[arg-type]
+    assert _episodes(run) == [1, 2, 3, 4, 5]
+
+
+def _full_disk_at(monkeypatch: pytest.MonkeyPatch, module: object, name: str) -> None:
+    """``atomic_write`` in ``module`` fails with ENOSPC when it writes a file named ``name``:
+    half the bytes go to the temporary file, then the write raises, as a full disk does."""
+    import errno
+
+    from hbrl import io as hio
+
+    real = hio.atomic_write
+
+    def write(path: Path | str, data: object) -> Path:
+        if Path(path).name != name:
+            return real(path, data)  # type: ignore[arg-type]
+
+        def half(fh: object) -> None:
+            body = data if isinstance(data, bytes) else str(data).encode()
+            fh.write(body[: len(body) // 2])  # type: ignore[attr-defined]
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+        return real(path, half)
+
+    monkeypatch.setattr(module, "atomic_write", write)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("fails", ["step000000075.pt", "step000000075.replay.npz", "model.pt"])
+def test_a_full_disk_keeps_the_last_good_checkpoint_and_says_so(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch, fails: str) -> None:
+    """The disk fills while a checkpoint (its replay archive or its weights) or the final model
+    is written: the command exits 2 with one line naming the file, the error and the checkpoint
+    kept; no partial or orphaned file is left; ``--resume`` once there is room finishes the run
+    with every episode once."""
+    import hbrl.checkpoint
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    import fuzz_config
+    from hbrl.cli import main
+
+    cfg = tmp_path / "c.toml"
+    cfg.write_text(QUICK)
+    run = tmp_path / "run"
+    _full_disk_at(monkeypatch, hbrl.checkpoint, fails)
+    res = fuzz_config._run(main, ["train", "--config", str(cfg), "--method", "sac", "--out",
+                                  str(run)], 3600.0)
+    lines = [x for x in res.stderr.splitlines() if x.strip()]
+    kept = "step000000125.pt" if fails == "model.pt" else "step000000050.pt"
+    assert res.code == 2 and len(lines) == 1, res.stderr
+    assert f"{fails}: cannot write (No space left on device)" in lines[0], lines[0]
+    assert f"the last complete checkpoint ({kept}) is kept" in lines[0], lines[0]
+    assert f"hbrl train --out {run} --resume" in lines[0], lines[0]
+    names = sorted(p.name for p in (run / "checkpoints").iterdir())
+    assert not [n for n in names + [p.name for p in run.iterdir()] if n.endswith(".tmp")]
+    if fails != "model.pt":  # no replay archive without its weights
+        assert names == ["step000000025.pt", "step000000025.replay.npz", "step000000050.pt",
+                         "step000000050.replay.npz"], names
+    assert not (run / "model.pt").exists()
+    monkeypatch.undo()  # room again
+    res = fuzz_config._run(main, ["train", "--resume", "--out", str(run)], 3600.0)
+    assert res.code == 0, res.stderr
+    assert _episodes(run) == [1, 2, 3, 4, 5] and (run / "model.pt").is_file()

@@ -26,15 +26,16 @@ files written before the field existed): its width ``S`` is `hbrl.observation.fl
 order, then the state). Phase 1 records the observation of the config it runs with, which is the
 one training will use.
 
-`load` checks keys, shapes, dtypes, finiteness and compatibility with a config (the observation
-mode and its width included), and raises `BufferError` naming the file and what is wrong.
+`load` reads the archive through `hbrl.filecheck.read_npz` (the zip directory and every array's
+header checked against the stored sizes before anything is allocated), then checks keys, shapes,
+dtypes, finiteness and compatibility with a config (the observation mode and its width
+included), and raises `BufferError` naming the file and what is wrong.
 """
 
 from __future__ import annotations
 
 import io
 import json
-import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -43,6 +44,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from hbrl.config import Config, ConfigError
+from hbrl.filecheck import FileCheckError, read_npz
 from hbrl.io import atomic_write
 from hbrl.observation import flat_width
 
@@ -54,7 +56,7 @@ KEYS = ("obs", "actions", "rewards", "next_obs", "dones", "belief_u", "belief_va
         "hbrl_version")
 
 
-class BufferError(ValueError):
+class BufferError(FileCheckError):
     """A buffer file that cannot be used; the message names the file and the problem."""
 
 
@@ -113,20 +115,13 @@ def load(path: str | Path, config: Config | None = None) -> WarmStartBuffer:
         raise _fail(p, f"cannot read ({exc.strerror or exc})") from None
     if magic != b"PK\x03\x04" and magic != b"PK\x05\x06":  # zip local header / empty zip
         raise _fail(p, "not a readable .npz archive (not a zip file)")
-    try:
-        with np.load(p, allow_pickle=False) as npz:
-            missing = [k for k in KEYS if k not in npz.files]
-            if missing:
-                raise _fail(p, f"missing keys {missing} (not an hbrl buffer file?)")
-            raw: dict[str, Any] = {k: npz[k] for k in KEYS}
-    except BufferError:
-        raise
-    except ValueError as exc:
-        if "pickle" in str(exc).lower():
-            raise _fail(p, "holds object (pickled) arrays, which are never loaded") from None
-        raise _fail(p, f"not a readable .npz archive ({exc})") from None
-    except (OSError, zipfile.BadZipFile, EOFError, KeyError) as exc:
-        raise _fail(p, f"not a readable .npz archive ({type(exc).__name__}: {exc})") from None
+    try:  # the zip directory and every header checked before an array is read
+        raw: dict[str, Any] = read_npz(p, keys=KEYS)
+    except FileCheckError as exc:
+        raise BufferError(str(exc)) from None
+    missing = [k for k in KEYS if k not in raw]
+    if missing:
+        raise _fail(p, f"missing keys {missing} (not an hbrl buffer file?)")
 
     def scalar(key: str, kinds: str) -> Any:
         a = raw[key]

@@ -8,6 +8,18 @@ counters and RNG states (NumPy's global generator, which SB3 samples with, the a
 env, the thinning generator, the planner's) and the npz's SHA-256. A checkpoint is complete once its
 ``.pt`` loads and the npz matches; the newest `KEEP_CHECKPOINTS` are kept. Loading uses
 ``torch.load(weights_only=True)`` and ``np.load(allow_pickle=False)`` only.
+
+Nothing read back is believed before it is checked (`hbrl.filecheck`): the ``.pt`` file's zip
+records pass their CRCs before ``torch.load`` reads them, the npz its hash and every array header
+before an array is allocated; `restore_checkpoint` then checks that every tensor, optimizer state,
+RNG state and replay array fits the run being resumed (shapes, dtypes, finite values, actions in
+[-1, 1], rewards within the config's bound, observations within the observation space) before
+training touches it. A checkpoint that fails is a `hbrl.filecheck.FileCheckError` naming the file
+and what is wrong (exit code 2 on the command line), never a crash in the middle of training.
+
+A write that fails (a full disk) leaves the checkpoints that were complete before it: the new
+checkpoint's replay file is removed again, and `kept_message` says which checkpoint a resume
+continues from.
 """
 
 from __future__ import annotations
@@ -15,7 +27,9 @@ from __future__ import annotations
 import hashlib
 import io
 import json
+import math
 import warnings
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -24,16 +38,23 @@ import torch as th
 from numpy.typing import NDArray
 from stable_baselines3 import SAC
 
-from hbrl.io import atomic_write
+from hbrl.filecheck import FileCheckError, check_zip, inspect_npz, read_npz, sha256_file
+from hbrl.io import OutputError, atomic_write
 
 __all__ = [
-    "CHECKPOINT_FORMAT", "KEEP_CHECKPOINTS", "MODEL_FORMAT", "Checkpoint", "latest_checkpoint",
-    "load_checkpoint", "load_model_blob", "restore_checkpoint", "save_checkpoint", "save_model",
+    "CHECKPOINT_FORMAT", "KEEP_CHECKPOINTS", "MODEL_FORMAT", "Checkpoint", "check_progress",
+    "checkpoint_files", "episodes_covered", "kept_message", "latest_checkpoint", "load_checkpoint",
+    "load_model_blob", "load_planner_checkpoint", "newest_complete", "restore_checkpoint",
+    "save_checkpoint", "save_model",
 ]
 
 CHECKPOINT_FORMAT = "hbrl-checkpoint-1"
 MODEL_FORMAT = "hbrl-model-1"
 KEEP_CHECKPOINTS = 2  #: complete SAC checkpoints kept (the newest ones)
+#: The largest magnitude a network parameter of a checkpoint or model may have: no trained
+#: network comes near it, and products of such weights overflow float32 within a few layers.
+MAX_PARAMETER = 1e6
+REPLAY_SUFFIX = ".replay.npz"
 
 #: ``(blob, state, replay arrays)``: the ``.pt`` dict, its JSON counters, the npz arrays
 Checkpoint = tuple[dict[str, Any], dict[str, Any], dict[str, NDArray[Any]]]
@@ -59,105 +80,464 @@ def save_checkpoint(folder: Path, model: SAC, env: Any, counters: dict[str, Any]
     """Write ``stepNNNNNNNNN.replay.npz`` then ``stepNNNNNNNNN.pt`` into ``folder``, each
     atomically, and prune older checkpoints. ``env`` is the run's `hbrl.training.TrainEnv`;
     ``boundary`` says the next step starts a new episode (its env RNG state is then the one the
-    next reset starts from, so a resume is bit-identical)."""
+    next reset starts from, so a resume is bit-identical). A write that fails (`OutputError`, a
+    full disk) removes this checkpoint's replay file again (unless a complete checkpoint of the
+    same name uses it) and leaves the older checkpoints as they were."""
     rb: Any = model.replay_buffer
     name = f"step{model.num_timesteps:09d}"
+    replay_path, pt_path = folder / f"{name}{REPLAY_SUFFIX}", folder / f"{name}.pt"
     data = io.BytesIO()
     np.savez(data, **rb.to_arrays())
     replay = data.getvalue()
-    atomic_write(folder / f"{name}.replay.npz", replay)
-    env_rng = env.rng_before_reset if boundary else None
-    state = {
-        **counters, "num_timesteps": model.num_timesteps, "n_updates": model._n_updates,
-        "episode_num": model._episode_num, "boundary": boundary,
-        # SB3 samples with NumPy's global generator; get_state() is the legacy tuple
-        "np_global_rng": _rng_json(np.random.get_state()),  # type: ignore[arg-type]  # noqa: NPY002
-        "action_space_rng": model.action_space.np_random.bit_generator.state,
-        "env_rng": env_rng or env.unwrapped.np_random.bit_generator.state,
-        "thin_rng": rb.rng.bit_generator.state, "planner_rng": _planner_rng(env),
-        "replay_file": f"{name}.replay.npz", "replay_sha256": hashlib.sha256(replay).hexdigest(),
-        "learner": model.extra_state() if hasattr(model, "extra_state") else {},
-    }
-    blob: dict[str, Any] = {
-        "format": CHECKPOINT_FORMAT, "state_json": json.dumps(state),
-        "policy": model.policy.state_dict(),
-        "actor_optimizer": model.actor.optimizer.state_dict(),
-        "critic_optimizer": model.critic.optimizer.state_dict(),
-        "torch_rng": th.get_rng_state(),
-    }
-    if model.ent_coef_optimizer is not None:  # automatic temperature (not a fixed ent_coef)
-        assert model.log_ent_coef is not None  # SB3 makes both together
-        blob["ent_coef_optimizer"] = model.ent_coef_optimizer.state_dict()
-        blob["log_ent_coef"] = model.log_ent_coef.detach().clone()
-    out = io.BytesIO()
-    th.save(blob, out)
-    path = atomic_write(folder / f"{name}.pt", out.getvalue())
+    had_pt = pt_path.is_file()
+    try:
+        atomic_write(replay_path, replay)
+        env_rng = env.rng_before_reset if boundary else None
+        state = {
+            **counters, "num_timesteps": model.num_timesteps, "n_updates": model._n_updates,
+            "episode_num": model._episode_num, "boundary": boundary,
+            # SB3 samples with NumPy's global generator; get_state() is the legacy tuple
+            "np_global_rng": _rng_json(np.random.get_state()),  # type: ignore[arg-type]  # noqa: NPY002
+            "action_space_rng": model.action_space.np_random.bit_generator.state,
+            "env_rng": env_rng or env.unwrapped.np_random.bit_generator.state,
+            "thin_rng": rb.rng.bit_generator.state, "planner_rng": _planner_rng(env),
+            "replay_file": replay_path.name, "replay_sha256": hashlib.sha256(replay).hexdigest(),
+            "learner": model.extra_state() if hasattr(model, "extra_state") else {},
+        }
+        blob: dict[str, Any] = {
+            "format": CHECKPOINT_FORMAT, "state_json": json.dumps(state),
+            "policy": model.policy.state_dict(),
+            "actor_optimizer": model.actor.optimizer.state_dict(),
+            "critic_optimizer": model.critic.optimizer.state_dict(),
+            "torch_rng": th.get_rng_state(),
+        }
+        if model.ent_coef_optimizer is not None:  # automatic temperature (not a fixed ent_coef)
+            assert model.log_ent_coef is not None  # SB3 makes both together
+            blob["ent_coef_optimizer"] = model.ent_coef_optimizer.state_dict()
+            blob["log_ent_coef"] = model.log_ent_coef.detach().clone()
+        out = io.BytesIO()
+        th.save(blob, out)
+        path = atomic_write(pt_path, out.getvalue())
+    except OutputError:
+        if not had_pt:  # a replay file no complete checkpoint refers to
+            replay_path.unlink(missing_ok=True)
+        raise
     for old in sorted(folder.glob("step*.pt"))[:-KEEP_CHECKPOINTS]:
         old.unlink(missing_ok=True)
-        (folder / f"{old.stem}.replay.npz").unlink(missing_ok=True)
+        (folder / f"{old.stem}{REPLAY_SUFFIX}").unlink(missing_ok=True)
     return path
+
+
+def kept_message(run_dir: Path) -> str:
+    """What a failed write leaves to resume from, and how: for the message of the error."""
+    folder = Path(run_dir) / "checkpoints"
+    newest = sorted(folder.glob("step*.pt"))[-1:] if folder.is_dir() else []
+    lgcp = folder / "lgcp.json"
+    if newest:
+        what = f"the last complete checkpoint ({newest[0].name}) is kept"
+    elif lgcp.is_file():
+        what = f"the last complete checkpoint ({lgcp.name}) is kept"
+    else:
+        what = "no checkpoint was written yet (a resume starts Phase 2 again)"
+    return f"{what}; once there is room again, resume with: hbrl train --out {run_dir} --resume"
+
+
+# -- reading: every field checked before it is used ------------------------------------------------
+
+def _bad(path: Path | str, msg: str) -> FileCheckError:
+    return FileCheckError(f"{path}: {msg}")
+
+
+_STATE_INTS = ("episodes_done", "num_timesteps", "n_updates", "episode_num")
+_STATE_DICTS = ("action_space_rng", "env_rng", "thin_rng")
+
+
+def _check_state(path: Path, state: Any) -> dict[str, Any]:
+    """The checkpoint's JSON counters, each of the type it must have."""
+    if not isinstance(state, dict):
+        raise _bad(path, "state_json: not a JSON object")
+    for key in _STATE_INTS:
+        v = state.get(key)
+        if not isinstance(v, int) or isinstance(v, bool) or v < 0:
+            raise _bad(path, f"state_json: {key} must be an integer >= 0, got {v!r}")
+    for key in _STATE_DICTS:
+        if not isinstance(state.get(key), dict):
+            raise _bad(path, f"state_json: {key} must be a generator state (a JSON object)")
+    if not isinstance(state.get("boundary"), bool):
+        raise _bad(path, "state_json: boundary must be true or false")
+    rng = state.get("np_global_rng")
+    if not isinstance(rng, list) or len(rng) != 5:
+        raise _bad(path, "state_json: np_global_rng must be NumPy's state as a list of 5")
+    if state.get("planner_rng") is not None and not isinstance(state["planner_rng"], dict):
+        raise _bad(path, "state_json: planner_rng must be a generator state or null")
+    if not isinstance(state.get("learner", {}), dict):
+        raise _bad(path, "state_json: learner must be a JSON object")
+    if state.get("replay_file") != f"{path.stem}{REPLAY_SUFFIX}":
+        raise _bad(path, f"state_json: replay_file must be {path.stem}{REPLAY_SUFFIX}, got "
+                         f"{state.get('replay_file')!r}")
+    if not isinstance(state.get("replay_sha256"), str):
+        raise _bad(path, "state_json: replay_sha256 missing")
+    return state
+
+
+def _torch_file(path: Path, kind: str) -> dict[str, Any]:
+    """A torch file's dict, read with ``weights_only=True`` after `check_zip` (every record's
+    CRC: torch itself reads damaged bytes as numbers)."""
+    try:
+        check_zip(path)
+    except FileCheckError as exc:
+        raise _bad(path, f"not a readable {kind} ({str(exc).removeprefix(f'{path}: ')})") \
+            from None
+    try:
+        blob = th.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # torch raises many kinds for a damaged file
+        why = (str(exc).splitlines() or [type(exc).__name__])[0][:200]
+        raise _bad(path, f"not a readable {kind} ({why})") from None
+    if not isinstance(blob, dict):
+        raise _bad(path, f"not an hbrl {kind}")
+    return blob
+
+
+def _blob_and_state(path: Path) -> tuple[dict[str, Any], dict[str, Any]]:
+    """A checkpoint's ``.pt`` dict and its JSON counters, every field checked, and its replay
+    file's hash (read in chunks: no array is read)."""
+    blob = _torch_file(path, "checkpoint")
+    if blob.get("format") != CHECKPOINT_FORMAT:
+        raise _bad(path, "not an hbrl checkpoint")
+    if not isinstance(blob.get("state_json"), str):
+        raise _bad(path, "state_json missing")
+    try:
+        state = _check_state(path, json.loads(blob["state_json"]))
+    except (json.JSONDecodeError, RecursionError) as exc:
+        raise _bad(path, f"state_json: not valid JSON ({exc})") from None
+    for key in ("policy", "actor_optimizer", "critic_optimizer"):
+        if not isinstance(blob.get(key), dict):
+            raise _bad(path, f"{key} missing")
+    if not isinstance(blob.get("torch_rng"), th.Tensor):
+        raise _bad(path, "torch_rng missing")
+    replay_path = path.parent / state["replay_file"]
+    try:
+        digest = sha256_file(replay_path)
+    except OSError:
+        raise _bad(replay_path, "missing replay arrays") from None
+    if digest != state["replay_sha256"]:
+        raise _bad(replay_path, "does not match its checkpoint")
+    return blob, state
 
 
 def load_checkpoint(path: Path) -> Checkpoint:
     """Read a checkpoint and check it is complete; ``(blob, state, replay arrays)`` or
-    ValueError naming the file."""
-    try:
-        blob = th.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:
-        raise ValueError(f"{path}: not a readable checkpoint ({exc})") from None
-    if not isinstance(blob, dict) or blob.get("format") != CHECKPOINT_FORMAT:
-        raise ValueError(f"{path}: not an hbrl checkpoint")
-    state = json.loads(blob["state_json"])
-    replay_path = path.parent / state["replay_file"]
-    try:
-        raw = replay_path.read_bytes()
-    except OSError:
-        raise ValueError(f"{replay_path}: missing replay arrays") from None
-    if hashlib.sha256(raw).hexdigest() != state["replay_sha256"]:
-        raise ValueError(f"{replay_path}: does not match its checkpoint")
-    with np.load(io.BytesIO(raw), allow_pickle=False) as npz:
-        arrays = {k: npz[k] for k in npz.files}
+    `FileCheckError` (a ``ValueError``) naming the file."""
+    path = Path(path)
+    blob, state = _blob_and_state(path)
+    arrays = read_npz(path.parent / state["replay_file"])
     return blob, state, arrays
 
 
+def checkpoint_files(folder: Path) -> list[Path]:
+    """The ``.pt`` files of a checkpoint folder, newest first."""
+    return sorted(Path(folder).glob("step*.pt"), reverse=True) if Path(folder).is_dir() else []
+
+
 def latest_checkpoint(folder: Path) -> Checkpoint | None:
-    """The newest complete checkpoint in ``folder`` (incomplete or damaged ones are skipped)."""
-    if not folder.is_dir():
-        return None
-    for path in sorted(folder.glob("step*.pt"), reverse=True):
+    """The newest complete checkpoint in ``folder``; ``None`` when there is none. A damaged
+    newer one is skipped with a warning naming it (the run goes on from the one before it);
+    when none of them can be read, the newest one's `FileCheckError` is raised: the run's
+    progress is not thrown away unasked (delete the folder to start Phase 2 again)."""
+    files = checkpoint_files(folder)
+    errors: list[FileCheckError] = []
+    for path in files:
         try:
-            return load_checkpoint(path)
-        except ValueError as exc:
+            found = load_checkpoint(path)
+        except FileCheckError as exc:
+            errors.append(exc)
+            continue
+        for exc in errors:
             warnings.warn(f"skipping checkpoint: {exc}", stacklevel=2)
+        return found
+    if errors:
+        more = (f" (and the {len(errors) - 1} older one(s) cannot be read either)"
+                if len(errors) > 1 else "")
+        raise FileCheckError(f"{errors[0]}{more}; delete {Path(folder)} to run Phase 2 again "
+                             f"from its start")
     return None
 
 
-def restore_checkpoint(model: SAC, env: Any, checkpoint: Checkpoint, where: str) -> None:
-    """Put a checkpoint back into a freshly built model and `hbrl.training.TrainEnv`."""
-    blob, state, arrays = checkpoint
-    model.policy.load_state_dict(blob["policy"])
-    model.actor.optimizer.load_state_dict(blob["actor_optimizer"])
-    model.critic.optimizer.load_state_dict(blob["critic_optimizer"])
-    if model.ent_coef_optimizer is not None:
-        model.ent_coef_optimizer.load_state_dict(blob["ent_coef_optimizer"])
-        assert model.log_ent_coef is not None  # SB3 makes both together
-        with th.no_grad():
-            model.log_ent_coef.copy_(blob["log_ent_coef"])
+def newest_complete(folder: Path) -> tuple[Path, dict[str, Any]] | None:
+    """The newest complete checkpoint of ``folder`` (its ``.pt`` file and JSON counters), found
+    without reading its arrays (the hash and the array headers are checked); ``None`` when
+    there is none."""
+    for path in checkpoint_files(folder):
+        try:
+            _, state = _blob_and_state(path)
+            inspect_npz(path.parent / state["replay_file"])
+        except FileCheckError:
+            continue
+        return path, state
+    return None
+
+
+def episodes_covered(folder: Path) -> int | None:
+    """The episodes done that the newest complete checkpoint of ``folder`` holds (SAC episodes;
+    for ``lgcp.json`` the planner's), read without loading its arrays; ``None`` when there is
+    none that can be read."""
+    lgcp = Path(folder) / "lgcp.json"
+    if lgcp.is_file():
+        try:
+            done = json.loads(lgcp.read_text(encoding="utf-8")).get("episodes_done")
+        except (OSError, ValueError, AttributeError):
+            return None
+        return done if isinstance(done, int) and not isinstance(done, bool) and done >= 0 \
+            else None
+    found = newest_complete(folder)
+    return None if found is None else int(found[1]["episodes_done"])
+
+
+def _finite_tensors(path: Path, what: str, value: Any, bound: float | None = None) -> None:
+    """Every floating tensor in ``value`` (nested dicts and lists) is finite (and within
+    ``bound`` in magnitude)."""
+    stack: list[tuple[str, Any]] = [(what, value)]
+    while stack:
+        name, v = stack.pop()
+        if isinstance(v, dict):
+            stack += [(f"{name}.{k}", x) for k, x in v.items()]
+        elif isinstance(v, (list, tuple)):
+            stack += [(f"{name}[{i}]", x) for i, x in enumerate(v)]
+        elif isinstance(v, th.Tensor) and v.is_floating_point() and v.numel():
+            if not bool(th.isfinite(v).all()):
+                raise _bad(path, f"{name} holds NaN or infinite values")
+            if bound is not None and float(v.abs().max()) > bound:
+                raise _bad(path, f"{name} holds values beyond {bound:g} in magnitude")
+        elif isinstance(v, float) and not math.isfinite(v):
+            raise _bad(path, f"{name} is not finite")
+
+
+def _load_optimizer(path: Path, name: str, optimizer: th.optim.Optimizer, sd: Any) -> None:
+    """``optimizer.load_state_dict(sd)`` after checking that ``sd`` is one for these parameters:
+    its groups, settings and every state tensor's shape (torch checks only the counts)."""
+    if not isinstance(sd, dict) or not isinstance(sd.get("param_groups"), list) \
+            or not isinstance(sd.get("state"), dict):
+        raise _bad(path, f"{name}: not an optimizer state")
+    for group in sd["param_groups"]:
+        if not isinstance(group, dict):
+            raise _bad(path, f"{name}: not an optimizer state")
+        for key, lo in (("lr", 0.0), ("eps", 0.0), ("weight_decay", 0.0)):
+            v = group.get(key, 0.0)
+            if not isinstance(v, (int, float)) or not math.isfinite(v) or v < lo:
+                raise _bad(path, f"{name}: {key} = {v!r} is not a finite number >= {lo:g}")
+        betas = group.get("betas", (0.9, 0.999))
+        if not (isinstance(betas, (list, tuple)) and len(betas) == 2
+                and all(isinstance(b, (int, float)) and 0.0 <= b < 1.0 for b in betas)):
+            raise _bad(path, f"{name}: betas = {betas!r} must be two numbers in [0, 1)")
+    _finite_tensors(path, name, sd["state"])
+    try:
+        optimizer.load_state_dict(sd)
+    except (ValueError, KeyError, TypeError, RuntimeError, IndexError) as exc:
+        raise _bad(path, f"{name}: does not fit the run's networks ({exc})") from None
+    for group in optimizer.param_groups:
+        for p in group["params"]:
+            for key, v in optimizer.state.get(p, {}).items():
+                if not isinstance(v, th.Tensor):
+                    continue
+                if key in ("exp_avg", "exp_avg_sq") and v.shape != p.shape:
+                    raise _bad(path, f"{name}: {key} of a parameter of shape {tuple(p.shape)} "
+                                     f"has shape {tuple(v.shape)}")
+                if key in ("exp_avg_sq", "step") and bool((v < 0).any()):
+                    raise _bad(path, f"{name}: {key} holds negative values")
+
+
+def _generator_state(path: Path, name: str, state: Any, template: Any) -> None:
+    """``state`` can be given to a bit generator of ``template``'s kind (checked on a copy)."""
+    try:
+        type(template)().state = state
+    except (TypeError, ValueError, KeyError, OverflowError, AttributeError) as exc:
+        raise _bad(path, f"{name} is not a {type(template).__name__} state ({exc})") from None
+
+
+def _reward_bound(env: Any) -> float:
+    """The largest ``|reward|`` the learner can store: the env's step bound times the reward
+    scale of the training env's wrappers."""
+    scale, e = 1.0, env
+    while e is not None:
+        if type(e).__name__ == "RewardScale":
+            scale *= abs(float(e.scale))
+        e = getattr(e, "env", None)
+    return float(env.unwrapped.cfg.step_reward_bound()) * max(scale, 1e-300)
+
+
+def _check_replay(path: Path, model: SAC, env: Any, arrays: dict[str, NDArray[Any]]) -> None:
+    """The replay arrays fit the model's buffer and hold what a run can store."""
     rb: Any = model.replay_buffer
-    rb.load_arrays(arrays, where)
+    fresh = rb.to_arrays()  # the ring's own arrays (no demo buffer yet), with their shapes
+    ring = {k: v for k, v in fresh.items() if k != "counters"}
+    demo = {k: v for k, v in arrays.items() if k.startswith("demo_")}
+    unknown = sorted(set(arrays) - set(fresh) - set(demo))
+    if unknown:
+        raise _bad(path, f"arrays {unknown} are not part of a checkpoint of this run")
+    c = arrays.get("counters")
+    if c is None or c.shape != (5,) or c.dtype.kind not in "iu":
+        raise _bad(path, "counters: expected 5 integers (pos, full, offered, kept, "
+                         "demonstrations)")
+    pos, full, offered, kept, demos = (int(x) for x in c)
+    if not (0 <= pos < rb.buffer_size and full in (0, 1) and 0 <= kept <= offered
+            and demos >= 0):
+        raise _bad(path, f"counters: {c.tolist()} are not counters of a buffer of "
+                         f"{rb.buffer_size} rows")
+    rows = rb.buffer_size if full else pos
+    for key, want in ring.items():
+        a = arrays.get(key)
+        if a is None or a.shape != want.shape or a.dtype != want.dtype:
+            got = "missing" if a is None else f"{a.dtype} {a.shape}"
+            raise _bad(path, f"replay array {key}: {got}, expected {want.dtype} {want.shape}")
+        _check_values(path, key, a[:rows], model, env)
+    if not demo:
+        return
+    m = {len(v) if v.ndim else -1 for v in demo.values()}
+    if len(m) != 1 or -1 in m or 0 in m:
+        raise _bad(path, "demo arrays: not one number of rows")
+    (n,) = m
+    for key, a in demo.items():
+        base = key[len("demo_"):]
+        like = base.split(".", 1)[0]
+        ring_key = base if like in ("observations", "next_observations") else \
+            {"next_planner_actions": "actions", "planner_actions": "actions"}.get(base, base)
+        want = ring.get(ring_key)
+        if want is None:
+            raise _bad(path, f"{key}: not part of a demo buffer")
+        shape = (n, *want.shape[2:])
+        if a.shape != shape or a.dtype != np.float32:
+            raise _bad(path, f"{key}: {a.dtype} {a.shape}, expected float32 {shape}")
+        _check_values(path, ring_key, a, model, env, name=key)
+
+
+def _check_values(path: Path, key: str, a: NDArray[Any], model: SAC, env: Any,
+                  name: str | None = None) -> None:
+    name = name or key
+    if a.dtype.kind == "f" and a.size and not np.isfinite(a).all():
+        raise _bad(path, f"{name} holds NaN or infinite values")
+    if not a.size:
+        return
+    field = key.split(".", 1)
+    if field[0] in ("observations", "next_observations"):
+        space = model.observation_space
+        if len(field) == 2:
+            space = space[field[1]]  # type: ignore[index]  # a Dict space
+        lo, hi = np.asarray(space.low), np.asarray(space.high)  # type: ignore[attr-defined]  # a Box
+        tol_lo, tol_hi = 1e-5 * (1 + np.abs(lo)), 1e-5 * (1 + np.abs(hi))
+        x = a.reshape(-1, *lo.shape)
+        if (x < lo - tol_lo).any() or (x > hi + tol_hi).any():
+            raise _bad(path, f"{name} holds values outside the observation space")
+    elif key in ("actions", "next_planner_actions", "planner_actions"):
+        if (np.abs(a) > 1.0 + 1e-5).any():
+            raise _bad(path, f"{name} holds actions outside [-1, 1]")
+    elif key == "rewards":
+        bound = _reward_bound(env)
+        if (np.abs(a) > bound * (1 + 1e-5) + 1e-30).any():
+            raise _bad(path, f"{name} holds rewards beyond the run's bound {bound:.6g}")
+    elif key in ("dones", "timeouts") and not np.isin(a, (0.0, 1.0)).all():
+        raise _bad(path, f"{name} holds values other than 0 and 1")
+
+
+def restore_checkpoint(model: SAC, env: Any, checkpoint: Checkpoint, where: str) -> None:
+    """Put a checkpoint back into a freshly built model and `hbrl.training.TrainEnv`, after
+    checking that every part of it fits them (`FileCheckError` naming the file otherwise)."""
+    blob, state, arrays = checkpoint
+    path = Path(where) / f"{state['replay_file'][:-len(REPLAY_SUFFIX)]}.pt"
+    replay_path = Path(where) / state["replay_file"]
+    _finite_tensors(path, "policy", blob["policy"], MAX_PARAMETER)
+    _check_replay(replay_path, model, env, arrays)
+    _generator_state(path, "state_json: env_rng", state["env_rng"],
+                     env.unwrapped.np_random.bit_generator)
+    _generator_state(path, "state_json: action_space_rng", state["action_space_rng"],
+                     model.action_space.np_random.bit_generator)
+    rb: Any = model.replay_buffer
+    _generator_state(path, "state_json: thin_rng", state["thin_rng"], rb.rng.bit_generator)
+    planner_rng = getattr(getattr(env, "planner", None), "rng", None)
+    if planner_rng is not None and state.get("planner_rng") is not None:
+        _generator_state(path, "state_json: planner_rng", state["planner_rng"],
+                         planner_rng.bit_generator)
+    select = getattr(model, "select_rng", None)
+    learner = state.get("learner", {})
+    if select is not None and "select_rng" in learner:
+        _generator_state(path, "state_json: learner.select_rng", learner["select_rng"],
+                         select.bit_generator)
+    for key in ("actor_updates",):
+        v = learner.get(key, 0)
+        if not isinstance(v, int) or isinstance(v, bool) or v < 0:
+            raise _bad(path, f"state_json: learner.{key} must be an integer >= 0, got {v!r}")
+    torch_rng = blob["torch_rng"]
+    if torch_rng.dtype != th.uint8 or torch_rng.shape != th.get_rng_state().shape:
+        raise _bad(path, "torch_rng: not torch's CPU generator state")
+
+    def apply(what: str, fn: Callable[[], Any]) -> None:
+        try:
+            fn()
+        except (RuntimeError, ValueError, KeyError, TypeError, IndexError,
+                OverflowError) as exc:
+            why = (str(exc).splitlines() or [type(exc).__name__])[0][:300]
+            raise _bad(path, f"{what}: does not fit the run ({why})") from None
+
+    apply("policy", lambda: model.policy.load_state_dict(blob["policy"]))
+    _load_optimizer(path, "actor_optimizer", model.actor.optimizer, blob["actor_optimizer"])
+    _load_optimizer(path, "critic_optimizer", model.critic.optimizer, blob["critic_optimizer"])
+    if model.ent_coef_optimizer is not None:
+        assert model.log_ent_coef is not None  # SB3 makes both together
+        log_ent = blob.get("log_ent_coef")
+        if not isinstance(log_ent, th.Tensor) or log_ent.shape != model.log_ent_coef.shape:
+            raise _bad(path, "log_ent_coef: missing or of another shape (the run learns its "
+                             "temperature)")
+        _finite_tensors(path, "log_ent_coef", log_ent, 80.0)  # exp() stays a float32
+        _load_optimizer(path, "ent_coef_optimizer", model.ent_coef_optimizer,
+                        blob.get("ent_coef_optimizer"))
+        with th.no_grad():
+            model.log_ent_coef.copy_(log_ent)
+    apply("replay arrays", lambda: rb.load_arrays(arrays, str(replay_path)))
     rb.rng.bit_generator.state = state["thin_rng"]
     model.num_timesteps = state["num_timesteps"]
     model._n_updates = state["n_updates"]
     model._episode_num = state["episode_num"]
-    np.random.set_state(_rng_tuple(state["np_global_rng"]))  # noqa: NPY002
+    apply("np_global_rng", lambda: np.random.set_state(_rng_tuple(state["np_global_rng"])))  # noqa: NPY002
     model.action_space.np_random.bit_generator.state = state["action_space_rng"]
-    th.set_rng_state(blob["torch_rng"])
-    planner_rng = getattr(getattr(env, "planner", None), "rng", None)
+    apply("torch_rng", lambda: th.set_rng_state(torch_rng))
     if planner_rng is not None and state.get("planner_rng") is not None:
         planner_rng.bit_generator.state = state["planner_rng"]
     if hasattr(model, "load_extra_state"):
-        model.load_extra_state(state.get("learner", {}))
+        apply("learner", lambda: model.load_extra_state(learner))
     env.restore(state["env_rng"])
+
+
+def check_progress(metrics_path: Path, rows: list[dict[str, Any]], before: int, done: int,
+                   total: int, where: Path | str) -> None:
+    """A checkpoint's ``done`` episodes (after ``before`` Phase-1 ones) lie within the run's
+    ``total`` and its metrics hold episodes 1 to ``before + done`` in order, which the resumed
+    run keeps: otherwise its metrics would have a gap or a repeat. `FileCheckError` naming the
+    file that does not fit."""
+    if done > total:
+        raise _bad(where, f"holds {done} episodes, more than the run's {total}")
+    kept = before + done
+    episodes = [r.get("episode") for r in rows[:kept]]
+    if episodes != list(range(1, kept + 1)):
+        have = f"episodes up to {episodes[-1]}" if episodes else "no episode"
+        raise _bad(metrics_path, f"holds {have}, where the checkpoint in {where} needs "
+                                 f"episodes 1 to {kept} in order; the run cannot resume from it")
+
+
+def load_planner_checkpoint(path: Path) -> dict[str, Any]:
+    """``lgcp.json`` (the planner-only run's checkpoint), every field checked: the episodes done
+    and the env's and planner's generator states. `FileCheckError` naming the file otherwise."""
+    try:
+        state = json.loads(Path(path).read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, ValueError, RecursionError) as exc:
+        raise _bad(path, f"not a readable checkpoint ({exc})") from None
+    if not isinstance(state, dict):
+        raise _bad(path, "not a checkpoint (a JSON object)")
+    done = state.get("episodes_done")
+    if not isinstance(done, int) or isinstance(done, bool) or done < 0:
+        raise _bad(path, f"episodes_done must be an integer >= 0, got {done!r}")
+    _generator_state(path, "env_rng", state.get("env_rng"), np.random.PCG64())
+    if state.get("planner_rng") is not None:
+        _generator_state(path, "planner_rng", state["planner_rng"], np.random.PCG64())
+    return state
 
 
 def save_model(path: Path, model: SAC, method: str) -> Path:
@@ -172,11 +552,11 @@ def save_model(path: Path, model: SAC, method: str) -> Path:
 
 
 def load_model_blob(path: Path) -> dict[str, Any]:
-    """The final model's dict (weights only), or ValueError naming the file."""
-    try:
-        blob = th.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:
-        raise ValueError(f"{path}: not a readable model file ({exc})") from None
-    if not isinstance(blob, dict) or blob.get("format") != MODEL_FORMAT:
-        raise ValueError(f"{path}: not an hbrl model file")
+    """The final model's dict (weights only, every record's CRC checked, finite weights), or
+    `FileCheckError` (a ``ValueError``) naming the file."""
+    path = Path(path)
+    blob = _torch_file(path, "model file")
+    if blob.get("format") != MODEL_FORMAT or not isinstance(blob.get("policy"), dict):
+        raise _bad(path, "not an hbrl model file")
+    _finite_tensors(path, "policy", blob["policy"], MAX_PARAMETER)
     return blob

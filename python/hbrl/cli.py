@@ -63,6 +63,7 @@ def _errors() -> Iterator[None]:
     """Map failures to one stderr line and an exit code (2 bad input, 1 internal, 130 Ctrl-C,
     143 SIGTERM)."""
     from hbrl.buffer import BufferError
+    from hbrl.filecheck import FileCheckError
     from hbrl.io import OutputError
 
     try:
@@ -71,21 +72,21 @@ def _errors() -> Iterator[None]:
             yield
     except typer.Exit:
         raise
-    except (ConfigError, BufferError, OutputError, FileNotFoundError, FileExistsError, IsADirectoryError,
-            NotADirectoryError, PermissionError) as exc:
+    except (ConfigError, BufferError, FileCheckError, OutputError, FileNotFoundError, FileExistsError,
+            IsADirectoryError, NotADirectoryError, PermissionError) as exc:
         if _state["debug"]:
             raise
-        err.print(f"[bold red]error:[/] {escape(str(exc))}", highlight=False, soft_wrap=True)
+        err.print(f"[bold red]error:[/] {escape(_one_line(exc))}", highlight=False, soft_wrap=True)
         raise typer.Exit(2) from None
     except _input_errors() as exc:
         if _state["debug"]:
             raise
-        err.print(f"[bold red]error:[/] {escape(str(exc))}", highlight=False, soft_wrap=True)
+        err.print(f"[bold red]error:[/] {escape(_one_line(exc))}", highlight=False, soft_wrap=True)
         raise typer.Exit(2) from None
     except _diverged_errors() as exc:  # a run that stopped on a non-finite value: exit 1
         if _state["debug"]:
             raise
-        err.print(f"[bold red]error:[/] {escape(str(exc))}", highlight=False, soft_wrap=True)
+        err.print(f"[bold red]error:[/] {escape(_one_line(exc))}", highlight=False, soft_wrap=True)
         raise typer.Exit(1) from None
     except _interrupt_errors() as exc:
         msg = str(exc) or "interrupted"
@@ -94,17 +95,22 @@ def _errors() -> Iterator[None]:
     except Exception as exc:
         if _state["debug"]:
             raise
-        err.print(f"[bold red]internal error:[/] {type(exc).__name__}: {escape(str(exc))} "
+        err.print(f"[bold red]internal error:[/] {type(exc).__name__}: {escape(_one_line(exc))} "
                   "(run with --debug for the traceback)", highlight=False, soft_wrap=True)
         raise typer.Exit(1) from None
+
+
+def _one_line(exc: BaseException) -> str:
+    """An error's message on one line (a library's message may span several: torch's)."""
+    return " ".join(str(exc).split())
 
 
 def _warning_line(message: Warning | str, category: type[Warning], filename: str, lineno: int,
                   file: Any = None, line: str | None = None) -> None:
     """`warnings.showwarning` of the commands: the message alone, one line (``--debug``: where)."""
     where = f" ({filename}:{lineno})" if _state["debug"] else ""
-    err.print(f"[yellow]warning:[/] {escape(str(message))}{escape(where)}", highlight=False,
-              soft_wrap=True)
+    err.print(f"[yellow]warning:[/] {escape(_one_line(Exception(message)))}{escape(where)}",
+              highlight=False, soft_wrap=True)
 
 
 def _input_errors() -> tuple[type[BaseException], ...]:

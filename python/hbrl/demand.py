@@ -22,6 +22,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from hbrl.config import ConfigError, EnvConfig
+from hbrl.filecheck import read_npy
 from hbrl.grid import Grid
 
 __all__ = ["Demand", "GaussianHotspots", "RasterDemand", "load_raster", "make_demand",
@@ -149,7 +150,7 @@ def load_raster(path: str | Path, shape: tuple[int, int]) -> NDArray[np.float64]
         raise ConfigError(f"{p}: demand file not found")
     try:
         if p.suffix.lower() == ".npy":
-            a = np.load(p, allow_pickle=False)
+            a = read_npy(p)  # its header's dtype and shape checked against its size first
         else:
             a = np.loadtxt(_data_lines(p, "demand raster", 0), delimiter=",", ndmin=2)
     except ConfigError:

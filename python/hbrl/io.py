@@ -18,6 +18,8 @@ from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
 from typing import IO, Any
 
+from hbrl.filecheck import FileCheckError
+
 __all__ = ["EVAL_COLUMNS", "EVAL_POLICIES", "EVAL_SUFFIX", "METRIC_COLUMNS", "OPTIONAL_COLUMNS",
            "OutputError", "atomic_write", "exported_config_name", "exported_eval_name", "exported_name",
            "is_exported_run",
@@ -171,7 +173,7 @@ def read_metrics(path: str | Path) -> list[dict[str, Any]]:
             missing = [c for c in METRIC_COLUMNS if c not in (reader.fieldnames or [])
                        and c not in OPTIONAL_COLUMNS]
             if missing:
-                raise ValueError(f"{p}: not an hbrl metrics file (missing columns {missing})")
+                raise FileCheckError(f"{p}: not an hbrl metrics file (missing columns {missing})")
             rows = []
             for line, raw in enumerate(reader, start=2):
                 row: dict[str, Any] = {}
@@ -186,11 +188,13 @@ def read_metrics(path: str | Path) -> list[dict[str, Any]]:
                     try:
                         row[k] = int(v) if k == "episode" else float(v)
                     except (TypeError, ValueError):
-                        raise ValueError(f"{p}: line {line}: column {k!r} is not a number "
-                                         f"({v!r})") from None
+                        raise FileCheckError(f"{p}: line {line}: column {k!r} is not a "
+                                             f"number ({v!r})") from None
                 rows.append(row)
     except FileNotFoundError:
         raise FileNotFoundError(f"{p}: metrics file not found") from None
+    except (UnicodeDecodeError, csv.Error) as exc:
+        raise FileCheckError(f"{p}: not a readable CSV file ({exc})") from None
     return rows
 
 
@@ -215,7 +219,7 @@ def read_eval(path: str | Path) -> list[dict[str, Any]]:
             reader = csv.DictReader(fh)
             missing = [c for c in EVAL_REQUIRED if c not in (reader.fieldnames or [])]
             if missing:
-                raise ValueError(f"{p}: not an hbrl evaluation file (missing columns {missing})")
+                raise FileCheckError(f"{p}: not an hbrl evaluation file (missing columns {missing})")
             rows = []
             for line, raw in enumerate(reader, start=2):
                 row: dict[str, Any] = {}
@@ -223,8 +227,8 @@ def read_eval(path: str | Path) -> list[dict[str, Any]]:
                     v = raw.get(k) or ""
                     if k == "policy":
                         if v not in EVAL_POLICIES:
-                            raise ValueError(f"{p}: line {line}: policy {v!r} is not one of "
-                                             f"{', '.join(EVAL_POLICIES)}")
+                            raise FileCheckError(f"{p}: line {line}: policy {v!r} is not "
+                                                 f"one of {', '.join(EVAL_POLICIES)}")
                         row[k] = v
                         continue
                     if not v and k not in EVAL_REQUIRED:
@@ -233,9 +237,11 @@ def read_eval(path: str | Path) -> list[dict[str, Any]]:
                     try:
                         row[k] = int(v) if k in ("episode", "scenario") else float(v)
                     except (TypeError, ValueError):
-                        raise ValueError(f"{p}: line {line}: column {k!r} is not a number "
-                                         f"({v!r})") from None
+                        raise FileCheckError(f"{p}: line {line}: column {k!r} is not a "
+                                             f"number ({v!r})") from None
                 rows.append(row)
     except FileNotFoundError:
         raise FileNotFoundError(f"{p}: evaluation file not found") from None
+    except (UnicodeDecodeError, csv.Error) as exc:
+        raise FileCheckError(f"{p}: not a readable CSV file ({exc})") from None
     return rows

@@ -26,6 +26,7 @@ import json
 from pathlib import Path
 from typing import Any, Literal
 
+from hbrl.filecheck import FileCheckError
 from hbrl.io import atomic_write, read_eval, read_metrics, write_eval, write_metrics
 
 __all__ = ["RunDir", "RunStatus", "sidecar"]
@@ -139,15 +140,43 @@ class RunDir:
 
     # -- run.json -------------------------------------------------------------------------------
     def read_info(self) -> dict[str, Any]:
-        """The parsed ``run.json`` (``FileNotFoundError`` if absent, ``ValueError`` if damaged)."""
-        text = self.info_path.read_text(encoding="utf-8")
+        """The parsed ``run.json`` (``FileNotFoundError`` if absent, `FileCheckError`, a
+        ``ValueError``, if damaged)."""
         try:
-            info = json.loads(text)
+            info = json.loads(self.info_path.read_text(encoding="utf-8"))
         except json.JSONDecodeError as exc:
-            raise ValueError(f"{self.info_path}: not valid JSON ({exc.msg})") from None
+            raise FileCheckError(f"{self.info_path}: not valid JSON ({exc.msg})") from None
+        except (UnicodeDecodeError, RecursionError) as exc:
+            raise FileCheckError(f"{self.info_path}: not valid JSON ({exc})") from None
         if not isinstance(info, dict):
-            raise ValueError(f"{self.info_path}: not a JSON object")
+            raise FileCheckError(f"{self.info_path}: not a JSON object")
         return info
+
+    def check_record(self, info: dict[str, Any], config: Any) -> None:
+        """The fields of ``run.json`` a resume reads, each of its type, and the same method,
+        ``K`` and ``K_w`` as the run's ``config`` (a ``config.toml`` edited since the run began,
+        or another run's, cannot resume it). `FileCheckError` naming the file otherwise."""
+        from hbrl.methods import METHODS
+
+        def bad(msg: str) -> FileCheckError:
+            return FileCheckError(f"{self.info_path}: {msg}")
+
+        method = info.get("method")
+        if not isinstance(method, str) or method not in METHODS:
+            raise bad(f"method {method!r} is not a method")
+        for key, hi in (("seed", 2**32 - 1), ("K", None), ("K_w", None)):
+            v = info.get(key)
+            if not isinstance(v, int) or isinstance(v, bool) or v < 0 or (hi and v > hi):
+                raise bad(f"{key} must be an integer >= 0, got {v!r}")
+        if info.get("warm_start") is not None and not isinstance(info["warm_start"], str):
+            raise bad(f"warm_start must be a path or null, got {info['warm_start']!r}")
+        m = METHODS[method]
+        want = {"method": config.train.method, "K": config.train.K,
+                "K_w": config.explore.K_w if m.needs_buffer else 0}
+        for key, value in want.items():
+            if info[key] != value:
+                raise bad(f"{key} = {info[key]!r}, but {self.config_path.name} says {value!r} "
+                          f"(a config changed since the run began cannot resume it)")
 
     def write_info(self, info: dict[str, Any], status: str, **extra: Any) -> None:
         """Write ``run.json``: ``info`` and ``extra`` with the ``status`` and hbrl's version."""

@@ -32,8 +32,11 @@ from hbrl.bc import actor_nll, bc_pretrain
 from hbrl.buffer import WarmStartBuffer
 from hbrl.callbacks import EpisodeMetrics, TrainDiverged, Watchdog
 from hbrl.checkpoint import (
+    check_progress,
+    kept_message,
     latest_checkpoint,
     load_model_blob,
+    load_planner_checkpoint,
     restore_checkpoint,
     save_checkpoint,
     save_model,
@@ -41,7 +44,7 @@ from hbrl.checkpoint import (
 from hbrl.config import Config, ConfigError
 from hbrl.env import MultiUAVEnv
 from hbrl.explore import explore, planner_policy, run_episode
-from hbrl.io import METRIC_COLUMNS, atomic_write, read_metrics, write_metrics
+from hbrl.io import METRIC_COLUMNS, OutputError, atomic_write, read_metrics, write_metrics
 from hbrl.machine import machine_info, machine_list
 from hbrl.methods import Method, get_method, resolve_method
 from hbrl.planner_loop import PlannerInLoop
@@ -189,6 +192,7 @@ def _resume(rd: RunDir, on_episode: OnEpisode) -> TrainResult:
     except FileNotFoundError:
         raise FileNotFoundError(f"{rd.path}: no run to resume ({RunDir.CONFIG} or "
                                 f"{RunDir.INFO} missing)") from None
+    rd.check_record(info, config)
     status = info.get("status")
     # the machines the run has run on, in order, this one added if it moved: SAC's bits follow
     # the CPU (hbrl.machine)
@@ -245,6 +249,8 @@ def _run(rd: RunDir, config: Config, info: dict[str, Any], buf: WarmStartBuffer 
     except TrainDiverged:
         rd.write_info(info, "diverged")
         raise
+    except OutputError as exc:  # a full disk: what was complete before the write stays
+        raise OutputError(f"{exc}; {kept_message(rd.path)}") from None
     result.stats["total_s"] = time.perf_counter() - t0
     rd.write_info(info, "complete")
     return result
@@ -265,6 +271,8 @@ def _phase1(rd: RunDir, config: Config, info: dict[str, Any], buf: WarmStartBuff
     else:
         rows = _explore_rows(buf, Path(info["warm_start"]) if info["warm_start"]
                              else rd.buffer_path)
+    if rd.metrics_path.is_file() and not stats.get("phase1_s"):
+        return buf, rows  # resuming: the rows on disk stay until the checkpoint is read
     rd.write_metrics(rows)
     return buf, rows
 
@@ -348,6 +356,7 @@ def _run_sac(rd: RunDir, config: Config, info: dict[str, Any], buf: WarmStartBuf
     if checkpoint is not None:  # resume
         restore_checkpoint(model, env, checkpoint, str(ck_dir))
         done = checkpoint[1]["episodes_done"]
+        check_progress(rd.metrics_path, old_rows or [], K_w, done, n_sac, ck_dir)
         if done > 0:
             env.belief = None  # the first SAC episode (the one with B*) is behind us
         env.episodes_done = done
@@ -478,8 +487,9 @@ def _run_lgcp(rd: RunDir, config: Config, info: dict[str, Any], old_rows: list[d
     rows: list[dict[str, Any]] = []
     start = 0
     if old_rows and ck.is_file():
-        state = json.loads(ck.read_text(encoding="utf-8"))
+        state = load_planner_checkpoint(ck)
         start = state["episodes_done"]
+        check_progress(rd.metrics_path, old_rows, 0, start, K, ck)
         rows = old_rows[:start]
         evals.resume(start)
         env.reset(seed=seed)
