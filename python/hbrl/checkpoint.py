@@ -252,8 +252,8 @@ def latest_checkpoint(folder: Path) -> Checkpoint | None:
         except FileCheckError as exc:
             errors.append(exc)
             continue
-        for exc in errors:
-            warnings.warn(f"skipping checkpoint: {exc}", stacklevel=2)
+        for skipped in errors:
+            warnings.warn(f"skipping checkpoint: {skipped}", stacklevel=2)
         return found
     if errors:
         more = (f" (and the {len(errors) - 1} older one(s) cannot be read either)"
