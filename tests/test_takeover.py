@@ -67,6 +67,7 @@ def test_final_eval_return_prefers_the_deployed_policy() -> None:
     assert final_eval_return([]) is None
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("method", ["sac", "hbrl_plus"])
 def test_evaluation_leaves_training_bit_identical(method: str, tmp_path: Path) -> None:
     """Evaluating after every episode draws from no stream of training: the metrics and the
@@ -91,6 +92,7 @@ def test_evaluation_leaves_training_bit_identical(method: str, tmp_path: Path) -
     assert on.stats["eval_s"] > 0
 
 
+@pytest.mark.slow
 def test_evaluation_scenarios_are_shared_by_the_methods_of_a_seed(tmp_path: Path) -> None:
     """Common random numbers: the planner alone (lgcp) and the Phase-1 rows of a warm start on
     the same seed fly the same evaluation episodes, so their rows are equal; the planner's rows
@@ -113,6 +115,7 @@ def test_evaluation_scenarios_are_shared_by_the_methods_of_a_seed(tmp_path: Path
     assert not train_rewards & {r["reward"] for r in a}
 
 
+@pytest.mark.slow
 def test_planner_only_run_is_evaluated_with_its_own_planner(tmp_path: Path) -> None:
     """`hbrl evaluate` flies a planner-only run with the planner it ran, not PathMI."""
     from hbrl.evaluation import evaluate_policies, load_run, rollouts
@@ -132,6 +135,7 @@ def test_planner_only_run_is_evaluated_with_its_own_planner(tmp_path: Path) -> N
 
 # -- the cold twin and the plus learner's update ---------------------------------------------------
 
+@pytest.mark.slow
 def test_sac_plus_is_hbrl_plus_learner_cold(tmp_path: Path) -> None:
     res = train(small(method="sac_plus"), tmp_path / "r", seed=3)
     cfg = Config.load(tmp_path / "r" / "config.toml")
@@ -144,6 +148,7 @@ def test_sac_plus_is_hbrl_plus_learner_cold(tmp_path: Path) -> None:
     assert res.stats["planner_steps"] == 0 and res.stats["seeded"] == 0
 
 
+@pytest.mark.slow
 def test_plus_update_with_base_options_is_sb3s_update(tmp_path: Path) -> None:
     """The plus learner's update, written out, is SB3's SAC.train to the bit: sac_plus with
     SB3's two plain critics and the paper's temperature trains exactly as sac."""
@@ -159,6 +164,7 @@ def test_plus_update_with_base_options_is_sb3s_update(tmp_path: Path) -> None:
     assert all(th.equal(sa[k], sb[k]) for k in sa)
 
 
+@pytest.mark.slow
 def test_ibrl_bootstrap_matches_a_hand_computation(tmp_path: Path,
                                                    monkeypatch: pytest.MonkeyPatch) -> None:
     """On a tiny batch, the target the critics regress on in one update is
@@ -219,12 +225,14 @@ def test_aggregation_and_selection_rules() -> None:
     assert choose(0.0, 1.0, "soft", 1.0, None)  # deterministic: greedy
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("level", [
     {"target_critics": 2, "actor_q": "mean", "bootstrap_entropy": False},
     {"select_critics": "target", "select_rule": "lcb", "select_kappa": 1.0},
     {"select_rule": "soft", "select_beta": 0.5},
     {"target_entropy_scale": 0.5, "ent_reset": True},
     {"qfilter_bc": 1.0},
+    {"critic_dropout": 0.05},
 ])
 def test_each_remedy_level_trains_and_resumes_exactly(level: dict[str, Any], tmp_path: Path) -> None:
     from conftest import Stop
@@ -244,6 +252,7 @@ def test_each_remedy_level_trains_and_resumes_exactly(level: dict[str, Any], tmp
         assert ref.stats["warmup"][-1]["stage"] == "ent_reset"
 
 
+@pytest.mark.slow
 def test_critic_first_warmup_freezes_the_actor_while_the_planner_flies(tmp_path: Path) -> None:
     cfg = small(method="hbrl_plus", K=K_W + 3, actor_freeze_episodes=2, actor_warmup_updates=30,
                 offline_updates=10)
@@ -265,6 +274,10 @@ def test_config_checks_of_the_new_fields() -> None:
         small(n_critics=2, target_critics=3)
     with pytest.raises(ConfigError, match=r"train\.target_entropy_scale"):
         small(target_entropy_scale="half")
+    with pytest.raises(ConfigError, match=r"train\.critic_dropout.*LayerNorm"):
+        small(critic_dropout=0.01, critic_layer_norm=False)
+    with pytest.raises(ConfigError, match=r"train\.critic_dropout"):
+        small(critic_dropout=1.0)
     assert small(target_entropy_scale=0.5).train.target_entropy_scale == 0.5
 
 
@@ -360,3 +373,28 @@ def test_belief_parameters_are_one_object_of_the_env_config() -> None:
         EnvConfig.preset("small", pcg_max_iter=0)
     with pytest.raises(ConfigError, match=r"^env\.taux.*'tau'"):
         EnvConfig.preset("small", taux=1.0)
+
+
+def test_dropout_critics_train_with_dropout_and_act_without(tmp_path: Path) -> None:
+    """DroQ's critics: Dropout before each LayerNorm, active in the critics' updates (two passes
+    on the same batch differ), off when they act and in the target critics (equal passes); a
+    reloaded policy has the same modules."""
+    from hbrl.training import load_policy
+
+    res = train(small(method="sac_plus", n_critics=2, critic_dropout=0.3, eval_every=0),
+                tmp_path / "r", seed=2)
+    model = res.model
+    assert model is not None
+    kinds = [type(m).__name__ for m in model.critic.q_networks[0]]
+    assert kinds[:4] == ["Linear", "Dropout", "LayerNorm", "ReLU"]
+    obs = th.zeros((8, *model.observation_space.shape))  # type: ignore[misc]
+    act = th.zeros((8, *model.action_space.shape))  # type: ignore[misc]
+    with th.no_grad():
+        model.critic.train()
+        a, b = model.critic(obs, act)[0], model.critic(obs, act)[0]
+        assert not th.equal(a, b)
+        model.critic.eval()
+        assert th.equal(model.critic(obs, act)[0], model.critic(obs, act)[0])
+        assert th.equal(model.critic_target(obs, act)[0], model.critic_target(obs, act)[0])
+    cfg, policy = load_policy(tmp_path / "r")
+    assert cfg.train.critic_dropout == 0.3 and policy is not None

@@ -434,6 +434,9 @@ class TrainConfig(_Section):
     #: critics (Q networks), the target the min over them; "auto": the method's default (10 for
     #: hbrl_plus, as its ablation chose; SB3's 2 otherwise)
     n_critics: int | str = "auto"
+    #: Dropout rate of the critics' hidden layers, before each LayerNorm (DroQ: 0.01); needs
+    #: LayerNorm critics; 0: none
+    critic_dropout: float = 0.0
     #: how the policy reads the "map" channels: "cnn" (SB3's NatureCNN, shared by the critics),
     #: "flatten" (SB3's default for float maps: into the MLP, one wide first layer per critic) or
     #: "auto": "cnn" when the pooled maps are at least 36 x 36 (NatureCNN's minimum), else "flatten"
@@ -522,6 +525,9 @@ class TrainConfig(_Section):
         for name in ("select_kappa", "qfilter_bc"):
             _check(s, name, 0 <= getattr(self, name) <= MAX_PARAM, f"must be in [0, {MAX_PARAM:g}]")
         _check(s, "select_beta", 0 < self.select_beta <= MAX_PARAM, f"must be in (0, {MAX_PARAM:g}]")
+        _check(s, "critic_dropout", 0 <= self.critic_dropout < 1, "must be in [0, 1)")
+        _check(s, "critic_dropout", self.critic_dropout == 0 or self.critic_layer_norm is not False,
+               "needs LayerNorm critics (train.critic_layer_norm = true or \"auto\"), as DroQ")
         n = self.n_critics
         _check(s, "target_critics", n == "auto" or self.target_critics <= int(n),
                f"{self.target_critics} exceeds train.n_critics = {n}")

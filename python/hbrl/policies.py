@@ -28,32 +28,52 @@ __all__ = ["LayerNormCritic", "LayerNormMultiInputPolicy", "LayerNormSACPolicy",
            "map_extractor", "policy_class", "policy_spec", "target_entropy"]
 
 
+def _dropout(p: float) -> type[th.nn.Module]:
+    """A Dropout of rate ``p`` that SB3's `create_mlp` can build (it passes the layer's width)."""
+
+    class Dropout(th.nn.Dropout):
+        def __init__(self, _features: int) -> None:
+            super().__init__(p)
+
+    return Dropout
+
+
 class LayerNormCritic(ContinuousCritic):
-    """SB3's `ContinuousCritic` with LayerNorm after every hidden Linear layer (RLPD)."""
+    """SB3's `ContinuousCritic` with LayerNorm after every hidden Linear layer (RLPD), and with
+    ``dropout > 0`` Dropout before each LayerNorm (DroQ, Hiraoka et al. 2022: Linear -> Dropout
+    -> LayerNorm -> ReLU; active in the critics' own updates, off when they act or evaluate and
+    in the target critics, which never train)."""
 
     def __init__(self, observation_space: spaces.Space, action_space: spaces.Box,
                  net_arch: list[int], features_extractor: Any, features_dim: int,
                  activation_fn: type[th.nn.Module] = th.nn.ReLU, normalize_images: bool = True,
-                 n_critics: int = 2, share_features_extractor: bool = True) -> None:
+                 n_critics: int = 2, share_features_extractor: bool = True,
+                 dropout: float = 0.0) -> None:
         super().__init__(observation_space, action_space, net_arch, features_extractor,
                          features_dim, activation_fn, normalize_images, 0,
                          share_features_extractor)
         self.n_critics = n_critics
         action_dim = int(np.prod(action_space.shape))
+        post: list[type[th.nn.Module]] = [th.nn.LayerNorm]
+        if dropout > 0:
+            post = [_dropout(dropout), th.nn.LayerNorm]
         for idx in range(n_critics):
             q_net = th.nn.Sequential(*create_mlp(features_dim + action_dim, 1, net_arch,
-                                                 activation_fn,
-                                                 post_linear_modules=[th.nn.LayerNorm]))
+                                                 activation_fn, post_linear_modules=post))
             self.add_module(f"qf{idx}", q_net)
             self.q_networks.append(q_net)
 
 
 class LayerNormSACPolicy(SACPolicy):
-    """SB3's SAC policy with `LayerNormCritic` critics."""
+    """SB3's SAC policy with `LayerNormCritic` critics (``critic_dropout``: their Dropout rate)."""
+
+    def __init__(self, *args: Any, critic_dropout: float = 0.0, **kwargs: Any) -> None:
+        self._critic_dropout = float(critic_dropout)  # read by make_critic during the build
+        super().__init__(*args, **kwargs)
 
     def make_critic(self, features_extractor: Any = None) -> ContinuousCritic:
         critic_kwargs = self._update_features_extractor(self.critic_kwargs, features_extractor)
-        return LayerNormCritic(**critic_kwargs).to(self.device)
+        return LayerNormCritic(**critic_kwargs, dropout=self._critic_dropout).to(self.device)
 
 
 class LayerNormMultiInputPolicy(LayerNormSACPolicy):
@@ -67,7 +87,8 @@ class LayerNormMultiInputPolicy(LayerNormSACPolicy):
 def policy_spec(train: TrainConfig, observation_space: spaces.Space) -> tuple[Any, dict[str, Any]]:
     """``(policy, policy_kwargs)`` for SB3's SAC: ``"MlpPolicy"`` (Box: "state", "patch") or
     ``"MultiInputPolicy"`` (Dict: "map"), net_arch ``train.hidden``; the LayerNorm classes with
-    ``train.critic_layer_norm``; ``n_critics`` only when it differs from SB3's 2."""
+    ``train.critic_layer_norm`` (and their Dropout with ``train.critic_dropout``); ``n_critics``
+    only when it differs from SB3's 2."""
     is_dict = isinstance(observation_space, spaces.Dict)
     kwargs: dict[str, Any] = {"net_arch": list(train.hidden)}
     if is_dict and map_extractor(train, observation_space) == "cnn":
@@ -76,6 +97,8 @@ def policy_spec(train: TrainConfig, observation_space: spaces.Space) -> tuple[An
     if n_critics != 2:
         kwargs["n_critics"] = n_critics
     if method_default(train.method, "train.critic_layer_norm", train.critic_layer_norm):
+        if train.critic_dropout > 0:
+            kwargs["critic_dropout"] = train.critic_dropout
         return (LayerNormMultiInputPolicy if is_dict else LayerNormSACPolicy), kwargs
     return ("MultiInputPolicy" if is_dict else "MlpPolicy"), kwargs
 
