@@ -46,6 +46,9 @@ WINS_NEEDED = 7
 #: its level is adopted whatever the rule says (a level that breaks the budget cannot be chosen).
 STAGES: list[tuple[str, dict[str, Any], bool]] = [
     ("n_critics=2", {"n_critics": 2}, True),
+    # added after stage 1 ran (2 critics cost a median 0.81 of the 10-critic returns), before
+    # its own run: DroQ's regularised pair of critics
+    ("critic_dropout=0.01", {"critic_dropout": 0.01}, False),
     ("target_entropy_scale=0.5", {"target_entropy_scale": 0.5}, False),
     ("ent_reset", {"ent_reset": True}, False),
     ("bootstrap_entropy=false", {"bootstrap_entropy": False}, False),
