@@ -9,6 +9,7 @@ import subprocess
 import sys
 import warnings
 from pathlib import Path
+from typing import Any
 
 import pytest
 import torch
@@ -113,3 +114,119 @@ def test_an_export_made_before_the_record_imports_and_exports_without_it(
     export(exp, tmp_path / "b", tmp_path / "again")
     entry = json.loads((tmp_path / "again" / "runs.json").read_text())["runs"]["lgcp-seed0.csv"]
     assert "machines" not in entry and entry["run"] == exp.runs()[0].name
+
+
+# -- an unfinished run carried to another machine (--export-checkpoints, --import) ----------------
+
+def _interrupt(exp: Any, out: Path, at: int) -> None:
+    """Run every run of ``exp`` into ``out/runs`` as a sweep's worker would, and stop each after
+    episode ``at`` (Ctrl-C, the deadline's SIGINT or SIGTERM: a checkpoint, ``interrupted``)."""
+    from hbrl.rundir import RunDir
+    from hbrl.sweep import _spec_record
+
+    for s in exp.runs():
+        rd = RunDir(out / "runs" / s.name)
+        rd.path.mkdir(parents=True, exist_ok=True)
+        rd.write_spec(_spec_record(exp, s))
+        with pytest.raises(TrainInterrupted):
+            train(s.config.override({"train": {"torch_threads": 1}}), rd.path, seed=s.seed,
+                  on_episode=Stop(at))
+
+
+@pytest.mark.slow
+def test_an_interrupted_run_finishes_on_another_machine_from_an_export(tmp_path: Path) -> None:
+    """A SAC run stopped after 3 of its 5 episodes on this machine is exported with its
+    checkpoint, imported into a fresh folder as if on another machine (the export's record says
+    the run ran on another CPU), resumed there by the sweep and finished: episodes 1 to 5 once
+    each, the run's record lists both machines, and the sweep warns that the run continued on
+    another machine. A later export carries the finished run, not its checkpoint."""
+    from hbrl.io import read_metrics
+    from hbrl.sweep import export, load_experiment
+
+    f = tmp_path / "e.toml"
+    f.write_text('name = "e"\npreset = "small"\nmethods = ["sac"]\nseeds = 1\nepisodes = 5\n'
+                 "[base]\nenv = { T = 25 }\ntrain = { checkpoint_every = 1, learning_starts = 10,"
+                 " hidden = [32, 32], batch_size = 32 }\n")
+    exp = load_experiment(f)
+    (spec,) = exp.runs()
+    _interrupt(exp, tmp_path / "a", 3)
+    plain = export(exp, tmp_path / "a", tmp_path / "plain")
+    assert [p.name for p in plain] == ["runs.json"]  # a plain export: metrics only, none yet
+    assert "checkpoints" not in json.loads((tmp_path / "plain" / "runs.json").read_text())
+    dest = tmp_path / "export"
+    export(exp, tmp_path / "a", dest, checkpoints=True)
+    body = json.loads((dest / "runs.json").read_text())
+    here = machine_info()
+    assert body["runs"] == {}
+    assert body["checkpoints"] == {"checkpoints/sac-seed0": {
+        "run": spec.name, "method": "sac", "seed": 0, "overrides": {}, "episodes": 3,
+        "machines": [here]}}
+    carried = dest / "checkpoints" / "sac-seed0"
+    assert sorted(str(p.relative_to(carried)) for p in carried.rglob("*") if p.is_file()) == [
+        "checkpoints/step000000075.pt", "checkpoints/step000000075.replay.npz", "config.toml",
+        "eval.csv", "metrics.csv", "run.json"]
+    before = read_metrics(carried / "metrics.csv")  # episodes 1 to 3, their wall times too
+    assert [x["episode"] for x in before] == [1, 2, 3]
+    elsewhere = {**here, "cpu": "AMD EPYC 7B13", "torch_cpu": "AVX2"}
+    record = json.loads((carried / "run.json").read_text())
+    (carried / "run.json").write_text(json.dumps({**record, "machines": [elsewhere]}))
+
+    b = tmp_path / "b"  # a fresh checkout elsewhere: no runs
+    r = subprocess.run([sys.executable, "-m", "hbrl.cli", "sweep", str(f), "--out", str(b),
+                        "--import", str(dest), "--export", str(dest), "--no-report",
+                        "--eval-episodes", "0", "--reference-episodes", "0"],
+                       capture_output=True, text=True, timeout=900,
+                       env={**os.environ, "COLUMNS": "200"})
+    assert r.returncode == 0, r.stderr
+    assert "imported 0 finished runs" in r.stdout and "1 unfinished runs" in r.stdout, r.stdout
+    warned = [x for x in r.stderr.splitlines() if x.startswith("warning:")]
+    assert len(warned) == 1 and "resumed on another machine" in warned[0], r.stderr
+    run = b / "runs" / spec.name
+    after = read_metrics(run / "metrics.csv")
+    assert [x["episode"] for x in after] == [1, 2, 3, 4, 5]
+    # continued from the checkpoint: the first three episodes were not run again (wall times)
+    assert json.dumps(after[:3]) == json.dumps(before)
+    info = json.loads((run / "run.json").read_text())
+    assert info["status"] == "complete" and info["machines"] == [elsewhere, here]
+    body = json.loads((dest / "runs.json").read_text())
+    assert "checkpoints" not in body and not (dest / "checkpoints").exists()
+    assert body["runs"]["sac-seed0.csv"]["machines"] == [elsewhere, here]
+    assert (dest / "sac-seed0.csv").read_bytes() == (run / "metrics.csv").read_bytes()
+
+
+@pytest.mark.slow
+def test_carried_checkpoints_only_move_forward(tmp_path: Path) -> None:
+    """An export keeps the furthest checkpoint of a run it carries, and an import replaces a
+    run here only with a checkpoint further along; a checkpoint of another config under the
+    run's name is refused, naming the file, before anything is written."""
+    from hbrl.io import read_metrics
+    from hbrl.sweep import export, import_checkpoints, load_experiment
+
+    f = tmp_path / "e.toml"
+    f.write_text('name = "e"\npreset = "small"\nmethods = ["lgcp"]\nseeds = 1\nepisodes = 6\n'
+                 "[base]\nenv = { T = 20 }\ntrain = { checkpoint_every = 1 }\n")
+    exp = load_experiment(f)
+    (spec,) = exp.runs()
+    _interrupt(exp, tmp_path / "far", 4)
+    _interrupt(exp, tmp_path / "near", 2)
+    dest = tmp_path / "export"
+    export(exp, tmp_path / "far", dest, checkpoints=True)
+    export(exp, tmp_path / "near", dest, checkpoints=True)  # behind: the export keeps 4
+    entry = json.loads((dest / "runs.json").read_text())["checkpoints"]["checkpoints/lgcp-seed0"]
+    assert entry["episodes"] == 4
+    assert len(read_metrics(dest / "checkpoints" / "lgcp-seed0" / "metrics.csv")) == 4
+    assert import_checkpoints(exp, tmp_path / "far", dest) == 0  # as far here: left alone
+    assert import_checkpoints(exp, tmp_path / "near", dest) == 1  # behind here: replaced
+    near = tmp_path / "near" / "runs" / spec.name
+    assert json.loads((near / "checkpoints" / "lgcp.json").read_text())["episodes_done"] == 4
+    assert json.loads((near / "run.json").read_text())["status"] == "interrupted"
+    assert import_checkpoints(exp, tmp_path / "fresh", dest) == 1
+    # the config of another run under this run's name: refused, nothing written
+    cfg = dest / "checkpoints" / "lgcp-seed0" / "config.toml"
+    cfg.write_text(cfg.read_text().replace("T = 20", "T = 30"))
+    from hbrl.io import OutputError
+
+    with pytest.raises(OutputError, match=r"lgcp-seed0/config\.toml: not the config of run "
+                                          rf"{spec.name} \(differs in env\.T\)"):
+        import_checkpoints(exp, tmp_path / "other", dest)
+    assert not (tmp_path / "other" / "runs" / spec.name / "run.json").exists()
