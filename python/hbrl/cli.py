@@ -558,6 +558,10 @@ def sweep(
     export_dir: Annotated[Path | None, typer.Option(
         "--export", help="Copy each finished run's metrics CSV (readable names), summary.csv, "
         "paired.csv and the report's figures to this folder.")] = None,
+    export_checkpoints: Annotated[bool, typer.Option(
+        "--export-checkpoints", help="With --export: also carry each unfinished run's last "
+        "complete checkpoint (weights, optimizers, replay), so that --import on another machine "
+        "resumes it instead of starting it again (a few MB per run at paper scale).")] = False,
     import_dir: Annotated[Path | None, typer.Option(
         "--import", help="First recreate the runs that this export folder (from --export) holds "
         "as finished runs, matched by config, method and seed, so they are not run again (to "
@@ -581,7 +585,7 @@ def sweep(
             methods=tuple(m.strip() for m in methods.split(",") if m.strip()) if methods else None,
             baselines=tuple(baselines or ()), metrics=tuple(metrics or ("final_reward",)),
             eval_episodes=eval_episodes, no_run=no_run, dry_run=dry_run, export=export_dir,
-            import_from=import_dir, deadline=deadline,
+            export_checkpoints=export_checkpoints, import_from=import_dir, deadline=deadline,
             align=align, reference_episodes=reference_episodes), out, _sweep_progress)
         if counts.get("failed"):
             raise typer.Exit(1)

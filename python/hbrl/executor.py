@@ -46,7 +46,7 @@ from typing import Any
 from hbrl import interrupts
 from hbrl.rundir import RunDir
 
-__all__ = ["Claim", "claim_run", "run_local"]
+__all__ = ["Claim", "claim_run", "relay_warnings", "run_local"]
 
 CLAIM_FILE = ".claim"
 INTERRUPT_GRACE_S = 120.0  #: how long Ctrl-C waits for workers to checkpoint
@@ -138,6 +138,18 @@ def _start(proc: Any) -> None:
         proc.start()
     finally:
         signal.pthread_sigmask(signal.SIG_SETMASK, old)
+
+
+def relay_warnings(result: dict[str, Any]) -> None:
+    """Show here the warnings a run gave in its worker (``result["warnings"]``: a resume on
+    another machine, a skipped checkpoint), each as a `UserWarning` whatever the filters here
+    would make of it: they are the run's report, not this process's."""
+    import warnings
+
+    for text in result.pop("warnings", None) or []:
+        with warnings.catch_warnings():
+            warnings.simplefilter("always", UserWarning)
+            warnings.warn(text, UserWarning, stacklevel=2)
 
 
 def _killed(name: str, exitcode: int | None, run_dir: Path) -> dict[str, Any]:
@@ -253,6 +265,7 @@ def _collect(running: dict[Any, tuple[Any, Any, Connection, Path]], held: dict[s
         claim = held.pop(spec.name, None)
         if claim is not None:
             claim.release()
+        relay_warnings(result)
         on_done(result)
 
 

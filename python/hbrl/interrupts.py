@@ -9,7 +9,9 @@ SIGTERM before it kills a job at its time limit, ``kill <pid>``.
 
 `take_sigterm` makes SIGTERM raise `KeyboardInterrupt` in the main thread, as Python's own
 handler does for SIGINT, and remembers it, so `exit_code` can tell the two apart. The sweep's
-executor forwards a SIGTERM to its workers (`hbrl.executor`), which take both signals once.
+executor forwards a SIGTERM to its workers (`hbrl.executor`), which take both signals once; on
+Ray the sweep cancels its tasks (a `KeyboardInterrupt` in each) and a task takes SIGTERM sent to
+its worker directly once as well (`stop_once`).
 """
 
 from __future__ import annotations
@@ -21,7 +23,7 @@ import threading
 from collections.abc import Callable, Iterator
 from types import FrameType
 
-__all__ = ["exit_code", "forward_sigterm", "take_once_in_worker", "take_sigterm"]
+__all__ = ["exit_code", "forward_sigterm", "stop_once", "take_once_in_worker", "take_sigterm"]
 
 _last: dict[str, int] = {}  #: ``"signal"``: the last stop signal a handler here took
 
@@ -83,6 +85,24 @@ def take_once_in_worker() -> None:
 
     signal.signal(signal.SIGINT, once)
     signal.signal(signal.SIGTERM, once)
+
+
+@contextlib.contextmanager
+def stop_once() -> Iterator[None]:
+    """While inside: `take_once_in_worker`'s handlers (the first SIGINT or SIGTERM raises
+    `KeyboardInterrupt`, later ones are ignored); the handlers before come back on the way out.
+    For a run in a process that outlives it (a Ray worker). Outside the main thread nothing
+    changes."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    old = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
+    take_once_in_worker()
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, old[0])
+        signal.signal(signal.SIGTERM, old[1])
 
 
 def exit_code() -> int:

@@ -55,6 +55,7 @@ class SweepOptions:
     no_run: bool = False
     dry_run: bool = False
     export: Path | None = None
+    export_checkpoints: bool = False
     import_from: Path | None = None
     deadline: str | None = None
     align: str = "total"
@@ -88,6 +89,8 @@ def run(opts: SweepOptions, console: Console, progress: Progress = _no_progress
     metrics, baselines = list(opts.metrics) or ["final_reward"], list(opts.baselines)
     sw.check_comparisons(exp, baselines, metrics, opts.align)
     stop_by = sw.parse_deadline(opts.deadline) if opts.deadline is not None else None
+    if opts.export_checkpoints and opts.export is None:
+        raise ConfigError("--export-checkpoints: goes with --export DIR")
     if stop_by is not None and (opts.ray or opts.ray_address):
         raise ConfigError("--deadline: works with the local executor only (not with --ray)")
     specs = exp.runs()
@@ -96,7 +99,9 @@ def run(opts: SweepOptions, console: Console, progress: Progress = _no_progress
         return {}
     if opts.import_from is not None:
         n = sw.import_exported(exp, folder, opts.import_from)
-        console.print(f"imported {n} finished runs from {opts.import_from}")
+        k = sw.import_checkpoints(exp, folder, opts.import_from)
+        console.print(f"imported {n} finished runs from {opts.import_from}"
+                      + (f" and {k} unfinished runs (their checkpoints: they resume)" if k else ""))
     if not opts.no_run:
         from hbrl.resources import check_sweep
 
@@ -140,7 +145,8 @@ def run(opts: SweepOptions, console: Console, progress: Progress = _no_progress
                  baseline=next((b for b in baselines if b in exp.methods and len(exp.grid) == 0),
                                None))
     if opts.export is not None:
-        files = sw.export(exp, folder, opts.export, paired=bool(pairs), report=opts.report)
+        files = sw.export(exp, folder, opts.export, paired=bool(pairs), report=opts.report,
+                          checkpoints=opts.export_checkpoints)
         console.print(f"exported {len(files)} files to {opts.export}")
     return counts
 
