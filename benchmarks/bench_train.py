@@ -92,6 +92,8 @@ BUDGET_LEARNERS: dict[str, tuple[str, dict[str, Any]]] = {
     "hbrl_plus, 10 LayerNorm critics (second release)": (
         "hbrl_plus", {"n_critics": 10, "critic_layer_norm": True}),
     "hbrl_plus, 2 LayerNorm critics": ("hbrl_plus", {"n_critics": 2, "critic_layer_norm": True}),
+    "hbrl_plus, 2 LayerNorm critics, dropout 0.01": (
+        "hbrl_plus", {"n_critics": 2, "critic_layer_norm": True, "critic_dropout": 0.01}),
     "sac_plus, 2 LayerNorm critics": ("sac_plus", {"n_critics": 2, "critic_layer_norm": True}),
 }
 
