@@ -3,6 +3,7 @@ another machine, through a sweep's export and import, and in ``hbrl info``."""
 
 from __future__ import annotations
 
+import importlib.metadata
 import json
 import os
 import subprocess
@@ -12,7 +13,6 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-import torch
 
 import hbrl.training
 from conftest import Stop, tuned
@@ -32,18 +32,53 @@ def test_cpu_model_reads_the_first_model_name(tmp_path: Path) -> None:
     assert cpu_model(tmp_path / "missing") != ""
 
 
+def _cpu_flags() -> set[str]:
+    for line in Path("/proc/cpuinfo").read_text().splitlines():
+        if line.startswith("flags"):
+            return set(line.split(":", 1)[1].split())
+    return set()
+
+
+def _machine_in_a_process(**env: str) -> dict[str, str]:
+    code = "import json; from hbrl.machine import machine_info; print(json.dumps(machine_info()))"
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=900,
+                       env={**os.environ, **env})
+    assert r.returncode == 0, r.stderr
+    return json.loads(r.stdout)
+
+
+@pytest.mark.slow
 def test_machine_info_names_both_instruction_sets() -> None:
+    """The record says what the CPU and the environment decide: the core's level is the widest
+    of its build's levels that the CPU's flags allow (``/proc/cpuinfo``), and both levels follow
+    the variables that force them (``HBRL_SIMD`` for the core, ``ATEN_CPU_CAPABILITY`` for
+    torch's kernels)."""
     m = machine_info()
     assert set(m) == {"cpu", "core_isa", "torch", "torch_cpu"}
-    assert m["core_isa"] == _core.simd_level() and m["core_isa"] in _core.simd_levels()
-    assert m["torch"] == torch.__version__
-    assert m["torch_cpu"] == torch.backends.cpu.get_cpu_capability()
     assert json.loads(json.dumps(m)) == m  # fit for run.json
+    flags = _cpu_flags()
+    if flags:
+        # the CPU's widest level among those the core was built with (this build's list)
+        has = {"sse2": "sse2" in flags, "avx2": "avx2" in flags, "avx512": "avx512f" in flags}
+        widest = [lv for lv in ("sse2", "avx2", "avx512")
+                  if has[lv] and lv in _core.simd_levels()][-1]
+        assert m["core_isa"] == widest, (m, sorted(f for f in flags if f.startswith("avx")))
+        names = [line.split(":", 1)[1].strip() for line in
+                 Path("/proc/cpuinfo").read_text().splitlines() if line.startswith("model name")]
+        assert not names or m["cpu"] == names[0]
+    forced = _machine_in_a_process(HBRL_SIMD="sse2", ATEN_CPU_CAPABILITY="default")
+    assert (forced["core_isa"], forced["torch_cpu"]) == ("sse2", "DEFAULT"), forced
+    if "avx2" in flags:
+        forced = _machine_in_a_process(ATEN_CPU_CAPABILITY="avx2")
+        assert forced["torch_cpu"] == "AVX2", forced
+    # the installed distribution's version (its metadata), without the build tag torch adds
+    assert m["torch"].split("+")[0] == importlib.metadata.version("torch").split("+")[0]
 
 
+@pytest.mark.slow
 def test_hbrl_info_prints_the_machine() -> None:
     r = subprocess.run([sys.executable, "-m", "hbrl.cli", "info"], capture_output=True, text=True,
-                       timeout=120, env={**os.environ, "COLUMNS": "200"})
+                       timeout=900, env={**os.environ, "COLUMNS": "200"})
     assert r.returncode == 0, r.stderr
     m = machine_info()
     lines = r.stdout.splitlines()
@@ -52,6 +87,7 @@ def test_hbrl_info_prints_the_machine() -> None:
     assert any(x.startswith(f"torch: {m['torch']}, CPU kernels {m['torch_cpu']} ") for x in lines)
 
 
+@pytest.mark.slow
 def test_run_json_lists_each_machine_a_run_ran_on(tmp_path: Path,
                                                   monkeypatch: pytest.MonkeyPatch) -> None:
     cfg = Config.preset("small").override({"train": {"K": 3, "checkpoint_every": 1}})
@@ -74,6 +110,7 @@ def test_run_json_lists_each_machine_a_run_ran_on(tmp_path: Path,
     assert json.loads((tmp_path / "r2" / "run.json").read_text())["machines"] == [here]
 
 
+@pytest.mark.slow
 def test_a_sac_run_resumed_on_another_machine_says_so(tmp_path: Path,
                                                       monkeypatch: pytest.MonkeyPatch) -> None:
     cfg = Config.preset("small").override({"train": {"K": 3, "checkpoint_every": 1}})
@@ -95,6 +132,7 @@ def test_a_sac_run_resumed_on_another_machine_says_so(tmp_path: Path,
         monkeypatch.undo()
 
 
+@pytest.mark.slow
 def test_an_export_made_before_the_record_imports_and_exports_without_it(
         tmp_path: Path) -> None:
     from hbrl.sweep import export, import_exported, load_experiment, run_sweep

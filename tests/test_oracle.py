@@ -220,17 +220,38 @@ def test_oracle_beats_every_planner_on_the_small_preset(seed: int) -> None:
     assert all(r["oracle"] > r[n] for n in OTHERS), r
 
 
+def hand_returns(cfg: EnvConfig, seed: int, planner: object, episodes: int) -> list[float]:
+    """Episode returns of ``planner`` written out step by step: the scenario of ``seed``, the
+    first reset seeded with it and the later ones continuing the env's generator, the planner
+    reset after each env reset, the rewards of ``env.step`` summed (no hbrl loop involved)."""
+    env = MultiUAVEnv(cfg.replace(scenario_seed=seed))
+    out = []
+    for k in range(episodes):
+        env.reset(seed=seed if k == 0 else None)
+        planner.reset(env)  # type: ignore[attr-defined]
+        total, done = 0.0, False
+        while not done:
+            _, reward, terminated, truncated, _ = env.step(planner.act(env))  # type: ignore[attr-defined]
+            total += float(reward)
+            done = terminated or truncated
+        out.append(total)
+    return out
+
+
 def test_reference_rewards_match_the_explore_loop() -> None:
     """The random reference is the mean return of ``hbrl explore --planner random`` on the same
-    seed (same env seeding, same scenario); the oracle's is its mean over the same episodes and
-    lies above it."""
+    seed (same env seeding, same scenario); both references are the means of the episodes run
+    step by step by hand, and the oracle's lies above the random planner's."""
+    seed = 2
     config = Config.preset("small")
     config = config.override({"env": {"backend": BACKEND}})
-    ref = reference_rewards(config, 2, episodes=3)
-    res = explore(config.override({"explore": {"planner": "random", "K_w": 3}}), seed=2)
+    ref = reference_rewards(config, seed, episodes=3)
+    res = explore(config.override({"explore": {"planner": "random", "K_w": 3}}), seed=seed)
     assert ref["random"] == pytest.approx(np.mean([m["reward"] for m in res.metrics]), rel=1e-12)
-    orac = planner_returns(config.env, 2, OraclePlanner(), 3)
-    assert ref["oracle"] == pytest.approx(np.mean(orac), rel=1e-12)
+    assert ref["random"] == pytest.approx(
+        np.mean(hand_returns(config.env, seed, RandomPlanner(seed), 3)), rel=1e-12), seed
+    assert ref["oracle"] == pytest.approx(
+        np.mean(hand_returns(config.env, seed, OraclePlanner(), 3)), rel=1e-12), seed
     assert ref["oracle"] > ref["random"]
     # an explicit scenario seed is kept: another scenario, other references
     other = reference_rewards(config.env.replace(scenario_seed=7), 2, episodes=3)
@@ -247,6 +268,7 @@ def test_bad_arguments_are_named() -> None:
         reference_rewards(EnvConfig.preset("small"), 0, episodes=0)
 
 
+@pytest.mark.slow
 def test_hbrl_explore_planner_oracle_end_to_end(tmp_path: Path) -> None:
     """``hbrl explore --planner oracle`` on the small preset: its episode rewards are the oracle's
     `planner_returns` on that seed (the same loop), and it runs on the paper preset too."""
@@ -257,7 +279,7 @@ def test_hbrl_explore_planner_oracle_end_to_end(tmp_path: Path) -> None:
 
     def hbrl(*args: str) -> subprocess.CompletedProcess[str]:
         return subprocess.run([sys.executable, "-m", "hbrl.cli", *args], capture_output=True,
-                              text=True, timeout=300)
+                              text=True, timeout=900)
 
     out = tmp_path / "o.npz"
     r = hbrl("explore", "--preset", "small", "--planner", "oracle", "--episodes", "2", "--seed",

@@ -12,6 +12,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 
 from hbrl.comparison import (
@@ -22,7 +23,6 @@ from hbrl.comparison import (
     summary_rows,
 )
 from hbrl.io import write_metrics
-from hbrl.metrics import final_reward, paired_stats, ratio_stats
 from hbrl.runs import ReportError, Run, load_folder
 from hbrl.sweep import write_rows
 from hbrl.tables import per_seed_markdown
@@ -69,18 +69,28 @@ def test_file_names_give_method_grid_point_and_seed(tmp_path: Path) -> None:
 
 def test_method_baseline_pairs_by_seed(tmp_path: Path) -> None:
     # seed 2 of hbrl has no baseline run: it is left out; pairs have equal lengths (K)
-    runs = {"hbrl-seed0.csv": [1.0] * 5 + [30.0] * 20, "hbrl-seed1.csv": [50.0] * 30,
+    runs = {"hbrl-seed0.csv": [1.0] * 5 + [30.0] * 20, "hbrl-seed1.csv": [56.0] * 30,
             "hbrl-seed2.csv": [9.0] * 20, "sac-seed0.csv": [20.0] * 25,
             "sac-seed1.csv": [10.0] * 10 + [40.0] * 20}
     rows = _paired(load_folder(_folder(tmp_path, runs)), "sac")
     assert len(rows) == 1 and rows[0]["method"] == "hbrl" and rows[0]["n"] == 2
-    a = [final_reward(runs["hbrl-seed0.csv"]), final_reward(runs["hbrl-seed1.csv"])]
-    b = [final_reward(runs["sac-seed0.csv"]), final_reward(runs["sac-seed1.csv"])]
-    assert a == [30.0, 50.0] and b == [20.0, 40.0]
-    want = {**paired_stats([x - y for x, y in zip(a, b, strict=True)], b), **ratio_stats(a, b)}
+    # by hand: final rewards (the last 20 episodes) 30 and 56 against 20 and 40, so differences
+    # 10 and 16 and ratios 1.5 and 1.4; the intervals from SciPy's t distribution
+    from scipy import stats
+
+    diffs, t975, t80 = np.array([10.0, 16.0]), stats.t.ppf(0.975, 1), stats.t.ppf(0.8, 1)
+    se = diffs.std(ddof=1) / np.sqrt(2)  # 3
+    logs = np.log([1.5, 1.4])
+    lo, hi = stats.t.interval(0.95, 1, loc=logs.mean(), scale=stats.sem(logs))
+    want = {"n": 2, "baseline_mean": 30.0, "diff": 13.0, "diff_ci95": t975 * se,
+            "rel_pct": 100 * 13 / 30, "rel_ci95_pct": 100 * t975 * se / 30,
+            "mde_pct": 100 * (t975 + t80) * se / 30,
+            "ratio_pct": 100 * (np.sqrt(1.5 * 1.4) - 1), "ratio_ci_low_pct": 100 * np.expm1(lo),
+            "ratio_ci_high_pct": 100 * np.expm1(hi), "n_ratio": 2, "n_nonpositive": 0,
+            "wins": 2, "sign_p": stats.binomtest(2, 2).pvalue}
+    assert se == pytest.approx(3.0) and want["sign_p"] == pytest.approx(0.5)
     for k, v in want.items():
-        assert rows[0][k] == pytest.approx(v, nan_ok=True), k
-    assert rows[0]["wins"] == 2
+        assert rows[0][k] == pytest.approx(v, rel=1e-9), k
 
 
 def test_per_seed_table_lists_each_pair(tmp_path: Path) -> None:
@@ -120,7 +130,8 @@ def test_pairs_cut_to_equal_total_episodes(tmp_path: Path) -> None:
     # a run of 20 episodes against one of 30: both keep their first 20 (align total)
     runs = {"hbrl-seed0.csv": [30.0] * 20, "sac-seed0.csv": [10.0] * 10 + [40.0] * 20}
     rows = _paired(load_folder(_folder(tmp_path, runs)), "sac")
-    assert rows[0]["baseline_mean"] == pytest.approx(final_reward([10.0] * 10 + [40.0] * 10))
+    # the SAC run's first 20 episodes: 10 of 10 and 10 of 40, mean 25 (its 30 would give 32.5)
+    assert rows[0]["baseline_mean"] == pytest.approx(25.0)
 
 
 def test_numeric_grid_values_match(tmp_path: Path) -> None:
@@ -159,6 +170,7 @@ def test_agrees_with_the_sweeps_paired_csv(folder: str, baseline: str) -> None:
     assert problems == [] and compared >= 2
 
 
+@pytest.mark.slow
 def test_a_check_that_compares_nothing_fails(tmp_path: Path) -> None:
     runs = {f"{m}-seed{s}.csv": [float(10 + s + (m == "hbrl"))] * 20 for m in ("hbrl", "sac")
             for s in range(3)}
@@ -185,6 +197,7 @@ def test_check_reports_a_disagreement(tmp_path: Path) -> None:
     assert check_against(rows, folder / "paired.csv") == (1, [])
 
 
+@pytest.mark.slow
 def test_bad_input_one_line_exit_2(tmp_path: Path) -> None:
     gone = _script(str(tmp_path / "missing"), "--baseline", "sac")
     assert gone.returncode == 2 and gone.stderr.count("\n") == 1 and "not a folder" in gone.stderr

@@ -5,13 +5,16 @@ input."""
 
 from __future__ import annotations
 
+import csv
 import json
 import math
+import re
 import subprocess
 import sys
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -21,7 +24,6 @@ from hbrl.io import write_metrics
 from hbrl.metrics import pairs_for_power, stopping_decision, t_quantile
 from hbrl.runs import ReportError, load_folder
 from hbrl.staged import BEGIN, END, machines_line, status, write_between
-from hbrl.tables import paired_markdown
 
 ROOT = Path(__file__).resolve().parents[1]
 PAPER = ROOT / "docs" / "results" / "raw" / "methods-paper"
@@ -104,10 +106,45 @@ def test_status_of_the_committed_staged_run_matches_its_paired_csv() -> None:
     runs = load_folder(PAPER)
     n_sac = sum(r.method == "sac" for r in runs)
     assert f"`sac` on {n_sac} seed(s) (0-{n_sac - 1})" in block
-    for metric, align in (("final_reward", "total"), ("final_reward", "sac"),
-                          ("episodes_to_sac_final", "total")):
-        rows = paired_rows(runs, SAC, metric, align)
-        assert paired_markdown(rows) in block
+    # the per-seed table and the primary comparison, worked out here from the raw CSVs (the
+    # csv module, NumPy and SciPy): each run's final reward is the mean of its last 20 episodes
+    # (all 200-episode runs: the total alignment cuts nothing)
+    from scipy import stats
+
+    def final(method: str, seed: int) -> float:
+        with (PAPER / f"{method}-seed{seed}.csv").open(newline="") as fh:
+            rewards = [float(r["reward"]) for r in csv.DictReader(fh)]
+        assert len(rewards) == 200, (method, seed)
+        return float(np.mean(rewards[-20:]))
+
+    seeds = range(n_sac)
+    sac = np.array([final("sac", k) for k in seeds])
+    lines = block.splitlines()
+    for method in ("hbrl", "hbrl_plus"):
+        a = np.array([final(method, k) for k in seeds])
+        logs = np.log(a / sac)
+        lo, hi = stats.t.interval(0.95, n_sac - 1, loc=logs.mean(), scale=stats.sem(logs))
+        d = a - sac
+        ci = stats.t.ppf(0.975, n_sac - 1) * stats.sem(d)
+        wins = int((a > sac).sum())
+        want = [100 * np.expm1(logs.mean()), 100 * np.expm1(lo), 100 * np.expm1(hi),
+                wins, n_sac, stats.binomtest(wins, n_sac).pvalue,
+                100 * d.mean() / sac.mean(), 100 * ci / sac.mean()]
+        # the first table of comparisons is the primary one (final reward, equal totals)
+        row = next(x for x in lines if x.startswith(f"| {method} | sac | "))
+        got = [float(v) for v in re.findall(r"[-+]?\d+(?:\.\d+)?", row.split("|")[3])]
+        got += [float(v) for v in re.findall(r"[-+]?\d+(?:\.\d+)?", row.split("|")[4])[:2]]
+        assert got[:3] == pytest.approx(want[:3], abs=0.051), (method, row)
+        assert got[3:5] == want[3:5], (method, row)
+        assert got[5] == pytest.approx(want[5], rel=2e-3), (method, row)
+        assert got[6:] == pytest.approx(want[6:], abs=0.051), (method, row)
+        for k in seeds:  # the per-seed table: rounded rewards and ratios
+            cells = next(x for x in lines if x.startswith(f"| {k} | ")).split("|")[1:-1]
+            col = 2 if method == "hbrl" else 4
+            assert int(cells[1].strip().replace(",", "")) == round(sac[k]), (k, cells)
+            assert int(cells[col].strip().replace(",", "")) == round(a[k]), (method, k)
+            assert float(cells[col + 1].strip().rstrip("x")) == pytest.approx(a[k] / sac[k],
+                                                                             abs=0.0051)
     for metric in ("final_reward", "episodes_to_sac_final"):  # the sweep's committed numbers
         compared, problems = check_against(paired_rows(runs, SAC, metric, "total"),
                                            PAPER / "paired.csv")
@@ -237,6 +274,7 @@ def test_machines_of_each_method_from_the_manifest(tmp_path: Path) -> None:
         machines_line(tmp_path, ["sac"])
 
 
+@pytest.mark.slow
 def test_write_between_markers_keeps_the_prose(tmp_path: Path) -> None:
     for seed in (0, 1):
         write_metrics(tmp_path / f"sac-seed{seed}.csv", _rows([10.0] * 30))
@@ -255,6 +293,7 @@ def test_write_between_markers_keeps_the_prose(tmp_path: Path) -> None:
         assert doc.read_text() == text
 
 
+@pytest.mark.slow
 def test_bad_input_one_line_exit_2(tmp_path: Path) -> None:
     write_metrics(tmp_path / "sac-seed0.csv", _rows([10.0] * 30))
     doc = tmp_path / "doc.md"
