@@ -29,7 +29,7 @@ one training will use.
 `load` reads the archive through `hbrl.filecheck.read_npz` (the zip directory and every array's
 header checked against the stored sizes before anything is allocated), then checks keys, shapes,
 dtypes, finiteness and compatibility with a config (the observation mode and its width
-included), and raises `BufferError` naming the file and what is wrong.
+included), and raises `BufferFileError` naming the file and what is wrong.
 """
 
 from __future__ import annotations
@@ -43,12 +43,13 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from hbrl.config import Config, ConfigError
-from hbrl.filecheck import FileCheckError, read_npz
+from hbrl.config import Config
+from hbrl.errors import BufferFileError, ConfigError, FileCheckError
+from hbrl.filecheck import read_npz
 from hbrl.io import atomic_write
 from hbrl.observation import flat_width
 
-__all__ = ["KEYS", "SCHEMA_VERSION", "BufferError", "WarmStartBuffer", "load", "save"]
+__all__ = ["KEYS", "SCHEMA_VERSION", "BufferError", "BufferFileError", "WarmStartBuffer", "load", "save"]
 
 SCHEMA_VERSION = 1
 KEYS = ("obs", "actions", "rewards", "next_obs", "dones", "belief_u", "belief_var",
@@ -56,8 +57,8 @@ KEYS = ("obs", "actions", "rewards", "next_obs", "dones", "belief_u", "belief_va
         "hbrl_version")
 
 
-class BufferError(FileCheckError):
-    """A buffer file that cannot be used; the message names the file and the problem."""
+#: The old name of `BufferFileError` (it shadowed Python's builtin ``BufferError``).
+BufferError = BufferFileError
 
 
 @dataclass
@@ -98,13 +99,13 @@ def save(path: str | Path, buf: WarmStartBuffer) -> Path:
     return atomic_write(path, data.getvalue())
 
 
-def _fail(path: Path, msg: str) -> BufferError:
-    return BufferError(f"{path}: {msg}")
+def _fail(path: Path, msg: str) -> BufferFileError:
+    return BufferFileError(f"{path}: {msg}")
 
 
 def load(path: str | Path, config: Config | None = None) -> WarmStartBuffer:
     """Read and validate a buffer file; with ``config``, also check that it fits that config
-    (fleet size, grid, state and action widths, subregions). Raises `BufferError`."""
+    (fleet size, grid, state and action widths, subregions). Raises `BufferFileError`."""
     p = Path(path)
     if not p.is_file():
         raise _fail(p, "buffer file not found")
@@ -118,7 +119,7 @@ def load(path: str | Path, config: Config | None = None) -> WarmStartBuffer:
     try:  # the zip directory and every header checked before an array is read
         raw: dict[str, Any] = read_npz(p, keys=KEYS)
     except FileCheckError as exc:
-        raise BufferError(str(exc)) from None
+        raise BufferFileError(str(exc)) from None
     missing = [k for k in KEYS if k not in raw]
     if missing:
         raise _fail(p, f"missing keys {missing} (not an hbrl buffer file?)")
@@ -181,7 +182,7 @@ def load(path: str | Path, config: Config | None = None) -> WarmStartBuffer:
 
 
 def check_compatible(path: Path, file_cfg: Config, config: Config) -> None:
-    """Raise `BufferError` when the buffer's env does not match the run's env where it matters."""
+    """Raise `BufferFileError` when the buffer's env does not match the run's env where it matters."""
     a, b = file_cfg.env, config.env
     if a.observation != b.observation:
         raise _fail(path, f"holds env.observation = {a.observation!r} observations, but the "

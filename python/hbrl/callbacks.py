@@ -17,11 +17,9 @@ import numpy as np
 import torch as th
 from stable_baselines3.common.callbacks import BaseCallback
 
+from hbrl.errors import TrainDiverged
+
 __all__ = ["EpisodeMetrics", "TrainDiverged", "Watchdog"]
-
-
-class TrainDiverged(RuntimeError):
-    """A non-finite loss, parameter or belief stopped training; the last good checkpoint stays."""
 
 
 class Watchdog:

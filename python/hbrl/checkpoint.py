@@ -38,8 +38,9 @@ import torch as th
 from numpy.typing import NDArray
 from stable_baselines3 import SAC
 
-from hbrl.filecheck import FileCheckError, check_zip, inspect_npz, read_npz, sha256_file
-from hbrl.io import OutputError, atomic_write
+from hbrl.errors import FileCheckError, OutputError
+from hbrl.filecheck import check_zip, inspect_npz, read_npz, sha256_file
+from hbrl.io import atomic_write
 
 __all__ = [
     "CHECKPOINT_FORMAT", "KEEP_CHECKPOINTS", "MODEL_FORMAT", "Checkpoint", "check_progress",

@@ -36,7 +36,14 @@ from rich.progress import (
 from rich.table import Table
 
 from hbrl import interrupts
-from hbrl.config import PRESETS, Config, ConfigError
+from hbrl.config import PRESETS, Config
+from hbrl.errors import (
+    INPUT_ERRORS,
+    ConfigError,
+    Interrupted,
+    TrainDiverged,
+    TrainInterrupted,
+)
 from hbrl.methods import METHODS
 
 app = typer.Typer(
@@ -54,41 +61,34 @@ out = Console()
 _state: dict[str, Any] = {"debug": False}
 
 
-class Interrupted(Exception):
-    """A command stopped by Ctrl-C after saving what was finished."""
+#: What the commands report as bad input (exit 2): the package's and the file system's errors.
+_BAD_INPUT: tuple[type[Exception], ...] = (
+    *INPUT_ERRORS, FileNotFoundError, FileExistsError, IsADirectoryError, NotADirectoryError,
+    PermissionError,
+)
 
 
 @contextlib.contextmanager
 def _errors() -> Iterator[None]:
     """Map failures to one stderr line and an exit code (2 bad input, 1 internal, 130 Ctrl-C,
-    143 SIGTERM)."""
-    from hbrl.buffer import BufferError
-    from hbrl.filecheck import FileCheckError
-    from hbrl.io import OutputError
-
+    143 SIGTERM): the one place where the commands' exceptions (`hbrl.errors`) become messages."""
     try:
         with warnings.catch_warnings():  # a warning is one line "warning: ..." on stderr
             warnings.showwarning = _warning_line
             yield
     except typer.Exit:
         raise
-    except (ConfigError, BufferError, FileCheckError, OutputError, FileNotFoundError, FileExistsError,
-            IsADirectoryError, NotADirectoryError, PermissionError) as exc:
+    except _BAD_INPUT as exc:
         if _state["debug"]:
             raise
         err.print(f"[bold red]error:[/] {escape(_one_line(exc))}", highlight=False, soft_wrap=True)
         raise typer.Exit(2) from None
-    except _input_errors() as exc:
-        if _state["debug"]:
-            raise
-        err.print(f"[bold red]error:[/] {escape(_one_line(exc))}", highlight=False, soft_wrap=True)
-        raise typer.Exit(2) from None
-    except _diverged_errors() as exc:  # a run that stopped on a non-finite value: exit 1
+    except TrainDiverged as exc:  # a run that stopped on a non-finite value: exit 1
         if _state["debug"]:
             raise
         err.print(f"[bold red]error:[/] {escape(_one_line(exc))}", highlight=False, soft_wrap=True)
         raise typer.Exit(1) from None
-    except _interrupt_errors() as exc:
+    except (KeyboardInterrupt, Interrupted, TrainInterrupted) as exc:
         msg = str(exc) or "interrupted"
         err.print(f"[yellow]{escape(msg)}[/]", highlight=False, soft_wrap=True)
         raise typer.Exit(interrupts.exit_code()) from None
@@ -111,31 +111,6 @@ def _warning_line(message: Warning | str, category: type[Warning], filename: str
     where = f" ({filename}:{lineno})" if _state["debug"] else ""
     err.print(f"[yellow]warning:[/] {escape(_one_line(Exception(message)))}{escape(where)}",
               highlight=False, soft_wrap=True)
-
-
-def _input_errors() -> tuple[type[BaseException], ...]:
-    """Bad-input exception types of the optional modules (import lazily, as they load torch)."""
-    found: list[type[BaseException]] = []
-    with contextlib.suppress(ImportError):
-        from hbrl.report import ReportError
-
-        found.append(ReportError)
-    return tuple(found)
-
-
-def _diverged_errors() -> tuple[type[BaseException], ...]:
-    """The training watchdog's exception, once training has been imported."""
-    if "hbrl.callbacks" in sys.modules:
-        return (sys.modules["hbrl.callbacks"].TrainDiverged,)
-    return ()
-
-
-def _interrupt_errors() -> tuple[type[BaseException], ...]:
-    """Ctrl-C and the exceptions that report one after saving progress."""
-    found: list[type[BaseException]] = [KeyboardInterrupt, Interrupted]
-    if "hbrl.training" in sys.modules:
-        found.append(sys.modules["hbrl.training"].TrainInterrupted)
-    return tuple(found)
 
 
 def _version(value: bool) -> None:

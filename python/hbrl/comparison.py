@@ -35,6 +35,7 @@ from typing import Any
 
 import numpy as np
 
+from hbrl.errors import ReportError
 from hbrl.metric_registry import (
     METRICS,
     SUMMARY,
@@ -54,7 +55,7 @@ from hbrl.metrics import (
     run_final_reward,
     score_aggregates,
 )
-from hbrl.runs import ReportError, Run
+from hbrl.runs import Run
 
 __all__ = ["STAT_KEYS", "Baseline", "Comparison", "RunIndex", "aggregate_rows", "canonical",
            "check_against", "compare", "comparison_rows", "cut", "group_rows", "pair_stats",

@@ -31,11 +31,9 @@ from typing import Any, ClassVar, Literal, TypeVar
 
 import numpy as np
 
+from hbrl.errors import ConfigError
+
 __all__ = ["PRESETS", "Config", "ConfigError", "EnvConfig", "ExploreConfig", "TrainConfig"]
-
-
-class ConfigError(ValueError):
-    """An invalid configuration value or file; the message names the field or file."""
 
 
 #: Accepted ranges (docs/model.md, "Accepted ranges"): lengths in metres, other real parameters.

@@ -21,7 +21,8 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
-from hbrl.config import ConfigError, EnvConfig
+from hbrl.config import EnvConfig
+from hbrl.errors import ConfigError
 from hbrl.filecheck import read_npy
 from hbrl.grid import Grid
 

@@ -36,7 +36,8 @@ from typing import Any
 import numpy as np
 import torch as th
 
-from hbrl.config import Config, ConfigError, EnvConfig
+from hbrl.config import Config, EnvConfig
+from hbrl.errors import ConfigError
 from hbrl.methods import get_method
 from hbrl.rundir import RunDir
 

@@ -21,11 +21,12 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from hbrl.errors import ReportError
 from hbrl.io import atomic_write
 from hbrl.methods import METHODS
 from hbrl.metrics import FINAL_WINDOW
 from hbrl.render import Snapshot
-from hbrl.runs import ReportError, Run, assign_labels, load_exported, load_run, load_runs, method_rank
+from hbrl.runs import Run, assign_labels, load_exported, load_run, load_runs, method_rank
 
 __all__ = ["EvalResult", "ReportError", "Run", "assign_labels", "evaluate_policies",
            "load_exported", "load_run", "load_runs", "method_rank", "reference_rewards"]

@@ -14,7 +14,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from hbrl.config import Config, ConfigError
+from hbrl.config import Config
+from hbrl.errors import ConfigError
 from hbrl.methods import AUTO_FIELDS, METHODS
 
 __all__ = ["Experiment", "RunSpec", "check_baseline", "load_experiment", "parse_override",

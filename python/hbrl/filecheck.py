@@ -46,6 +46,8 @@ import numpy as np
 from numpy.lib import format as npy_format
 from numpy.typing import NDArray
 
+from hbrl.errors import FileCheckError
+
 __all__ = ["BOMB_BYTES", "BOMB_RATIO", "MAX_HEADER", "MAX_MEMBERS", "FileCheckError", "Member",
            "check_zip", "inspect_npz", "read_npy", "read_npz", "sha256_file"]
 
@@ -56,11 +58,6 @@ BOMB_RATIO = 100  #: an archive inflating more than this many times its size ...
 BOMB_BYTES = 256 * 2**20  #: ... to more than this is refused as a zip bomb
 _KINDS = "biufcSU"  #: booleans, integers, floats, complex numbers, bytes and text
 _CHUNK = 1 << 24
-
-
-class FileCheckError(ValueError):
-    """A file that fails its checks; the message (one line) names the file and the member,
-    line or column."""
 
 
 @dataclass(frozen=True)
@@ -261,7 +258,7 @@ def _data_end(fh: IO[bytes], info: zipfile.ZipInfo, where: str) -> int:
 
 
 def _check_memory(where: str, nbytes: int) -> None:
-    from hbrl.config import ConfigError
+    from hbrl.errors import ConfigError
     from hbrl.resources import format_bytes, memory_limit
 
     try:

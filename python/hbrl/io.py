@@ -18,7 +18,7 @@ from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
 from typing import IO, Any
 
-from hbrl.filecheck import FileCheckError
+from hbrl.errors import FileCheckError, OutputError
 
 __all__ = ["EVAL_COLUMNS", "EVAL_POLICIES", "EVAL_SUFFIX", "METRIC_COLUMNS", "OPTIONAL_COLUMNS",
            "OutputError", "atomic_write", "exported_config_name", "exported_eval_name", "exported_name",
@@ -101,10 +101,6 @@ def parse_exported_name(name: str) -> tuple[str, dict[str, str], int] | None:
 
 _UMASK = os.umask(0)
 os.umask(_UMASK)
-
-
-class OutputError(OSError):
-    """An output file or folder cannot be written; the message names it."""
 
 
 @contextlib.contextmanager

@@ -28,6 +28,8 @@ from dataclasses import dataclass, field
 from types import MappingProxyType
 from typing import Any
 
+from hbrl.errors import ConfigError
+
 __all__ = [
     "AUTO_FIELDS", "METHODS", "METHOD_ORDER", "PLANNER_LABEL", "PLUS_LEARNER", "Method", "get_method",
     "method_default", "method_names", "resolve_method",
@@ -123,8 +125,6 @@ def get_method(name: str, field: str = "train.method") -> Method:
     try:
         return METHODS[name]
     except (KeyError, TypeError):
-        from hbrl.config import ConfigError
-
         raise ConfigError(f"{field}: must be one of {', '.join(METHODS)}, got {name!r}") from None
 
 
@@ -143,16 +143,10 @@ def resolve_method(
     if not warm_start:
         return "sac"
     if not belief_transfer and not buffer_seeding:
-        raise _config_error("train.method: --no-belief-transfer and --no-buffer-seeding "
+        raise ConfigError("train.method: --no-belief-transfer and --no-buffer-seeding "
                             "together switch both channels off; use --method sac for a cold start")
     if not belief_transfer:
         return "buffer_only"
     if not buffer_seeding:
         return "belief_only"
     return "hbrl"
-
-
-def _config_error(message: str) -> ValueError:
-    from hbrl.config import ConfigError
-
-    return ConfigError(message)

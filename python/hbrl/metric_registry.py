@@ -23,7 +23,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Literal
 
-from hbrl.config import ConfigError
+from hbrl.errors import ConfigError
 from hbrl.metrics import (
     belief_corr_final,
     eval_episodes_to_reach,

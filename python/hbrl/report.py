@@ -24,6 +24,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from hbrl.comparison import RunIndex, group_rows, run_values
+from hbrl.errors import ReportError
 from hbrl.evaluation import Evaluations, evaluate_policies, reference_rewards
 from hbrl.figures import DPI, display_name, figures
 from hbrl.io import atomic_write
@@ -46,7 +47,7 @@ from hbrl.metrics import (
     run_metrics,
     score_aggregates,
 )
-from hbrl.runs import ReportError, Run, assign_labels, load_run, load_runs, method_rank
+from hbrl.runs import Run, assign_labels, load_run, load_runs, method_rank
 from hbrl.tables import fit_table, lead_tables, print_tables, seed_range, tables
 
 if TYPE_CHECKING:

@@ -35,7 +35,8 @@ from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from hbrl.config import Config, ConfigError
+from hbrl.config import Config
+from hbrl.errors import ConfigError
 from hbrl.methods import method_default
 from hbrl.rundir import RunDir
 

@@ -32,8 +32,9 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from hbrl.config import Config, ConfigError
+from hbrl.config import Config
 from hbrl.env import MultiUAVEnv
+from hbrl.errors import ConfigError
 from hbrl.methods import get_method
 from hbrl.rundir import RunDir
 

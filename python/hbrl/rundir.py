@@ -26,7 +26,7 @@ import json
 from pathlib import Path
 from typing import Any, Literal
 
-from hbrl.filecheck import FileCheckError
+from hbrl.errors import FileCheckError
 from hbrl.io import atomic_write, read_eval, read_metrics, write_eval, write_metrics
 
 __all__ = ["RunDir", "RunStatus", "sidecar"]

@@ -27,7 +27,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
-from hbrl.config import Config, ConfigError
+from hbrl.config import Config
+from hbrl.errors import ConfigError, ReportError
 from hbrl.io import (
     exported_config_name,
     exported_eval_name,
@@ -48,11 +49,6 @@ _NOT_VARIANT = {"env.scenario_seed", "env.backend", "env.solver", "train.method"
 #: ``run``: a run directory (``hbrl train`` or a sweep's); ``exported``: a CSV of an export.
 RunSource = Literal["run", "exported"]
 _EXPORTED_PATTERN = "<method>[-<field>=<value>]-seed<k>.csv"
-
-
-class ReportError(ValueError):
-    """Bad input to the results tools: a missing, empty or foreign run or folder, or an unusable
-    option or baseline; the message names it."""
 
 
 @dataclass

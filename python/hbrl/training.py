@@ -30,7 +30,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv
 from hbrl import buffer as buffer_io
 from hbrl.bc import actor_nll, bc_pretrain
 from hbrl.buffer import WarmStartBuffer
-from hbrl.callbacks import EpisodeMetrics, TrainDiverged, Watchdog
+from hbrl.callbacks import EpisodeMetrics, Watchdog
 from hbrl.checkpoint import (
     check_progress,
     kept_message,
@@ -41,10 +41,11 @@ from hbrl.checkpoint import (
     save_checkpoint,
     save_model,
 )
-from hbrl.config import Config, ConfigError
+from hbrl.config import Config
 from hbrl.env import MultiUAVEnv
+from hbrl.errors import ConfigError, OutputError, TrainDiverged, TrainInterrupted
 from hbrl.explore import explore, planner_policy, run_episode
-from hbrl.io import METRIC_COLUMNS, OutputError, atomic_write, read_metrics, write_metrics
+from hbrl.io import METRIC_COLUMNS, atomic_write, read_metrics, write_metrics
 from hbrl.machine import machine_info, machine_list
 from hbrl.methods import Method, get_method, resolve_method
 from hbrl.planner_loop import PlannerInLoop
@@ -66,10 +67,6 @@ __all__ = [
 
 Policy = Callable[[MultiUAVEnv, NDArray[np.float32]], NDArray[np.float32]]
 OnEpisode = Callable[[dict[str, Any]], None] | None
-
-
-class TrainInterrupted(Exception):
-    """Training stopped by Ctrl-C after writing a checkpoint; the message says how to resume."""
 
 
 # -- the run --------------------------------------------------------------------------------------

@@ -1,0 +1,98 @@
+"""The package's layers: exceptions in one module, the config at the bottom (no import circle)."""
+
+from __future__ import annotations
+
+import ast
+import importlib
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+import hbrl
+import hbrl.errors as errors
+
+PACKAGE = Path(hbrl.__file__).parent
+MODULES = sorted(
+    "hbrl." + ".".join(p.relative_to(PACKAGE).with_suffix("").parts)
+    for p in PACKAGE.rglob("*.py") if p.name != "__init__.py"
+)
+
+
+def _classes(path: Path) -> list[tuple[str, list[str]]]:
+    tree = ast.parse(path.read_text(encoding="utf-8"))
+    return [(node.name, [ast.unparse(b) for b in node.bases])
+            for node in ast.walk(tree) if isinstance(node, ast.ClassDef)]
+
+
+def test_every_exception_class_is_defined_in_errors() -> None:
+    exception_bases = {"Exception", "ValueError", "OSError", "RuntimeError", "KeyboardInterrupt"}
+    found = {}
+    for path in PACKAGE.rglob("*.py"):
+        for name, bases in _classes(path):
+            if name.endswith(("Error", "Interrupted", "Diverged")) or exception_bases & set(bases):
+                found[name] = path.relative_to(PACKAGE).as_posix()
+    outside = {name: where for name, where in found.items()
+               if where != "errors.py" and name != "SweepInterrupted"}
+    assert outside == {}, outside
+    for name in errors.__all__:
+        if name != "INPUT_ERRORS":
+            assert issubclass(getattr(errors, name), BaseException)
+
+
+@pytest.mark.parametrize(("module", "name"), [
+    ("hbrl.config", "ConfigError"), ("hbrl.filecheck", "FileCheckError"),
+    ("hbrl.buffer", "BufferFileError"), ("hbrl.buffer", "BufferError"),
+    ("hbrl.runs", "ReportError"), ("hbrl.report", "ReportError"), ("hbrl.io", "OutputError"),
+    ("hbrl.training", "TrainInterrupted"), ("hbrl.training", "TrainDiverged"),
+    ("hbrl.callbacks", "TrainDiverged"), ("hbrl.cli", "Interrupted"),
+])
+def test_old_names_are_the_errors_modules_classes(module: str, name: str) -> None:
+    new = "BufferFileError" if name == "BufferError" else name
+    assert getattr(importlib.import_module(module), name) is getattr(errors, new)
+
+
+def test_the_buffer_error_no_longer_shadows_the_builtin() -> None:
+    assert errors.BufferFileError is not BufferError
+    assert issubclass(errors.BufferFileError, errors.FileCheckError)
+    assert issubclass(errors.FileCheckError, ValueError)
+
+
+def _loaded_after_import(module: str) -> set[str]:
+    code = (f"import sys, importlib; importlib.import_module({module!r}); "
+            "print('\\n'.join(m for m in sys.modules if m == 'hbrl' or m.startswith('hbrl.')))")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          check=True, timeout=300)
+    return set(done.stdout.split()) - {module}
+
+
+def _hbrl_imports(path: Path) -> set[str]:
+    """The hbrl modules a file imports anywhere, inside functions too."""
+    found = set()
+    for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+        if isinstance(node, ast.ImportFrom) and node.module and node.module.startswith("hbrl"):
+            found.add(node.module)
+        elif isinstance(node, ast.Import):
+            found |= {a.name for a in node.names if a.name.startswith("hbrl")}
+    return found
+
+
+@pytest.mark.slow
+def test_the_config_imports_nothing_above_it() -> None:
+    assert _loaded_after_import("hbrl.config") <= {"hbrl", "hbrl.errors", "hbrl.grid"}
+    assert _loaded_after_import("hbrl.errors") == {"hbrl"}
+    assert _loaded_after_import("hbrl.grid") == {"hbrl"}
+
+
+@pytest.mark.slow
+def test_every_module_imports_on_its_own() -> None:
+    """Each module imports first in a fresh interpreter (an import circle fails there)."""
+    code = ("import importlib, sys\n"
+            "for name in sys.argv[1:]:\n"
+            "    for m in [m for m in sys.modules if m.startswith('hbrl.') and m != 'hbrl._core']:\n"
+            "        del sys.modules[m]\n"
+            "    importlib.import_module(name)\n")
+    done = subprocess.run([sys.executable, "-c", code, *MODULES], capture_output=True, text=True,
+                          timeout=600)
+    assert done.returncode == 0, done.stderr[-2000:]
