@@ -7,8 +7,14 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from hypothesis import settings
 
 os.environ.setdefault("MPLBACKEND", "Agg")
+
+# Hypothesis draws the same examples on every run (no random seed, no database of past
+# failures), so a test passes or fails for its code, not its luck; a failure prints its example
+settings.register_profile("hbrl", derandomize=True, database=None)
+settings.load_profile("hbrl")
 
 try:  # the belief backend the tests use: the Rust core when it is built, else the reference
     import hbrl._core  # noqa: F401

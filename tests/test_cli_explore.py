@@ -16,10 +16,12 @@ from hbrl import buffer
 from hbrl.config import Config
 from hbrl.io import METRIC_COLUMNS, read_metrics
 
+pytestmark = pytest.mark.slow  # every test here trains or starts a process
+
 
 def hbrl(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess[str]:
     return subprocess.run([sys.executable, "-m", "hbrl.cli", *args], capture_output=True,
-                          text=True, cwd=cwd, timeout=300)
+                          text=True, cwd=cwd, timeout=900)
 
 
 def sha(path: Path) -> str:
@@ -147,6 +149,6 @@ def test_the_rust_path_starts_without_scipy() -> None:
     code = ("import sys, hbrl.cli, hbrl.explore, hbrl.env, hbrl.planners, hbrl.buffer\n"
             "from hbrl.belief import LGCPBelief\n"
             "print(sorted(m for m in sys.modules if m.split('.')[0] == 'scipy'))")
-    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=900)
     assert r.returncode == 0, r.stderr
     assert r.stdout.strip() == "[]"

@@ -27,6 +27,8 @@ pytest.importorskip("onnxscript")
 import onnx
 import onnxruntime as ort
 
+pytestmark = pytest.mark.slow  # every test here trains or starts a process
+
 runner = CliRunner()
 DOCS = Path(__file__).resolve().parents[1] / "docs" / "deploy.md"
 

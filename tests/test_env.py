@@ -229,6 +229,7 @@ def test_human_render_draws_into_a_figure_under_a_headless_backend() -> None:
         MultiUAVEnv(EnvConfig.preset("small"), render_mode="ansi")
 
 
+@pytest.mark.slow
 def test_human_render_runs_with_mplbackend_agg_in_a_fresh_process() -> None:
     import os
     import subprocess

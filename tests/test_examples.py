@@ -63,6 +63,7 @@ def test_example_config_explores(name: str, tmp_path: Path) -> None:
     assert len(rows) == 1 and rows[0]["reward"] > 0
 
 
+@pytest.mark.slow
 def test_marl_shared_policy(tmp_path: Path) -> None:
     printed = run_script("marl_shared_policy.py", "--episodes", "2", "--observation", "patch",
                          cwd=tmp_path)
@@ -71,6 +72,7 @@ def test_marl_shared_policy(tmp_path: Path) -> None:
     assert all(float(r) != 0 for _, r in lines)
 
 
+@pytest.mark.slow
 def test_onnx_policy_flies_the_exported_actor(tmp_path: Path) -> None:
     """The example's returns (onnxruntime's actions) are `hbrl rollout --actor-only`'s."""
     pytest.importorskip("onnxruntime")

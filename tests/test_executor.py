@@ -12,8 +12,26 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import pytest
+
 from hbrl.executor import claim_run, run_local
 from hbrl.rundir import RunDir
+
+HOLD_S = 3600.0  #: how long a run that waits for a signal waits: far beyond any test's end
+
+
+class FrozenClock:
+    """``time`` for `hbrl.executor` whose ``time()`` stands still: a deadline in the future is
+    never reached, whatever the machine's load."""
+
+    def __init__(self) -> None:
+        self.now = time.time()
+
+    def time(self) -> float:
+        return self.now
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(time, name)
 
 
 @dataclass(frozen=True)
@@ -37,15 +55,30 @@ def fake_run(spec: Spec, run_dir: str, threads: int) -> dict[str, Any]:
         time.sleep(1.0)
     if spec.action == "sleep":  # until SIGINT: KeyboardInterrupt, reported as interrupted
         try:
-            time.sleep(60.0)
+            (d / "sleeping").write_text("in its run\n")  # inside the try: a signal from now on
+            time.sleep(HOLD_S)                         # is the run's to take
         except KeyboardInterrupt:  # where a real run checkpoints
             (d / "stopped.txt").write_text("checkpointed\n")
             raise
     if spec.action == "die_on_int":  # SIGINT kills it before it can report
         signal.signal(signal.SIGINT, signal.SIG_DFL)
-        time.sleep(60.0)
+        (d / "sleeping").write_text("in its run\n")
+        time.sleep(HOLD_S)
     RunDir(d).write_info({"threads": threads}, "complete")
     return {"name": spec.name, "status": "complete", "error": ""}
+
+
+def wait_for(what: str, ready: Any, proc: subprocess.Popen[str]) -> None:
+    """Wait until ``ready()``; fail naming ``what`` if the process ends first or 900 s pass."""
+    end = time.monotonic() + 900.0
+    while not ready():
+        if proc.poll() is not None:
+            out, err = proc.communicate()
+            pytest.fail(f"ended (exit {proc.returncode}) before {what}: {out} {err}")
+        if time.monotonic() > end:
+            proc.kill()
+            pytest.fail(f"no {what} within 900 s")
+        time.sleep(0.1)
 
 
 def _run(specs: list[Spec], root: Path, workers: int = 2, **kw: Any
@@ -55,13 +88,20 @@ def _run(specs: list[Spec], root: Path, workers: int = 2, **kw: Any
     return results
 
 
-def test_a_deadline_starts_only_the_runs_that_fit(tmp_path: Path) -> None:
+@pytest.mark.slow
+def test_a_deadline_starts_only_the_runs_that_fit(tmp_path: Path,
+                                                   monkeypatch: pytest.MonkeyPatch) -> None:
     """The queue's order is kept among the runs that fit; a run whose estimate ends after the
-    deadline is deferred and never started; a run with no estimate starts."""
+    deadline is deferred and never started; a run with no estimate starts. (The executor's
+    clock stands still: the deadline is 120 s ahead however long the runs take here.)"""
+    import hbrl.executor
+
+    clock = FrozenClock()
+    monkeypatch.setattr(hbrl.executor, "time", clock)
     est = {"long": 3600.0, "short1": 0.5, "short2": 0.5, "unknown": None, "later": 3600.0}
     specs = [Spec("long", "ok"), Spec("short1", "ok"), Spec("unknown", "ok"),
              Spec("later", "ok"), Spec("short2", "ok")]
-    results = _run(specs, tmp_path, workers=1, deadline=time.time() + 120.0,
+    results = _run(specs, tmp_path, workers=1, deadline=clock.now + 120.0,
                    estimate=lambda s: est[s.name])
     assert {k: v["status"] for k, v in results.items()} == {
         "short1": "complete", "unknown": "complete", "short2": "complete",
@@ -70,19 +110,28 @@ def test_a_deadline_starts_only_the_runs_that_fit(tmp_path: Path) -> None:
     assert "before the deadline" in results["long"]["error"]
 
 
+@pytest.mark.slow
 def test_a_passed_deadline_starts_nothing(tmp_path: Path) -> None:
     results = _run([Spec("a", "ok"), Spec("b", "ok")], tmp_path, deadline=time.time() - 1.0)
     assert {k: v["status"] for k, v in results.items()} == {"a": "deferred", "b": "deferred"}
     assert not any(tmp_path.iterdir())
 
 
-def test_at_the_deadline_running_workers_are_interrupted(tmp_path: Path) -> None:
+@pytest.mark.slow
+def test_at_the_deadline_running_workers_are_interrupted(tmp_path: Path,
+                                                         monkeypatch: pytest.MonkeyPatch) -> None:
     """SIGINT at the deadline: a run that catches it reports interrupted, one that dies of it
-    counts as interrupted as well (no error.txt: it is resumable), and the call returns."""
-    t0 = time.monotonic()
+    counts as interrupted as well (no error.txt: it is resumable), and the call returns. The
+    deadline falls once both runs are in their work (tests/probes.py), not at a time."""
+    import hbrl.executor
+    import probes
+
+    clock = probes.EventClock(lambda: all((tmp_path / n / "sleeping").is_file() for n in "ab"))
+    monkeypatch.setattr(hbrl.executor, "time", clock)
+    monkeypatch.setattr(hbrl.executor, "wait", probes.short_waits)
     results = _run([Spec("a", "sleep"), Spec("b", "die_on_int"), Spec("c", "ok")], tmp_path,
-                   workers=2, deadline=time.time() + 8.0, estimate=lambda s: None)
-    assert time.monotonic() - t0 < 50.0  # well before the 60 s sleeps end
+                   workers=2, deadline=time.time() + HOLD_S / 2, estimate=lambda s: None)
+    assert clock.fired
     assert {k: v["status"] for k, v in results.items()} == {
         "a": "interrupted", "b": "interrupted", "c": "deferred"}
     for name in "ab":
@@ -91,29 +140,31 @@ def test_at_the_deadline_running_workers_are_interrupted(tmp_path: Path) -> None
         assert RunDir(tmp_path / name).status() != "failed"
 
 
+@pytest.mark.slow
 def test_the_deadline_stops_workers_of_a_sweep_started_in_the_background(tmp_path: Path) -> None:
     """A background job of a shell starts with SIGINT ignored (``nohup hbrl sweep ... &``). Its
     workers still take the deadline's SIGINT as KeyboardInterrupt and checkpoint: the run is
     stopped by its own handler within seconds, not killed after the grace period."""
     code = ("import sys, time; sys.path.insert(0, sys.argv[2]);"
             "from pathlib import Path; from test_executor import Spec, fake_run;"
-            "from hbrl.executor import run_local;"
+            "import probes; from hbrl.executor import run_local;"
+            "probes.install_deadline_event(lambda: Path(sys.argv[1], 'a', 'sleeping').exists());"
             "res = {};"
             "run_local([Spec('a', 'sleep')], Path(sys.argv[1]), 1, 1, fake_run,"
-            " lambda r: res.setdefault(r['name'], r['status']), deadline=time.time() + 4.0,"
+            " lambda r: res.setdefault(r['name'], r['status']), deadline=time.time() + 1800,"
             " estimate=lambda s: None);"
             "print(res)")
-    t0 = time.monotonic()
     r = subprocess.run([sys.executable, "-c", code, str(tmp_path), str(Path(__file__).parent)],
-                       capture_output=True, text=True, timeout=300,
+                       capture_output=True, text=True, timeout=900,
                        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
     assert r.returncode == 0, r.stderr
     assert "'a': 'interrupted'" in r.stdout, r.stdout
+    # the worker's own handler checkpointed (the grace period's kill would leave no such file)
     assert (tmp_path / "a" / "stopped.txt").read_text() == "checkpointed\n"
-    assert time.monotonic() - t0 < 50.0  # the worker's handler, not the 120 s grace's kill
     assert "Traceback" not in r.stderr, r.stderr
 
 
+@pytest.mark.slow
 def test_sigterm_to_the_sweep_process_stops_its_workers(tmp_path: Path) -> None:
     """SIGTERM reaches only the process it is sent to; `run_local` sends it on to the running
     worker, which checkpoints and reports ``interrupted``, then raises KeyboardInterrupt."""
@@ -129,18 +180,16 @@ def test_sigterm_to_the_sweep_process_stops_its_workers(tmp_path: Path) -> None:
     proc = subprocess.Popen([sys.executable, "-c", code, str(tmp_path),
                              str(Path(__file__).parent)], stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
-    t0 = time.monotonic()
-    while not (tmp_path / "a" / "starts.log").is_file() and time.monotonic() - t0 < 120:
-        time.sleep(0.1)
-    time.sleep(0.5)  # the worker is in its run's sleep
+    wait_for("the worker in its run", (tmp_path / "a" / "sleeping").is_file, proc)
     proc.send_signal(signal.SIGTERM)
-    stdout, stderr = proc.communicate(timeout=120)
+    stdout, stderr = proc.communicate(timeout=900)
     assert proc.returncode == 0, stderr
     assert "stopped {'a': 'interrupted'}" in stdout, stdout  # b never started
     assert (tmp_path / "a" / "stopped.txt").read_text() == "checkpointed\n"
-    assert time.monotonic() - t0 < 50.0 and "Traceback" not in stderr, stderr
+    assert "Traceback" not in stderr, stderr
 
 
+@pytest.mark.slow
 def test_a_worker_takes_the_first_stop_signal_and_ignores_later_ones() -> None:
     """In a worker the first SIGINT or SIGTERM raises KeyboardInterrupt; later ones (the group's
     Ctrl-C and the parent's forwarded SIGTERM, or a second Ctrl-C) are ignored, so they cannot
@@ -154,11 +203,12 @@ def test_a_worker_takes_the_first_stop_signal_and_ignores_later_ones() -> None:
             " print('first', interrupts.exit_code())\n"
             "os.kill(os.getpid(), signal.SIGINT); os.kill(os.getpid(), signal.SIGTERM);"
             "time.sleep(0.2); print('still here')")
-    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=900)
     assert r.returncode == 0, r.stderr
     assert r.stdout.split("\n")[:2] == ["first 143", "still here"], r.stdout
 
 
+@pytest.mark.slow
 def test_a_killed_worker_fails_only_its_own_run(tmp_path: Path) -> None:
     specs = [Spec("a", "ok"), Spec("b", "kill"), Spec("c", "ok"), Spec("d", "exit"),
              Spec("e", "raise"), Spec("f", "ok")]
@@ -177,29 +227,35 @@ def test_a_killed_worker_fails_only_its_own_run(tmp_path: Path) -> None:
         assert json.loads((tmp_path / name / "run.json").read_text())["threads"] == 1
 
 
+@pytest.mark.slow
 def test_sigint_while_a_worker_starts_or_exits_prints_no_traceback(tmp_path: Path) -> None:
     """A worker starts with SIGINT blocked and blocks it again once its run is over: a SIGINT in
     its start-up (the deadline's, here, a fraction of a second after the start) arrives when the
     run begins and is reported as interrupted; one at its exit (sent right after a short run has
     reported) does nothing. Neither prints a traceback."""
+    # the deadline falls on the executor's second look at the clock: the first decides to
+    # start the worker, the second comes right after its start, before its interpreter is up
     code = ("import sys, time; sys.path.insert(0, sys.argv[2]);"
             "from pathlib import Path; from test_executor import Spec, fake_run;"
-            "from hbrl.executor import run_local;"
+            "import probes; from hbrl.executor import run_local;"
+            "looks = [];"
+            "probes.install_deadline_event(lambda: looks.append(1) or len(looks) >= 2);"
             "res = {};"
             "run_local([Spec('a', 'sleep')], Path(sys.argv[1]), 1, 1, fake_run,"
-            " lambda r: res.setdefault(r['name'], r['status']), deadline=time.time() + 0.05,"
+            " lambda r: res.setdefault(r['name'], r['status']), deadline=time.time() + 1800,"
             " estimate=lambda s: None);"
             "run_local([Spec('b', 'ok')], Path(sys.argv[1]), 1, 1, fake_run,"
             " lambda r: res.setdefault(r['name'], r['status']));"
             "print(res)")
     r = subprocess.run([sys.executable, "-c", code, str(tmp_path), str(Path(__file__).parent)],
-                       capture_output=True, text=True, timeout=300)
+                       capture_output=True, text=True, timeout=900)
     assert r.returncode == 0, r.stderr
     assert "'a': 'interrupted'" in r.stdout and "'b': 'complete'" in r.stdout
     assert "Traceback" not in r.stderr and "KeyboardInterrupt" not in r.stderr, r.stderr
     assert not (tmp_path / "a" / "starts.log").exists()  # interrupted before its run began
 
 
+@pytest.mark.slow
 def test_a_sigint_at_a_workers_exit_is_ignored(tmp_path: Path) -> None:
     """The race of a Ctrl-C just as a run ends: the worker, its result sent, blocks SIGINT, so a
     SIGINT in its exit path neither kills it nor prints a traceback."""
@@ -220,6 +276,7 @@ def test_a_sigint_at_a_workers_exit_is_ignored(tmp_path: Path) -> None:
     assert proc.exitcode == 0
 
 
+@pytest.mark.slow
 def test_a_claimed_run_is_skipped(tmp_path: Path) -> None:
     claim = claim_run(tmp_path / "a")
     assert claim is not None
@@ -233,6 +290,7 @@ def test_a_claimed_run_is_skipped(tmp_path: Path) -> None:
     again.release()
 
 
+@pytest.mark.slow
 def test_two_sweep_processes_never_run_a_run_twice(tmp_path: Path) -> None:
     names = [f"r{k}" for k in range(6)]
     code = ("import sys; sys.path.insert(0, sys.argv[2]);"
@@ -243,7 +301,7 @@ def test_two_sweep_processes_never_run_a_run_twice(tmp_path: Path) -> None:
     here = str(Path(__file__).parent)
     procs = [subprocess.Popen([sys.executable, "-c", code, str(tmp_path), here, *names],
                               stdout=subprocess.PIPE, text=True) for _ in range(2)]
-    outs = [p.communicate(timeout=120)[0] for p in procs]
+    outs = [p.communicate(timeout=900)[0] for p in procs]
     assert all(p.returncode == 0 for p in procs)
     for n in names:  # each run started exactly once, and finished
         assert len((tmp_path / n / "starts.log").read_text().split()) == 1
@@ -252,6 +310,7 @@ def test_two_sweep_processes_never_run_a_run_twice(tmp_path: Path) -> None:
     assert statuses.count("complete") == len(names)
 
 
+@pytest.mark.slow
 def test_a_dead_sweep_leaves_no_claim(tmp_path: Path) -> None:
     code = ("import sys, os, time; from pathlib import Path; from hbrl.executor import claim_run;"
             "c = claim_run(Path(sys.argv[1])); print('held', flush=True); time.sleep(60)")
@@ -260,7 +319,7 @@ def test_a_dead_sweep_leaves_no_claim(tmp_path: Path) -> None:
     assert p.stdout is not None and p.stdout.readline().strip() == "held"
     assert claim_run(tmp_path / "a") is None
     p.kill()
-    p.wait(timeout=30)
+    p.wait(timeout=900)
     c = claim_run(tmp_path / "a")
     assert c is not None
     c.release()

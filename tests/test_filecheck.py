@@ -218,7 +218,7 @@ def test_a_lying_buffer_or_raster_is_one_line_and_exit_2(tmp_path: Path) -> None
             (["explore", "--config", str(cfg), "--out", str(tmp_path / "x.npz")],
              ["r.npy", "declares float64 (20, 20)"])):
         r = subprocess.run([sys.executable, "-m", "hbrl.cli", *args], capture_output=True,
-                           text=True, timeout=600)
+                           text=True, timeout=900)
         lines = r.stderr.strip().splitlines()
         assert r.returncode == 2 and len(lines) == 1, r.stderr
         assert all(n in lines[0] for n in needles), lines[0]

@@ -271,7 +271,7 @@ def test_concurrent_writers_never_leave_a_corrupt_file(tmp_path: Path) -> None:
     procs = [subprocess.Popen([*cmd, "--seed", str(s)], stdout=subprocess.DEVNULL,
                               stderr=subprocess.PIPE) for s in (1, 2)]
     for p in procs:
-        p.wait(timeout=300)
+        p.wait(timeout=900)
         assert p.returncode == 0
     buf = buffer.load(out)  # one complete file, from one of the two writers
     assert buf.config.env.scenario_seed in (1, 2) and len(buf) == 150
@@ -328,7 +328,7 @@ def test_kill_9_during_train_then_resume(tmp_path: Path) -> None:
                             stderr=subprocess.PIPE, text=True)
     wait_for("two checkpoints", lambda: len(list((run / "checkpoints").glob("*.pt"))) >= 2, proc)
     proc.kill()  # SIGKILL: no handler runs
-    proc.wait(timeout=60)
+    proc.wait(timeout=900)
     assert proc.returncode == -signal.SIGKILL
     assert not (run / "model.pt").exists()
     for f in run.rglob("*"):  # nothing truncated: every file of the run parses

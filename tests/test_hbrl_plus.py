@@ -115,6 +115,7 @@ def test_demo_ratio_schedule_and_empty_ring(warm: Path) -> None:
     assert rb.sample(64).rewards.shape == (64, 1)  # all demonstrations while the ring is empty
 
 
+@pytest.mark.slow
 def test_demo_ratio_zero_seeds_the_ring_as_hbrl(warm: Path, tmp_path: Path) -> None:
     res = train(plus(demo_ratio=0.0, offline_updates=0, bc_pretrain=False,
                      planner_in_loop="off"), tmp_path / "r", warm_start=warm, seed=3)
@@ -124,6 +125,7 @@ def test_demo_ratio_zero_seeds_the_ring_as_hbrl(warm: Path, tmp_path: Path) -> N
 
 # -- the warm-up order ----------------------------------------------------------------------------
 
+@pytest.mark.slow
 def test_bc_then_seeding_then_offline_updates_then_online(warm: Path, tmp_path: Path) -> None:
     seen: list[int] = []
     res = train(plus(planner_in_loop="off", bc_pretrain=True), tmp_path / "r", warm_start=warm,
@@ -142,6 +144,7 @@ def test_bc_then_seeding_then_offline_updates_then_online(warm: Path, tmp_path: 
     assert all(math.isfinite(r["reward"]) for r in rows)
 
 
+@pytest.mark.slow
 def test_no_bc_and_no_offline_updates(warm: Path, tmp_path: Path) -> None:
     res = train(plus(bc_pretrain=False, offline_updates=0, planner_in_loop="off"),
                 tmp_path / "r", warm_start=warm, seed=3)
@@ -151,6 +154,7 @@ def test_no_bc_and_no_offline_updates(warm: Path, tmp_path: Path) -> None:
 
 # -- resume keeps the demo buffer -----------------------------------------------------------------
 
+@pytest.mark.slow
 @pytest.mark.parametrize("loop", ["q_select", "roll_in"])
 def test_resume_keeps_the_demo_buffer_and_continues_exactly(warm: Path, tmp_path: Path,
                                                              loop: str) -> None:
@@ -217,6 +221,7 @@ def test_map_extractor_cnn_where_the_maps_fit() -> None:
         assert first == [(256 if conv else 3 * 50 * 50) + 10 + 4] * 3  # CombinedExtractor: 256
 
 
+@pytest.mark.slow
 def test_hbrl_plus_trains_and_reloads_with_the_cnn_over_maps(tmp_path: Path) -> None:
     """An 800 m map (40 x 40 cells, NatureCNN's minimum is 36): "auto" reads the maps with the CNN,
     the run trains end to end and its saved policy reloads and acts."""
@@ -251,6 +256,7 @@ def test_map_extractor_cnn_on_too_small_maps_is_a_config_error(tmp_path: Path) -
     assert "Traceback" not in r.output and not (tmp_path / "run").exists()
 
 
+@pytest.mark.slow
 def test_layer_norm_critics_train_and_reload(warm: Path, tmp_path: Path) -> None:
     cfg = plus(critic_layer_norm=True, n_critics=3, ent_coef_init="auto_0.1",
                planner_in_loop="off", offline_updates=5)
@@ -268,6 +274,7 @@ def test_layer_norm_critics_train_and_reload(warm: Path, tmp_path: Path) -> None
     assert policy(env, obs).shape == (2 * cfg.env.N,)
 
 
+@pytest.mark.slow
 def test_fixed_entropy_coefficient_trains_and_resumes(warm: Path, tmp_path: Path) -> None:
     cfg = plus(ent_coef_init="0.05", planner_in_loop="off", K=K_W + 2, checkpoint_every=1)
     with pytest.raises(TrainInterrupted):
@@ -302,6 +309,7 @@ def test_dict_replay_buffer_mixes_dict_demonstrations() -> None:
     np.testing.assert_array_equal(rb2.demo.observations["maps"], demo_obs["maps"])
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("observation", ["patch", "map"])
 def test_hbrl_plus_with_belief_observations(observation: str, tmp_path: Path) -> None:
     cfg = plus(offline_updates=5).override({"env": {"observation": observation}})
@@ -348,6 +356,7 @@ def test_next_planner_actions_of_demonstrations() -> None:
     assert not npa[[2, 5]].any()
 
 
+@pytest.mark.slow
 def test_q_select_run_stores_the_planner_proposals(warm: Path, tmp_path: Path) -> None:
     res = train(plus(), tmp_path / "r", warm_start=warm, seed=3)
     rb = res.model.replay_buffer
@@ -366,6 +375,7 @@ def test_q_select_run_stores_the_planner_proposals(warm: Path, tmp_path: Path) -
     assert all(math.isnan(r["planner_share"]) for r in res.metrics if r["phase"] == "explore")
 
 
+@pytest.mark.slow
 def test_roll_in_flies_the_planner_for_the_first_h_steps(warm: Path, tmp_path: Path) -> None:
     t = plus(roll_in_steps=10, roll_in_decay_episodes=4).train
     assert [roll_in_schedule(t)(k) for k in range(6)] == [10, 8, 5, 2, 0, 0]

@@ -198,6 +198,7 @@ def test_phase1_records_the_patch_observation_training_uses(tmp_path: Path) -> N
     np.testing.assert_array_equal(res.buffer.obs[0], ref)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(("toml", "field"), [
     ('[env]\nobservation = "pixels"\n', "env.observation"),
     ('[env]\nobservation = "patch"\npatch_size = 4\n', "env.patch_size"),

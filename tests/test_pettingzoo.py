@@ -103,6 +103,7 @@ def test_overrides_and_bad_config() -> None:
         par.step({"uav_0": np.array([np.nan, 0.0])})
 
 
+@pytest.mark.slow
 def test_shared_policy_example_trains_for_two_episodes() -> None:
     import subprocess
     import sys

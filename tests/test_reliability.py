@@ -82,6 +82,7 @@ def test_the_limit_can_be_raised_on_purpose(monkeypatch: pytest.MonkeyPatch) -> 
     assert source == "MemAvailable" and 0 < limit < 2**50  # type: ignore[operator]
 
 
+@pytest.mark.slow
 def test_the_grid_estimate_bounds_the_measured_peak() -> None:
     """The per-cell figure of the estimate against a fresh process's peak resident set while it
     builds and steps a 300 x 300 env: at least the measured growth, at most 3 times it."""
@@ -96,7 +97,7 @@ def test_the_grid_estimate_bounds_the_measured_peak() -> None:
         "for _ in range(3):\n    env.step(np.zeros(4, np.float32))\n"
         "print(hwm() - before)\n")
     grown = int(subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                               check=True, timeout=300).stdout)
+                               check=True, timeout=900).stdout)
     cfg = Config.preset("paper").override({"env": {"Lx": 6000.0, "Ly": 6000.0, "T": 3}})
     parts = {p.name.split(" ")[0]: p.nbytes for p in estimate(cfg, "explore").parts}
     assert grown <= parts["grid"] + parts["demand"] <= 3 * grown, (grown, parts)
@@ -259,6 +260,7 @@ def test_ranges_are_documented() -> None:
 
 # -- the fuzz benchmark's fast subset -------------------------------------------------------------
 
+@pytest.mark.slow
 def test_fuzz_subset_every_case_exits_0_or_2_quietly(tmp_path_factory: pytest.TempPathFactory,
                                                      monkeypatch: pytest.MonkeyPatch) -> None:
     """13 cases of each command from benchmarks/fuzz_config.py (the same every run): exit 0 or

@@ -135,6 +135,7 @@ def test_curve_stats_unequal_lengths() -> None:
     assert math.isnan(low[2]) and math.isnan(high[2])  # one curve left: no band
 
 
+@pytest.mark.slow
 def test_run_metrics_on_a_hand_made_csv(tmp_path: Path) -> None:
     nan = float("nan")
     run = load_run(make_run(tmp_path / "r", "hbrl", 0, REWARDS, PHASES, K_w=2,
@@ -162,6 +163,7 @@ def test_missing_directory(tmp_path: Path) -> None:
         evaluate([tmp_path / "nope"], episodes=0, reference_episodes=0)
 
 
+@pytest.mark.slow
 def test_foreign_and_incomplete_directories(tmp_path: Path) -> None:
     foreign = tmp_path / "holiday_photos"
     foreign.mkdir()
@@ -187,6 +189,7 @@ def test_foreign_and_incomplete_directories(tmp_path: Path) -> None:
         load_run(a_file)
 
 
+@pytest.mark.slow
 def test_bad_options_and_duplicate_seeds(tmp_path: Path) -> None:
     a = make_run(tmp_path / "a", "lgcp", 0)
     b = make_run(tmp_path / "b", "lgcp", 0)
@@ -198,6 +201,7 @@ def test_bad_options_and_duplicate_seeds(tmp_path: Path) -> None:
         evaluate([a], episodes=-1)
 
 
+@pytest.mark.slow
 def test_no_evaluation_writes_summary_only(tmp_path: Path) -> None:
     a = make_run(tmp_path / "a", "lgcp", 0)
     out = tmp_path / "out"
@@ -207,6 +211,7 @@ def test_no_evaluation_writes_summary_only(tmp_path: Path) -> None:
     assert len(s["runs"]) == 1 and s["groups"][0]["metrics"]["final_reward"]["ci95"] is None
 
 
+@pytest.mark.slow
 def test_variant_labels_are_printed_verbatim(tmp_path: Path) -> None:
     """Runs of one method that differ in gamma_v get labels ``hbrl [gamma_v=...]``; the console
     table prints the brackets (a lower-case ``[name=...]`` is not read as rich markup)."""
@@ -226,6 +231,7 @@ def test_variant_labels_are_printed_verbatim(tmp_path: Path) -> None:
     assert "hbrl [gamma_v=0.0]" in text and "hbrl [gamma_v=0.002]" in text
 
 
+@pytest.mark.slow
 def test_interrupted_run_without_model_is_listed_not_evaluated(tmp_path: Path) -> None:
     mod = types.ModuleType("hbrl.training")
 
@@ -280,6 +286,7 @@ def _png_size(path: Path) -> tuple[int, int]:
         return im.size
 
 
+@pytest.mark.slow
 def test_report_files_and_figure_sizes(report: tuple[Path, dict[str, Any]]) -> None:
     out, summary = report
     for name in ("report.md", "report.html", "summary.json"):
@@ -311,6 +318,7 @@ def test_report_files_and_figure_sizes(report: tuple[Path, dict[str, Any]]) -> N
     assert not list(out.rglob("*.tmp"))
 
 
+@pytest.mark.slow
 def test_summary_values(report: tuple[Path, dict[str, Any]]) -> None:
     out, summary = report
     assert json.loads((out / "summary.json").read_text(encoding="utf-8")) == summary
@@ -336,6 +344,7 @@ def test_summary_values(report: tuple[Path, dict[str, Any]]) -> None:
     assert 0.0 <= hb["eval_coverage"] <= 1.0 and -1.0 <= hb["eval_belief_corr"] <= 1.0
 
 
+@pytest.mark.slow
 def test_html_renders_in_headless_chromium(report: tuple[Path, dict[str, Any]],
                                            tmp_path: Path) -> None:
     browser = next((b for b in ("chromium", "chromium-browser", "google-chrome")
@@ -358,6 +367,7 @@ def test_html_renders_in_headless_chromium(report: tuple[Path, dict[str, Any]],
     assert (chroma > 60).mean() > 0.001  # coloured curves are visible
 
 
+@pytest.mark.slow
 def test_real_small_sac_run(tmp_path: Path) -> None:
     training = pytest.importorskip("hbrl.training")
     cfg = Config.preset("small").override(
@@ -375,6 +385,7 @@ def test_real_small_sac_run(tmp_path: Path) -> None:
     assert (tmp_path / "out" / "summary.json").is_file()
 
 
+@pytest.mark.slow
 def test_report_names_runs_relative_to_its_folder(report: tuple[Path, dict[str, Any]]) -> None:
     out, summary = report
     md = (out / "report.md").read_text(encoding="utf-8")
@@ -386,6 +397,7 @@ def test_report_names_runs_relative_to_its_folder(report: tuple[Path, dict[str, 
     assert str(out.parent) not in md and str(out.parent) not in page
 
 
+@pytest.mark.slow
 def test_exported_results_folder_is_read_as_runs(tmp_path: Path) -> None:
     """An exported folder (``<method>[-<field>=<value>...]-seed<k>.csv`` per run, as `hbrl sweep
     --export` writes) gives the same training metrics as the run directories it came from."""
@@ -419,6 +431,7 @@ def test_exported_results_folder_is_read_as_runs(tmp_path: Path) -> None:
         load_exported(folder / "hbrl-seedX.csv")
 
 
+@pytest.mark.slow
 def test_paired_comparison_leads_the_report(report: tuple[Path, dict[str, Any]]) -> None:
     out, summary = report
     assert summary["baseline"] == "sac" and summary["align"] == "total"

@@ -54,6 +54,7 @@ def final_eval(run: Path, policy: str) -> list[dict[str, Any]]:
                   key=lambda r: r["scenario"])
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(("actor_only", "policy"), [(False, "actor+planner"), (True, "actor")])
 def test_rollout_on_the_evaluation_scenarios_gives_eval_csv(plus_run: Path, actor_only: bool,
                                                              policy: str) -> None:
@@ -77,6 +78,7 @@ def test_rollout_on_the_evaluation_scenarios_gives_eval_csv(plus_run: Path, acto
     assert [g["reward"] for g in got] != pytest.approx([o["reward"] for o in other])
 
 
+@pytest.mark.slow
 def test_planner_only_run_flies_its_planner(lgcp_run: Path) -> None:
     pilot = ro.run_pilot(lgcp_run)
     assert pilot.label == "planner pathmi"
@@ -85,6 +87,7 @@ def test_planner_only_run_flies_its_planner(lgcp_run: Path) -> None:
     assert [g["reward"] for g in got] == pytest.approx([w["reward"] for w in want], rel=1e-12)
 
 
+@pytest.mark.slow
 def test_cli_prints_the_rollout_metrics_and_writes_gif_and_csv(
         plus_run: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setattr(ro, "FRAMES_PER_EPISODE", 2)  # a frame every 5 steps: a faster test
@@ -110,6 +113,7 @@ def test_cli_prints_the_rollout_metrics_and_writes_gif_and_csv(
         assert im.size[0] > 300
 
 
+@pytest.mark.slow
 def test_cli_planner_with_config_and_render_human(lgcp_run: Path, tmp_path: Path) -> None:
     """``--planner`` on a config; ``--render human`` (Agg: drawn, not shown) flies the same."""
     out = tmp_path / "p.csv"
@@ -134,6 +138,7 @@ def test_planner_seeds_and_presets(tmp_path: Path) -> None:
     assert ro.parse_seeds("4") == [4]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(("args", "message"), [
     (["{missing}"], "run directory not found"),
     (["{tmp}"], "config.toml: not an hbrl run directory"),
@@ -161,6 +166,7 @@ def test_bad_input_is_one_line_and_exit_2(args: list[str], message: str, plus_ru
     assert not (tmp_path / "x.gif").exists()
 
 
+@pytest.mark.slow
 def test_the_docs_python_snippet_runs(plus_run: Path, tmp_path: Path,
                                       monkeypatch: pytest.MonkeyPatch) -> None:
     """docs/deploy.md's rollout from Python, on a run at runs/demo."""

@@ -11,7 +11,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from hypothesis import given
+from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from hbrl.config import ConfigError
@@ -72,6 +72,7 @@ def test_bad_experiment_files_name_the_problem(tmp_path: Path, text: str, needle
         load_experiment(f)
 
 
+@pytest.mark.slow
 def test_local_pool_runs_resumes_and_aggregates(tmp_path: Path) -> None:
     exp = load_experiment(TINY)
     out = tmp_path / "sweep"
@@ -105,6 +106,7 @@ def test_local_pool_runs_resumes_and_aggregates(tmp_path: Path) -> None:
                                                                       + final[("sac", 1)]))
 
 
+@pytest.mark.slow
 def test_runs_are_queued_seed_by_seed(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """A sweep stopped part-way leaves whole pairs: every method of a seed runs before the next
     seed, in the file's method order."""
@@ -119,19 +121,28 @@ def test_runs_are_queued_seed_by_seed(tmp_path: Path, monkeypatch: pytest.Monkey
     assert [s.method for s in exp.runs()][:3] == ["sac"] * 3  # the expansion itself is method-major
 
 
+@pytest.mark.slow
 def test_failed_runs_are_reported_and_retried(tmp_path: Path) -> None:
     f = tmp_path / "fail.toml"
     f.write_text('name = "fail"\npreset = "small"\nmethods = ["lgcp"]\nseeds = 1\nepisodes = 2\n'
                  '[base]\nenv = { demand = "raster", demand_file = "/nonexistent.npy" }\n')
     exp = load_experiment(f)
     out = tmp_path / "s"
-    assert run_sweep(exp, out)["failed"] == 1
+    ran: list[str] = []
+    assert run_sweep(exp, out, on_done=lambda r: ran.append(r["status"]))["failed"] == 1
+    assert ran == ["failed"]
     d = out / "runs" / exp.runs()[0].name
     assert "demand file not found" in (d / "error.txt").read_text()
-    assert run_sweep(exp, out)["failed"] == 1  # not retried without the flag
-    assert run_sweep(exp, out, retry_failed=True)["failed"] == 1  # retried, fails again
+    (d / "error.txt").write_text("the first attempt\n")  # what a retry would replace
+    ran.clear()
+    assert run_sweep(exp, out, on_done=lambda r: ran.append(r["status"]))["failed"] == 1
+    assert ran == [] and (d / "error.txt").read_text() == "the first attempt\n"  # not retried
+    counts = run_sweep(exp, out, retry_failed=True, on_done=lambda r: ran.append(r["status"]))
+    assert counts["failed"] == 1 and ran == ["failed"]  # retried: it ran once, and failed again
+    assert "demand file not found" in (d / "error.txt").read_text()
 
 
+@pytest.mark.slow
 def test_ray_local_mode(tmp_path: Path) -> None:
     pytest.importorskip("ray", reason="ray is installed by the dev extra")
     f = tmp_path / "ray.toml"
@@ -145,6 +156,7 @@ def test_ray_local_mode(tmp_path: Path) -> None:
         assert len(rows) == 2  # files came back to the driver's folder
 
 
+@pytest.mark.slow
 def test_cli_sweep_end_to_end(tmp_path: Path) -> None:
     f = tmp_path / "cli.toml"
     f.write_text('name = "cli"\npreset = "small"\nmethods = ["lgcp", "sac"]\nseeds = 2\n'
@@ -169,6 +181,7 @@ def test_cli_sweep_end_to_end(tmp_path: Path) -> None:
     assert "not estimated" not in dry.stdout
 
 
+@pytest.mark.slow
 def test_cli_sweep_paired_on_a_grid_axis_and_export(tmp_path: Path) -> None:
     """--baseline env.L=1 pairs L = 3 with L = 1 seed by seed; --export copies the runs' metrics
     under readable names, with summary.csv, paired.csv and the report's figures."""
@@ -240,6 +253,7 @@ def test_cli_sweep_paired_on_a_grid_axis_and_export(tmp_path: Path) -> None:
     assert "Traceback" not in gone.stderr
 
 
+@pytest.mark.slow
 def test_export_then_import_continues_a_sweep_elsewhere(tmp_path: Path) -> None:
     """A sweep continued in a fresh folder (another machine) with --import DIR runs only what the
     export lacks; the imported runs aggregate to the same numbers, and the export merges."""
@@ -306,6 +320,7 @@ def test_export_then_import_continues_a_sweep_elsewhere(tmp_path: Path) -> None:
         import_exported(more, tmp_path / "e", dest)
 
 
+@settings(deadline=None)  # no time limit per example: a loaded machine is no failure
 @given(method=st.sampled_from(["hbrl", "hbrl_plus", "sac", "lgcp"]),
        fields=st.dictionaries(
            st.from_regex(r"(env|train|explore)\.[a-z_][a-z0-9_]{0,8}", fullmatch=True),
@@ -401,6 +416,7 @@ def test_run_estimates_from_finished_runs(tmp_path: Path) -> None:
     assert est(lgcp[1]) == pytest.approx(30.0)
 
 
+@pytest.mark.slow
 def test_cli_sweep_deadline(tmp_path: Path) -> None:
     """A deadline that has passed is one line and exit 2; one reached while a run is going
     checkpoints it (resumable: the same command continues it) and the sweep ends normally."""
@@ -414,13 +430,16 @@ def test_cli_sweep_deadline(tmp_path: Path) -> None:
     assert bad.returncode == 2 and bad.stderr.count("\n") == 1
     assert "--deadline 2000-01-01T00:00: that time has passed" in bad.stderr
     assert not out.exists()
-    r = subprocess.run([*args, "--deadline", "+20s"], capture_output=True, text=True,
-                       timeout=600)
+    # the deadline falls once the run has finished an episode (tests/probes.py), not at a time
+    probes = str(Path(__file__).resolve().parent / "probes.py")
+    metrics = str(out / "runs" / "*" / "metrics.csv")
+    r = subprocess.run([sys.executable, probes, "--deadline-when", metrics, "--", *args[3:],
+                        "--deadline", "+12h"], capture_output=True, text=True, timeout=900)
     assert r.returncode == 0, r.stderr
     assert "1 runs were checkpointed at the deadline" in r.stdout
     (name,) = [s.name for s in load_experiment(f).runs()]
     run = out / "runs" / name
-    assert run_status(run) == "partial"
+    assert run_status(run) == "partial" and len(read_metrics(run / "metrics.csv")) >= 1
     assert json.loads((run / "run.json").read_text())["status"] == "interrupted"
     assert not (run / "error.txt").exists()
 

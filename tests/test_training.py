@@ -79,6 +79,7 @@ def test_resolve_method() -> None:
 
 # -- every method end to end ----------------------------------------------------------------------
 
+@pytest.mark.slow
 @pytest.mark.parametrize("method", method_names())
 def test_method_end_to_end(method: str, tmp_path: Path) -> None:
     out = tmp_path / "run"
@@ -169,6 +170,7 @@ def test_seeding_beyond_capacity_keeps_the_newest(warm: Path) -> None:
     np.testing.assert_array_equal(rb.observations[order, 0], buf.obs[M - 64:])
 
 
+@pytest.mark.slow
 def test_train_seeds_only_for_buffer_methods(warm: Path, tmp_path: Path) -> None:
     got = {m: train(tuned(small(), method=m), tmp_path / m, warm_start=warm, seed=3).stats["seeded"]
            for m in ("buffer_only", "belief_only")}
@@ -198,6 +200,7 @@ def test_belief_transfer_first_episode_only(warm: Path) -> None:
     assert not prior["counts"].any() and not prior["exposure"].any()
 
 
+@pytest.mark.slow
 def test_train_transfers_belief_per_method(warm: Path, tmp_path: Path) -> None:
     buf = buffer_io.load(warm, small())
     lam_star = float(np.exp(buf.belief["u"][MultiUAVEnv(small().env).grid.mask]).mean())
@@ -229,6 +232,7 @@ def test_p_loss_thinning_within_binomial_bound(warm: Path) -> None:
     assert abs(kept - n * (1 - p)) < 5 * sd
 
 
+@pytest.mark.slow
 def test_p_loss_argument_overrides_config(warm: Path, tmp_path: Path) -> None:
     res = train(tuned(small(), method="hbrl", p_loss=0.5), tmp_path / "r", warm_start=warm, seed=3)
     assert Config.load(tmp_path / "r" / "config.toml").train.p_loss == 0.5
@@ -256,6 +260,7 @@ def test_bc_lowers_the_nll(warm: Path) -> None:
 
 # -- reproducibility, resume, errors -------------------------------------------------------------
 
+@pytest.mark.slow
 def test_same_seed_same_metrics(tmp_path: Path) -> None:
     a = train(tuned(small(), method="hbrl"), tmp_path / "a", seed=4)
     b = train(tuned(small(), method="hbrl"), tmp_path / "b", seed=4)
@@ -281,6 +286,7 @@ def test_actor_loss_builds_no_critic_weight_gradient() -> None:
     assert all(p.grad is not None for p in params)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("method", ["sac", "hbrl_plus"])
 def test_skipping_critic_weight_gradients_keeps_every_bit(method: str, tmp_path: Path,
                                                           monkeypatch: pytest.MonkeyPatch) -> None:
@@ -308,6 +314,7 @@ def test_skipping_critic_weight_gradients_keeps_every_bit(method: str, tmp_path:
     assert all(th.equal(fa[k], fb[k]) for k in tensors)
 
 
+@pytest.mark.slow
 def test_resume_after_interrupt_continues_exactly(warm: Path, tmp_path: Path) -> None:
     cfg = small(K=K_W + 3, checkpoint_every=2)
     ref = train(tuned(cfg, method="hbrl"), tmp_path / "ref", warm_start=warm, seed=3)
@@ -329,6 +336,7 @@ def test_resume_after_interrupt_continues_exactly(warm: Path, tmp_path: Path) ->
     assert train(tuned(cfg, method="hbrl"), out, resume=True).status == "complete"  # nothing left
 
 
+@pytest.mark.slow
 def test_resume_mid_episode_has_no_duplicate_or_missing_episode(
         tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     cfg = small(K=4, checkpoint_every=1)
@@ -351,6 +359,7 @@ def test_resume_mid_episode_has_no_duplicate_or_missing_episode(
     assert [r["episode"] for r in read_metrics(out / "metrics.csv")] == [1, 2, 3, 4]
 
 
+@pytest.mark.slow
 def test_lgcp_resume(tmp_path: Path) -> None:
     cfg = small(checkpoint_every=1)
     ref = train(tuned(cfg, method="lgcp"), tmp_path / "ref", seed=2)
@@ -360,6 +369,7 @@ def test_lgcp_resume(tmp_path: Path) -> None:
     assert same_rows(read_metrics(tmp_path / "run" / "metrics.csv"), ref.metrics)
 
 
+@pytest.mark.slow
 def test_incompatible_buffer_is_rejected_before_writing(warm: Path, tmp_path: Path) -> None:
     cfg = small().override({"env": {"N": 3}})
     with pytest.raises(buffer_io.BufferError, match=r"N \(fleet size\) 2 does not match"):
@@ -369,6 +379,7 @@ def test_incompatible_buffer_is_rejected_before_writing(warm: Path, tmp_path: Pa
         train(tuned(small(), method="hbrl", K=K_W), tmp_path / "run", warm_start=warm)
 
 
+@pytest.mark.slow
 def test_model_file_is_weights_only(warm: Path, tmp_path: Path) -> None:
     train(tuned(small(K=K_W + 1), method="buffer_only"), tmp_path / "r", warm_start=warm, seed=3)
     blob = th.load(tmp_path / "r" / "model.pt", weights_only=True)
@@ -378,6 +389,7 @@ def test_model_file_is_weights_only(warm: Path, tmp_path: Path) -> None:
         load_policy(tmp_path / "r")
 
 
+@pytest.mark.slow
 def test_interrupt_after_the_last_episode_resumes_to_complete(warm: Path, tmp_path: Path) -> None:
     cfg = small(K=K_W + 1)
     with pytest.raises(TrainInterrupted):

@@ -10,6 +10,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 from hbrl.io import write_metrics
 from hbrl.metrics import warmstart_scorecard
 from hbrl.runs import load_folder
@@ -67,6 +69,7 @@ def test_goals_of_a_folder(tmp_path: Path) -> None:
                         "seeds; 1 never reach it | <= 0.60x |")
 
 
+@pytest.mark.slow
 def test_the_command_prints_the_goals_and_writes_the_csv(tmp_path: Path) -> None:
     folder = _folder(tmp_path)
     out = tmp_path / "goals.csv"
@@ -84,6 +87,7 @@ def test_the_command_prints_the_goals_and_writes_the_csv(tmp_path: Path) -> None
     assert out.read_bytes().count(b"\r\n") == 4  # csv's line ends, as the committed goals.csv
 
 
+@pytest.mark.slow
 def test_bad_input_one_line_exit_2(tmp_path: Path) -> None:
     empty = tmp_path / "empty"
     empty.mkdir()

@@ -50,6 +50,7 @@ def poison_step(monkeypatch: pytest.MonkeyPatch, at: int, key: str) -> None:
     monkeypatch.setattr(TrainEnv, "step", poisoned)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(("key", "what"), [("reward", "the reward is nan"),
                                            ("mean_var", "the belief's mean variance is nan")])
 def test_non_finite_step_stops_keeps_the_checkpoint_and_resumes(
@@ -70,6 +71,7 @@ def test_non_finite_step_stops_keeps_the_checkpoint_and_resumes(
     assert without_wall(read_metrics(out / "metrics.csv")) == without_wall(ref.metrics)
 
 
+@pytest.mark.slow
 def test_non_finite_parameter_stops_the_run(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     update = SAC.train
     calls = {"n": 0}
