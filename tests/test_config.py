@@ -7,6 +7,7 @@ from pathlib import Path
 import pytest
 
 from hbrl.config import Config, ConfigError, EnvConfig, TrainConfig
+from hbrl.resolve import check
 
 
 def test_paper_preset_is_the_papers_table() -> None:
@@ -77,5 +78,7 @@ def test_train_cross_field_checks() -> None:
     with pytest.raises(ConfigError, match=r"^train\.batch_size: 257 exceeds train\.buffer_size = 256"):
         TrainConfig.preset("paper", batch_size=257, buffer_size=256)
     assert TrainConfig.preset("paper", batch_size=256, buffer_size=256).batch_size == 256
+    # learning_starts against the method's warm start: a check against the method registry
+    cold = Config.preset("small").override({"train": {"method": "sac", "K": 1, "learning_starts": 50}})
     with pytest.raises(ConfigError, match=r"^train\.learning_starts: .* K \* T = 50 steps"):
-        Config.preset("small").override({"train": {"method": "sac", "K": 1, "learning_starts": 50}})
+        check(cold)

@@ -39,6 +39,7 @@ from hbrl.replay import (
     next_planner_actions,
     seed_replay_buffer,
 )
+from hbrl.resolve import resolve
 from hbrl.schedules import demo_ratio_schedule, roll_in_schedule
 from hbrl.training import TrainEnv, TrainInterrupted, load_policy, make_model, train
 
@@ -454,8 +455,9 @@ def test_auto_planner_is_the_methods_demonstrator() -> None:
         assert paper.override({"train": {"method": method}}).planner == want
     chosen = paper.override({"train": {"method": "hbrl_plus"}, "explore": {"planner": "ucb"}})
     assert chosen.planner == "ucb"  # an explicit planner wins
+    assert resolve(chosen).planner == "ucb" and resolve(paper).planner == "pathmi"
     with pytest.raises(ConfigError, match=r"explore\.planner"):
-        paper.override({"explore": {"planner": "automatic"}})
+        resolve(paper.override({"explore": {"planner": "automatic"}}))
 
 
 def test_auto_explore_equals_an_explicit_pathmi_run() -> None:

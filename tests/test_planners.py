@@ -155,8 +155,9 @@ def test_pathmi_beats_random_on_belief_correlation() -> None:
 
 
 def test_every_registered_planner_builds_through_the_registry() -> None:
-    from hbrl.config import ExploreConfig
+    from hbrl.config import Config, ExploreConfig
     from hbrl.planners import PLANNERS, Planner, planner_class, planner_names
+    from hbrl.resolve import check
 
     names = planner_names()
     assert {"pathmi", "pathmi_service", "ucb", "lawnmower", "random"} <= set(names)
@@ -164,12 +165,12 @@ def test_every_registered_planner_builds_through_the_registry() -> None:
         plan = make_planner(name, seed=0, kappa=3.0)
         assert isinstance(plan, Planner) and plan.name == name
         assert planner_class(name) is PLANNERS[name] is type(plan)
-        assert type(planner_class(name).from_config(ExploreConfig(planner=name), 0)) is type(plan)
+        assert type(make_planner(name, config=ExploreConfig(planner=name), seed=0)) is type(plan)
     assert make_planner("ucb", kappa=3.0).kappa == 3.0  # type: ignore[attr-defined]
     with pytest.raises(ValueError, match="planner"):
         make_planner("astar")
     with pytest.raises(ValueError, match=r"explore\.planner"):
-        ExploreConfig(planner="astar")
+        check(Config(explore=ExploreConfig(planner="astar")))
 
 
 def test_lawnmower_covers_its_subregion_within_T_where_the_geometry_allows() -> None:

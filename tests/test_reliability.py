@@ -16,6 +16,7 @@ from hypothesis import strategies as st
 from conftest import BACKEND
 from hbrl.config import MAX_LENGTH, MAX_PARAM, Config, ConfigError, EnvConfig
 from hbrl.grid import OVERLAP_LEVELS, Grid, centre_counts, empty_subregion, strip_subregions
+from hbrl.resolve import resolve
 from hbrl.resources import ENV_VAR, check_resources, estimate, format_bytes, memory_limit
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
@@ -126,12 +127,13 @@ def test_batch_larger_than_the_replay_buffer(tmp_path: Path) -> None:
 
 def test_learning_starts_within_the_run() -> None:
     small = Config.preset("small").override({"train": {"method": "sac"}})  # K = 8, T = 50
-    assert small.override({"train": {"learning_starts": 399}}).train.learning_starts == 399
+    assert resolve(small.override({"train": {"learning_starts": 399}})).config.train.learning_starts == 399
+    late = small.override({"train": {"learning_starts": 400}})  # checked against the method
     with pytest.raises(ConfigError, match=r"^train\.learning_starts: 400 is not within .* 400 steps"):
-        small.override({"train": {"learning_starts": 400}})
+        resolve(late)
     for method in ("hbrl", "lgcp"):  # seeded replay learns from step 0; the planner never learns
         cfg = small.override({"train": {"method": method, "learning_starts": 10**6}})
-        assert cfg.train.learning_starts == 10**6
+        assert resolve(cfg).config.train.learning_starts == 10**6
 
 
 def test_header_only_points_file_gives_one_line(tmp_path: Path) -> None:

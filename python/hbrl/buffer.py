@@ -48,6 +48,7 @@ from hbrl.errors import BufferFileError, ConfigError, FileCheckError
 from hbrl.filecheck import read_npz
 from hbrl.io import atomic_write
 from hbrl.observation import flat_width
+from hbrl.resolve import check
 
 __all__ = ["KEYS", "SCHEMA_VERSION", "BufferError", "BufferFileError", "WarmStartBuffer", "load", "save"]
 
@@ -137,6 +138,7 @@ def load(path: str | Path, config: Config | None = None) -> WarmStartBuffer:
         cfg_values = json.loads(scalar("config_json", "U"))
         file_cfg = Config.preset(cfg_values.get("preset", "paper")).override(
             cfg_values, f" in {p} (config_json)")
+        check(file_cfg)
     except (json.JSONDecodeError, AttributeError) as exc:
         raise _fail(p, f"config_json: not a valid config ({exc})") from None
     except ConfigError as exc:

@@ -159,7 +159,8 @@ SeedOpt = Annotated[int, typer.Option("--seed", min=0, max=SEED_MAX,
 def _resolve(preset: str | None, config: Path | None, seed: int | None = None,
              sets: list[str] | None = None) -> Config:
     """The command's config: the preset, the ``--config`` file's fields, then the ``--set``
-    overrides (each ``section.field=value``, the value read as TOML)."""
+    overrides (each ``section.field=value``, the value read as TOML), checked against the
+    method and planner registries (`hbrl.resolve.check`)."""
     cfg = Config.load(config, preset)
     if sets:
         from hbrl.experiment import parse_override
@@ -171,6 +172,9 @@ def _resolve(preset: str | None, config: Path | None, seed: int | None = None,
         cfg = cfg.override(values, " (--set)")
     if seed is not None and cfg.env.scenario_seed < 0:
         cfg = cfg.override({"env": {"scenario_seed": seed}})
+    from hbrl.resolve import check
+
+    check(cfg)
     return cfg
 
 
@@ -234,6 +238,9 @@ def explore(
             cfg = cfg.override({"explore": {"planner": planner}})
         if episodes is not None:
             cfg = cfg.override({"explore": {"K_w": episodes}})
+        from hbrl.resolve import resolve
+
+        run = resolve(cfg)  # the one resolution of the command: its planner, its "auto" fields
         from hbrl.resources import check_resources
 
         check_resources(cfg, "explore")  # before any large allocation
@@ -247,7 +254,7 @@ def explore(
         rows: list[dict[str, Any]] = []
         t0 = time.perf_counter()
         with _progress("explore") as bar:
-            task = bar.add_task(f"explore ({cfg.planner})", total=K, reward="-", rate="")
+            task = bar.add_task(f"explore ({run.planner})", total=K, reward="-", rate="")
 
             def tick(row: dict[str, Any]) -> None:
                 rows.append(row)
@@ -255,7 +262,7 @@ def explore(
                 bar.update(task, advance=1, reward=f"{row['reward']:.1f}",
                            rate=f"{rate:.0f} steps/s")
 
-            result = run_explore(cfg, seed=seed, on_episode=tick)
+            result = run_explore(run, seed=seed, on_episode=tick)
         save(out_path, result.buffer)
         write_metrics(_sidecar(out_path, ".metrics.csv"), result.metrics)
         from hbrl.io import atomic_write
@@ -336,6 +343,9 @@ def train(
             if p_loss is not None:
                 knobs["p_loss"] = p_loss
             cfg = cfg.override({"train": knobs}, " (train options)")
+        from hbrl.resolve import check
+
+        check(cfg)
         from hbrl.resources import check_resources
 
         check_resources(cfg, "train", method=name)  # before any large allocation
@@ -588,6 +598,9 @@ def config_show(preset: PresetOpt = None, config: ConfigOpt = None) -> None:
     """Print the resolved configuration as TOML."""
     with _errors():
         cfg = Config.load(config, preset)
+        from hbrl.resolve import check
+
+        check(cfg)
         sys.stdout.write(cfg.to_toml())
 
 

@@ -32,6 +32,7 @@ from typing import Any, ClassVar, Literal, TypeVar
 import numpy as np
 
 from hbrl.errors import ConfigError
+from hbrl.grid import CNN_MIN, OVERLAP_LEVELS, empty_subregion, pooled_shape, strip_subregions
 
 __all__ = ["PRESETS", "Config", "ConfigError", "EnvConfig", "ExploreConfig", "TrainConfig"]
 
@@ -354,8 +355,6 @@ class EnvConfig(_Section):
 
     def _validate_subregion_cells(self) -> None:
         """Every subregion holds at least one cell centre (its G_i is not empty)."""
-        from hbrl.grid import OVERLAP_LEVELS, empty_subregion
-
         if self.layout == "rects":
             i = empty_subregion(self.Lx, self.Ly, self.delta, self.N, None, self.subregions)
             _check("env", "subregions", i is None, f"rectangle {i} holds no cell centre of the "
@@ -369,8 +368,6 @@ class EnvConfig(_Section):
 
     def subregion_rects(self) -> list[tuple[float, float, float, float]]:
         """The agents' subregions A_i (SPEC section 3)."""
-        from hbrl.grid import OVERLAP_LEVELS, strip_subregions
-
         if self.layout == "rects":
             return [tuple(r) for r in self.subregions]  # type: ignore[misc]  # rows were validated to hold four numbers
         return strip_subregions(self.Lx, self.Ly, self.N, OVERLAP_LEVELS[self.overlap])
@@ -384,7 +381,8 @@ class ExploreConfig(_Section):
 
     K_w: int = 30  #: warm-start episodes
     #: a name of `hbrl.planners.planner_names` ("pathmi", "ucb", ...), or "auto": the method's
-    #: own demonstrator (`hbrl.methods.Method.demonstrator`: PathMI, pathmi_service for hbrl_plus)
+    #: own demonstrator (its ``explore.planner`` in `hbrl.methods.Method.defaults`: PathMI,
+    #: pathmi_service for hbrl_plus; resolved by `hbrl.resolve`)
     planner: str = "auto"
     kappa: float = 2.0  #: UCB exploration constant (Appendix A)
     #: pathmi_service: weight of the expected service along a candidate path (docs/model.md)
@@ -397,9 +395,6 @@ class ExploreConfig(_Section):
         _check("explore", "K_w", self.K_w >= 1, "must be >= 1")
         _check("explore", "kappa", self.kappa >= 0, "must be >= 0")
         _check("explore", "service_weight", self.service_weight >= 0, "must be >= 0")
-        from hbrl.planners import planner_names  # the one planner registry (lazy: no cycle)
-
-        _choice("explore", "planner", self.planner, ("auto", *planner_names()))
 
 
 @dataclass(frozen=True)
@@ -530,9 +525,6 @@ class TrainConfig(_Section):
         _check(s, "target_critics", n == "auto" or self.target_critics <= int(n),
                f"{self.target_critics} exceeds train.n_critics = {n}")
         _choice(s, "map_extractor", self.map_extractor, ("auto", "cnn", "flatten"))
-        from hbrl.methods import method_names  # the one method registry
-
-        _choice(s, "method", self.method, method_names())
 
 
 PRESETS = ("paper", "small")
@@ -555,20 +547,10 @@ class Config:
         self.validate()
 
     def validate(self) -> None:
-        """Checks across sections: SAC learns within the run; scaled rewards fit float32."""
-        from hbrl.methods import METHODS
-
-        method = METHODS.get(self.train.method)
-        steps = self.train.K * self.env.T
-        # a method that seeds the replay buffer learns from the first step (learner.learning_start)
-        waits = method is not None and method.learns and not method.seeds_replay
-        _check("train", "learning_starts", not waits or self.train.learning_starts < steps,
-               f"{self.train.learning_starts} is not within the run's K * T = {steps} steps "
-               f"of method {self.train.method!r} (no update would happen)")
+        """Checks across sections: "cnn" maps fit NatureCNN; scaled rewards fit float32 (the
+        checks against the method and planner registries are `hbrl.resolve.check`)."""
         if self.env.observation == "map" and self.train.map_extractor == "cnn":
-            from hbrl.observation import CNN_MIN, map_shape
-
-            _, h, w = map_shape(self.env)
+            h, w = pooled_shape(self.env.Gy, self.env.Gx)
             _check("train", "map_extractor", min(h, w) >= CNN_MIN,
                    f'"cnn" needs maps of at least {CNN_MIN} x {CNN_MIN} cells, this grid pools to '
                    f'{h} x {w} (use "flatten" or "auto")')
@@ -577,27 +559,24 @@ class Config:
                f"scaled step rewards may reach {scaled:.3g}, beyond the float32 replay buffer "
                f"(must stay <= {MAX_SCALED_REWARD:g}); lower it or env.w1, env.w2, env.w3")
 
+    # The method and planner registries sit above this module: what needs them (the names of
+    # train.method and explore.planner, learning_starts against the method, the "auto" fields)
+    # is `hbrl.resolve`. These two delegate to it, for callers of the config's own API.
+
     @property
     def planner(self) -> str:
-        """The Phase-1 planner that runs: ``explore.planner``, or with ``"auto"`` the method's
-        (`hbrl.methods.method_default`: PathMI; pathmi_service for hbrl_plus)."""
-        from hbrl.methods import method_default
+        """The Phase-1 planner that runs (`hbrl.resolve.planner`): ``explore.planner``, or with
+        ``"auto"`` the method's (PathMI; pathmi_service for hbrl_plus)."""
+        from hbrl import resolve
 
-        return str(method_default(self.train.method, "explore.planner", self.explore.planner))
+        return resolve.planner(self)
 
     def resolved(self) -> Config:
-        """This config with every ``"auto"`` field (`hbrl.methods.AUTO_FIELDS`) replaced by the
-        method's value: what a run writes as its config and runs with."""
-        from hbrl.methods import AUTO_FIELDS, method_default
+        """This config with every ``"auto"`` field replaced by the method's value
+        (`hbrl.resolve.resolved`): what a run writes as its config and runs with."""
+        from hbrl import resolve
 
-        values: dict[str, dict[str, Any]] = {}
-        for key in AUTO_FIELDS:
-            section, name = key.split(".")
-            current = getattr(getattr(self, section), name)
-            if isinstance(current, str) and current == "auto":
-                values.setdefault(section, {})[name] = method_default(self.train.method, key,
-                                                                     current)
-        return self.override(values) if values else self
+        return resolve.resolved(self)
 
     @classmethod
     def preset(cls, name: str = "paper") -> Config:

@@ -38,7 +38,7 @@ import torch as th
 
 from hbrl.config import Config, EnvConfig
 from hbrl.errors import ConfigError
-from hbrl.methods import get_method
+from hbrl.resolve import resolve
 from hbrl.rundir import RunDir
 
 __all__ = ["FORMATS", "METADATA_FILE", "LoadedActor", "actions", "export", "load_actor",
@@ -105,7 +105,7 @@ def load_actor(run_dir: str | Path) -> LoadedActor:
     if not rd.config_path.is_file():
         raise FileNotFoundError(f"{rd.config_path}: not an hbrl run directory (config missing)")
     config = rd.read_config()
-    method = get_method(config.train.method)
+    method = resolve(config).method
     if not method.learns:
         raise ConfigError(f"{rd.path}: method {method.name!r} flies a planner only, there is no "
                           f"trained policy (`hbrl rollout {rd.path}` flies its planner)")

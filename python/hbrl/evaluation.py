@@ -21,6 +21,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from hbrl import resolve
 from hbrl.errors import ReportError
 from hbrl.io import atomic_write
 from hbrl.methods import METHODS
@@ -178,7 +179,7 @@ def evaluate_policies(groups: dict[str, list[Run]], eval_seeds: Sequence[int], *
                 notes.append(f"{r.name}: not evaluated ({exc})")
                 continue
             if policy is None:  # a planner-only run: its policy is its own planner
-                planner = r.config.planner
+                planner = resolve.planner(r.config)
                 if planner == "pathmi":  # the report's baseline: flown once per scenario
                     if key not in ev.baseline or (want_gif and not ev.baseline[key].frames):
                         act, reset = _planner()

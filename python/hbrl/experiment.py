@@ -17,6 +17,7 @@ from typing import Any
 from hbrl.config import Config
 from hbrl.errors import ConfigError
 from hbrl.methods import AUTO_FIELDS, METHODS
+from hbrl.resolve import check, resolve
 
 __all__ = ["Experiment", "RunSpec", "check_baseline", "load_experiment", "parse_override",
            "run_name"]
@@ -86,11 +87,11 @@ def run_name(config: Config, method: str, seed: int) -> str:
     """``<method>-<hash>``: the hash a digest of what the run runs, the method and the seed.
 
     What it runs is the config with the method's values of the ``"auto"`` fields
-    (`hbrl.config.Config.resolved`), as the fields that differ from the declared defaults, an
+    (`hbrl.resolve.resolve`), as the fields that differ from the declared defaults, an
     ``"auto"`` field's default taken as the paper's value (`hbrl.methods.AUTO_FIELDS`). So a run
     keeps its name when hbrl gains a field whose default keeps today's behaviour, and gets a new
     one when what it runs changes, also by a change of its method's defaults."""
-    resolved = config.override({"train": {"method": method}}).resolved()
+    resolved = resolve(config, method).config
     reference: dict[str, dict[str, Any]] = {name: type(getattr(resolved, name))().to_dict()
                                             for name in ("env", "explore", "train")}
     for key, value in AUTO_FIELDS.items():
@@ -143,6 +144,7 @@ def load_experiment(path: str | Path, *, seeds: int | None = None, episodes: int
         section, name, value = parse_override(text)
         extra.setdefault(section, {})[name] = value
     base = base.override(extra, " (--set)")
+    check(base)
     for text in grid or []:
         section, name, value = parse_override(text, "--grid")
         data.setdefault("grid", {})[f"{section}.{name}"] = value if isinstance(value, list) \

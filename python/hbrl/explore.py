@@ -20,6 +20,7 @@ from hbrl.config import Config
 from hbrl.env import MultiUAVEnv
 from hbrl.observation import flat_width, flatten_observation
 from hbrl.planners import Planner, make_planner
+from hbrl.resolve import Resolved, resolve
 from hbrl.wrappers import EpisodeStatistics
 
 __all__ = ["EpisodeResult", "ExploreResult", "explore", "run_episode"]
@@ -131,28 +132,30 @@ class _Finished:
 
 
 def explore(
-    config: Config,
+    config: Config | Resolved,
     episodes: int | None = None,
     *,
     seed: int = 0,
     on_episode: Callable[[dict[str, Any]], None] | None = None,
 ) -> ExploreResult:
-    """Run Phase 1: ``config.explore.K_w`` episodes with ``config.planner`` (``explore.planner``;
+    """Run Phase 1: ``config.explore.K_w`` episodes with its planner (``explore.planner``;
     ``"auto"`` is the method's demonstrator), the env seeded once with ``seed``
     (bit-reproducible). ``episodes`` is accepted for callers of the earlier signature and must
-    equal ``config.explore.K_w`` when given (the config is the one route).
+    equal ``config.explore.K_w`` when given (the config is the one route). ``config`` may be
+    the `hbrl.resolve.Resolved` record a command resolved where it started.
 
     Ctrl-C stops after the last finished episode: the result holds those episodes (their
     transitions, metrics rows and final belief) and ``interrupted=True``; with none finished the
     interrupt propagates.
     """
+    run = config if isinstance(config, Resolved) else resolve(config)
+    config = run.config  # "auto" fields: the method's values (the buffer records them)
     if episodes is not None and episodes != config.explore.K_w:
         raise ValueError(f"explore: episodes={episodes} differs from explore.K_w = "
                          f"{config.explore.K_w}; set explore.K_w in the config")
-    config = config.resolved()  # "auto" fields: the method's values (the buffer records them)
     K = config.explore.K_w
     env = MultiUAVEnv(config.env)
-    plan = make_planner(config.planner, config=config.explore, seed=seed)
+    plan = make_planner(run.planner, config=config.explore, seed=seed)
     policy = planner_policy(plan)
     done: list[_Finished] = []
     t0 = time.perf_counter()

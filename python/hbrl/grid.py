@@ -15,8 +15,13 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["Grid", "centre_counts", "empty_subregion", "footprint_cells", "footprint_cells_reference",
-           "strip_subregions"]
+__all__ = ["CNN_MIN", "MAP_MAX", "Grid", "centre_counts", "empty_subregion", "footprint_cells",
+           "footprint_cells_reference", "pool_factor", "pooled_shape", "strip_subregions"]
+
+#: Largest side of the ``"map"`` observation's channels after pooling.
+MAP_MAX = 64
+#: Smallest side SB3's ``NatureCNN`` takes (``train.map_extractor = "cnn"``).
+CNN_MIN = 36
 
 Rect = tuple[float, float, float, float]
 
@@ -159,3 +164,14 @@ def footprint_cells(
     from hbrl import _core
 
     return list(_core.footprint_cells(mask, positions, float(delta), float(r_c)))
+
+
+def pool_factor(gy: int, gx: int, limit: int = MAP_MAX) -> int:
+    """Smallest integer ``f >= 1`` with ``ceil(gy / f) <= limit`` and ``ceil(gx / f) <= limit``."""
+    return max(1, math.ceil(max(gy, gx) / limit))
+
+
+def pooled_shape(gy: int, gx: int) -> tuple[int, int]:
+    """``(H, W)``: the ``(gy, gx)`` grid pooled by `pool_factor` (the ``"map"`` channels)."""
+    f = pool_factor(gy, gx)
+    return math.ceil(gy / f), math.ceil(gx / f)

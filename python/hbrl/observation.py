@@ -39,6 +39,7 @@ from gymnasium import spaces
 from numpy.typing import NDArray
 
 from hbrl.belief import U_BOUND
+from hbrl.grid import CNN_MIN, MAP_MAX, pool_factor, pooled_shape
 
 if TYPE_CHECKING:
     from hbrl.config import EnvConfig
@@ -48,18 +49,9 @@ __all__ = ["CNN_MIN", "MAP_MAX", "MODES", "PAD", "ObservationBuilder", "belief_c
            "flatten_observation", "map_shape", "pool_factor", "unflatten_observations"]
 
 MODES = ("state", "patch", "map")
-#: Largest side of the ``"map"`` channels after pooling.
-MAP_MAX = 64
-#: Smallest side SB3's ``NatureCNN`` takes (``train.map_extractor = "cnn"``).
-CNN_MIN = 36
 #: Value of the cells outside the grid or outside G, in every channel.
 PAD = 0.0
 N_CHANNELS = 3
-
-
-def pool_factor(gy: int, gx: int, limit: int = MAP_MAX) -> int:
-    """Smallest integer ``f >= 1`` with ``ceil(gy / f) <= limit`` and ``ceil(gx / f) <= limit``."""
-    return max(1, math.ceil(max(gy, gx) / limit))
 
 
 def belief_channels(env: MultiUAVEnv) -> NDArray[np.float64]:
@@ -80,8 +72,7 @@ def _channel_high(cfg: EnvConfig) -> NDArray[np.float64]:
 
 def map_shape(cfg: EnvConfig) -> tuple[int, int, int]:
     """Shape ``(3, H, W)`` of the pooled ``"map"`` channels."""
-    f = pool_factor(cfg.Gy, cfg.Gx)
-    return (N_CHANNELS, math.ceil(cfg.Gy / f), math.ceil(cfg.Gx / f))
+    return (N_CHANNELS, *pooled_shape(cfg.Gy, cfg.Gx))
 
 
 def flat_width(cfg: EnvConfig) -> int:

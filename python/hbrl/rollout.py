@@ -35,7 +35,7 @@ from numpy.typing import NDArray
 from hbrl.config import Config
 from hbrl.env import MultiUAVEnv
 from hbrl.errors import ConfigError
-from hbrl.methods import get_method
+from hbrl.resolve import Resolved, planner, resolve
 from hbrl.rundir import RunDir
 
 __all__ = ["COLUMNS", "Pilot", "RolloutResult", "default_seeds", "parse_seeds", "planner_pilot",
@@ -85,15 +85,15 @@ def run_pilot(run_dir: str | Path, *, actor_only: bool = False) -> Pilot:
         raise FileNotFoundError(f"{rd.path}: run directory not found")
     if not rd.config_path.is_file():
         raise FileNotFoundError(f"{rd.config_path}: not an hbrl run directory (config missing)")
-    config = rd.read_config()
-    m = get_method(config.train.method)
+    run = resolve(rd.read_config())  # the run's own config: its "auto" fields already resolved
+    config, m = run.config, run.method
     if config.env.scenario_seed < 0:  # a run's config records its scenario; an old one may not
         info = rd.read_info() if rd.info_path.is_file() else {}
         config = config.override({"env": {"scenario_seed": int(info.get("seed", 0))}})
     if not m.learns:
-        return planner_pilot(config, config.planner)
+        return planner_pilot(config, run.planner)
     if m.plus and config.train.planner_in_loop == "q_select" and not actor_only:
-        return _actor_planner_pilot(rd, config)
+        return _actor_planner_pilot(rd, Resolved(config, m))
     from hbrl.deploy import load_actor
 
     module = load_actor(rd.path).module
@@ -112,7 +112,7 @@ def run_pilot(run_dir: str | Path, *, actor_only: bool = False) -> Pilot:
     return Pilot("actor", config, lambda _seed: (act, None))
 
 
-def _actor_planner_pilot(rd: RunDir, config: Config) -> Pilot:
+def _actor_planner_pilot(rd: RunDir, run: Resolved) -> Pilot:
     """The actor and its planner, the one the critics prefer executed (`HbrlSAC.select`)."""
     import torch as th
     from stable_baselines3.common.vec_env import DummyVecEnv
@@ -128,8 +128,9 @@ def _actor_planner_pilot(rd: RunDir, config: Config) -> Pilot:
         blob = load_model_blob(rd.model_path)
     except ValueError as exc:
         raise ConfigError(str(exc)) from None
+    config = run.config
     env = MultiUAVEnv(config.env)
-    model = make_model(config, DummyVecEnv([lambda: env]), seed=0)
+    model = make_model(run, DummyVecEnv([lambda: env]), seed=0)
     try:
         model.policy.load_state_dict(blob["policy"])
     except (RuntimeError, KeyError) as exc:
@@ -138,7 +139,7 @@ def _actor_planner_pilot(rd: RunDir, config: Config) -> Pilot:
     planner_steps: list[int] = []
 
     def start(seed: int) -> tuple[Act, Callable[[MultiUAVEnv], None] | None]:
-        plan = make_planner(config.planner, config=config.explore, seed=seed)
+        plan = make_planner(run.planner, config=config.explore, seed=seed)
         planner_steps.append(0)
 
         def act(env: MultiUAVEnv, obs: Any) -> NDArray[np.float32]:
@@ -156,11 +157,11 @@ def _actor_planner_pilot(rd: RunDir, config: Config) -> Pilot:
 
 
 def planner_pilot(config: Config, name: str) -> Pilot:
-    """The planner ``name`` (``"auto"``: the config's, `Config.planner`) on ``config``, its
+    """The planner ``name`` (``"auto"``: the config's, `hbrl.resolve.planner`) on ``config``, its
     ``explore`` section giving its settings; scenario seed -1 becomes 0."""
     from hbrl.planners import make_planner, planner_names
 
-    name = config.planner if name == "auto" else name
+    name = planner(config) if name == "auto" else name
     if name not in planner_names():
         raise ConfigError(f"--planner {name}: unknown planner (choose from "
                           f"{', '.join(planner_names())})")

@@ -188,10 +188,15 @@ class RunDir:
 
     # -- config ---------------------------------------------------------------------------------
     def read_config(self) -> Any:
-        """The run's `hbrl.config.Config` (``ConfigError`` naming the file if it is bad)."""
+        """The run's `hbrl.config.Config`, checked against the registries (`hbrl.resolve.check`;
+        ``ConfigError`` naming the file or field if it is bad)."""
         from hbrl.config import Config
+        from hbrl.resolve import check
 
-        return Config.from_toml(self.config_path.read_text(encoding="utf-8"), str(self.config_path))
+        config = Config.from_toml(self.config_path.read_text(encoding="utf-8"),
+                                  str(self.config_path))
+        check(config)
+        return config
 
     def write_config(self, config: Any) -> None:
         atomic_write(self.config_path, config.to_toml())

@@ -38,6 +38,7 @@ from hbrl.io import (
     read_metrics,
 )
 from hbrl.methods import METHOD_ORDER, METHODS
+from hbrl.resolve import check
 from hbrl.rundir import RunDir
 
 __all__ = ["ReportError", "Run", "RunSource", "assign_labels", "load_exported", "load_folder",
@@ -184,6 +185,7 @@ def load_exported(path: Path) -> Run:
     if cfg_path.is_file():
         try:
             cfg = Config.from_toml(cfg_path.read_text(encoding="utf-8"), str(cfg_path))
+            check(cfg)
         except (ConfigError, OSError, UnicodeDecodeError) as exc:
             raise ReportError(str(exc) if str(cfg_path) in str(exc)
                               else f"{cfg_path}: {exc}") from None

@@ -33,6 +33,7 @@ from hbrl.methods import Method, get_method
 from hbrl.planner_loop import PlannerInLoop, choose
 from hbrl.policies import ent_coef, policy_spec, target_entropy
 from hbrl.replay import replay_buffer_class
+from hbrl.resolve import Resolved, resolve
 from hbrl.schedules import Schedule, actor_lr_schedule
 from hbrl.wrappers import TrainEnv
 
@@ -433,16 +434,22 @@ def _ent_init(value: str) -> float:
     return 1.0 if value == "auto" else float(value)
 
 
-def make_model(config: Config, vec_env: DummyVecEnv, *, seed: int, method: str | None = None,
+def make_model(config: Config | Resolved, vec_env: DummyVecEnv, *, seed: int,
+               method: str | None = None,
                loop: PlannerInLoop | None = None, tensorboard_log: str | None = None) -> HbrlSAC:
     """SAC with the paper's Table: MLP ``hidden`` (256, 256) ReLU, lr 3e-4, buffer 10^4, batch 256,
     gamma 0.99, tau 0.005, automatic temperature (``ent_coef_init``) with target entropy
     -``target_entropy_scale`` dim(A), one update per step, on the CPU; the method is ``method`` or
-    ``config.train.method``; ``loop`` the planner in the loop (default none)."""
-    m = get_method(method or config.train.method)
-    if m.name != config.train.method:
-        config = config.override({"train": {"method": m.name}})
-    config = config.resolved()  # the method's values of the "auto" fields
+    ``config.train.method``; ``loop`` the planner in the loop (default none). ``config`` may be
+    the `hbrl.resolve.Resolved` record of the run (then ``method`` is its method's)."""
+    if isinstance(config, Resolved):
+        run = config
+        if method is not None and method != run.method.name:
+            raise ValueError(f"make_model: method {method!r} is not the resolved run's "
+                             f"{run.method.name!r}")
+    else:
+        run = resolve(config, get_method(method).name if method is not None else None)
+    config, m = run.config, run.method  # the method's values of the "auto" fields
     t = config.train
     loop = loop or PlannerInLoop.off()
     learning_starts, warmup = learning_start(config, m)

@@ -47,11 +47,13 @@ from hbrl.errors import ConfigError, OutputError, TrainDiverged, TrainInterrupte
 from hbrl.explore import explore, planner_policy, run_episode
 from hbrl.io import METRIC_COLUMNS, atomic_write, read_metrics, write_metrics
 from hbrl.machine import machine_info, machine_list
-from hbrl.methods import Method, get_method, resolve_method
+from hbrl.methods import Method, resolve_method
 from hbrl.planner_loop import PlannerInLoop
 from hbrl.planners import make_planner
 from hbrl.policies import policy_class, policy_spec
 from hbrl.replay import ThinnedReplayBuffer, seed_replay_buffer
+from hbrl.resolve import Resolved, resolve
+from hbrl.resolve import planner as resolved_planner
 from hbrl.rundir import RunDir, sidecar
 from hbrl.sac import HbrlSAC, make_model, stage
 from hbrl.schedules import demo_ratio_schedule, roll_in_schedule
@@ -119,11 +121,11 @@ def _explore_rows(buf: WarmStartBuffer, path: Path | None) -> list[dict[str, Any
 
 
 def _resolve(config: Config, seed: int, warm_start: Path | None
-             ) -> tuple[Config, WarmStartBuffer | None]:
-    """The run's resolved config (K_w, scenario seed) and its warm-start buffer; all input checks
-    happen here, before anything is written."""
-    m = get_method(config.train.method)
-    config = config.resolved()  # the method's values of the "auto" fields, written with the run
+             ) -> tuple[Config, Method, WarmStartBuffer | None]:
+    """The run's resolved config (K_w, scenario seed), its method's record and its warm-start
+    buffer; all input checks happen here, before anything is written."""
+    run = resolve(config)  # the method's values of the "auto" fields, written with the run
+    config, m = run.config, run.method
     buf = None
     if warm_start is not None and not m.needs_buffer:
         warnings.warn(f"method {m.name!r} uses no warm start; ignoring {warm_start}", stacklevel=3)
@@ -141,7 +143,7 @@ def _resolve(config: Config, seed: int, warm_start: Path | None
     if m.needs_buffer and config.train.K <= config.explore.K_w:
         raise ConfigError(f"train.K: {config.train.K} total episodes leave no SAC episode after "
                           f"K_w = {config.explore.K_w} warm-start episodes (K includes K_w)")
-    return config, buf
+    return config, m, buf
 
 
 def train(
@@ -170,8 +172,8 @@ def train(
     if rd.holds_run():
         raise FileExistsError(f"{rd.info_path}: already holds a run; pass resume=True to "
                               "continue it, or choose another output folder")
-    config, buf = _resolve(config, seed, Path(warm_start) if warm_start is not None else None)
-    m = get_method(config.train.method)
+    config, m, buf = _resolve(config, seed,
+                              Path(warm_start) if warm_start is not None else None)
     rd.path.mkdir(parents=True, exist_ok=True)
     rd.write_config(config)
     used = str(Path(warm_start).resolve()) if warm_start is not None and buf is not None else None
@@ -179,7 +181,7 @@ def train(
             "K_w": config.explore.K_w if m.needs_buffer else 0, "warm_start": used,
             "machines": [machine_info()]}
     rd.write_info(info, "running")
-    return _run(rd, config, info, buf, None, on_episode)
+    return _run(rd, config, m, info, buf, None, on_episode)
 
 
 def _resume(rd: RunDir, on_episode: OnEpisode) -> TrainResult:
@@ -198,7 +200,8 @@ def _resume(rd: RunDir, on_episode: OnEpisode) -> TrainResult:
     moved = bool(machines) and here != machines[-1]
     info = {k: info[k] for k in ("method", "seed", "K", "K_w", "warm_start")}
     info["machines"] = machines + ([here] if moved or not machines else [])
-    m = get_method(info["method"])
+    run = resolve(config)  # its method is run.json's (check_record); its "auto" fields resolved
+    config, m = run.config, run.method
     if status == "complete" and (not m.learns or rd.model_path.is_file()):
         return TrainResult(rd.path, m.name, config, rd.read_metrics(), None,
                            "complete")  # nothing left to do
@@ -216,12 +219,13 @@ def _resume(rd: RunDir, on_episode: OnEpisode) -> TrainResult:
             raise FileNotFoundError(f"{src}: the run's warm-start buffer is gone")
     rows = rd.read_metrics() if rd.metrics_path.is_file() else []
     rd.write_info(info, "running")
-    return _run(rd, config, info, buf, rows, on_episode)
+    return _run(rd, config, m, info, buf, rows, on_episode)
 
 
-def _run(rd: RunDir, config: Config, info: dict[str, Any], buf: WarmStartBuffer | None,
-         old_rows: list[dict[str, Any]] | None, on_episode: OnEpisode) -> TrainResult:
-    m = get_method(info["method"])
+def _run(rd: RunDir, config: Config, m: Method, info: dict[str, Any],
+         buf: WarmStartBuffer | None, old_rows: list[dict[str, Any]] | None,
+         on_episode: OnEpisode) -> TrainResult:
+    """The resolved run (``config`` and its method's record ``m``) from Phase 1 to its end."""
     # deliberate: env steps (Rust pool) and SAC updates alternate in this process, so torch may use
     # every core; a sweep with W workers sets cores // W (docs/training.md, hbrl.threads)
     set_torch_threads(torch_threads_for(config.train.torch_threads))
@@ -229,12 +233,12 @@ def _run(rd: RunDir, config: Config, info: dict[str, Any], buf: WarmStartBuffer 
     stats: dict[str, Any] = {"phase1_s": 0.0}
     try:
         if not m.learns:
-            result = _run_lgcp(rd, config, info, old_rows or [], on_episode)
+            result = _run_lgcp(rd, config, m, info, old_rows or [], on_episode)
         else:
             rows: list[dict[str, Any]] = []
             if m.needs_buffer:
-                buf, rows = _phase1(rd, config, info, buf, on_episode, stats)
-            result = _run_sac(rd, config, info, buf, rows, old_rows, on_episode, stats)
+                buf, rows = _phase1(rd, Resolved(config, m), info, buf, on_episode, stats)
+            result = _run_sac(rd, config, m, info, buf, rows, old_rows, on_episode, stats)
     except KeyboardInterrupt:
         rd.write_info(info, "interrupted")
         raise TrainInterrupted(
@@ -253,13 +257,13 @@ def _run(rd: RunDir, config: Config, info: dict[str, Any], buf: WarmStartBuffer 
     return result
 
 
-def _phase1(rd: RunDir, config: Config, info: dict[str, Any], buf: WarmStartBuffer | None,
+def _phase1(rd: RunDir, run: Resolved, info: dict[str, Any], buf: WarmStartBuffer | None,
             on_episode: OnEpisode, stats: dict[str, Any]
             ) -> tuple[WarmStartBuffer, list[dict[str, Any]]]:
     """Phase 1 (Algorithm 1) inline, saved in the run, or the given buffer; its metrics rows."""
     if buf is None:
         t1 = time.perf_counter()
-        res = explore(config, seed=info["seed"], on_episode=on_episode)
+        res = explore(run, seed=info["seed"], on_episode=on_episode)
         buf = res.buffer
         buffer_io.save(rd.buffer_path, buf)
         write_metrics(rd.buffer_metrics_path, res.metrics)
@@ -276,7 +280,7 @@ def _phase1(rd: RunDir, config: Config, info: dict[str, Any], buf: WarmStartBuff
 
 def planner_loop(config: Config, m: Method, seed: int) -> PlannerInLoop:
     """The run's planner in the loop, built once (`hbrl.planner_loop`): hbrl_plus's
-    ``train.planner_in_loop`` with its planner (``config.planner``), roll-in schedule,
+    ``train.planner_in_loop`` with its planner (`hbrl.resolve.planner`), roll-in schedule,
     critic-first warm-up and Q-filtered BC's proposals; off for every other method."""
     t = config.train
     if not m.plus:
@@ -284,7 +288,7 @@ def planner_loop(config: Config, m: Method, seed: int) -> PlannerInLoop:
     mode = t.planner_in_loop
     if mode == "off" and t.actor_freeze_episodes == 0:
         return PlannerInLoop.off()
-    planner = make_planner(config.planner, config=config.explore, seed=seed)
+    planner = make_planner(resolved_planner(config), config=config.explore, seed=seed)
     return PlannerInLoop(mode, planner, config.env.T, roll_in_schedule(t), t.actor_freeze_episodes,
                          store_proposals=mode == "q_select" and t.qfilter_bc > 0)
 
@@ -297,7 +301,7 @@ def _build(rd: RunDir, config: Config, m: Method, buf: WarmStartBuffer | None, s
     env = TrainEnv(MultiUAVEnv(config.env), belief=belief, reward_scale=config.train.reward_scale,
                    loop=loop)
     vec_env = DummyVecEnv([lambda: env])
-    model = make_model(config, vec_env, method=m.name, seed=seed, loop=loop,
+    model = make_model(Resolved(config, m), vec_env, seed=seed, loop=loop,
                        tensorboard_log=str(rd.tensorboard_dir))
     vec_env.seed(_phase_seed(seed, 2))  # the first reset's seed (SB3 set it to the model seed)
     model.train_env = env if loop.planner is not None else None
@@ -336,11 +340,12 @@ def _schedules(model: HbrlSAC, config: Config, m: Method, done: int) -> None:
         model.set_actor_frozen(done < config.train.actor_freeze_episodes)
 
 
-def _run_sac(rd: RunDir, config: Config, info: dict[str, Any], buf: WarmStartBuffer | None,
-             rows: list[dict[str, Any]], old_rows: list[dict[str, Any]] | None,
-             on_episode: OnEpisode, stats: dict[str, Any]) -> TrainResult:
+def _run_sac(rd: RunDir, config: Config, m: Method, info: dict[str, Any],
+             buf: WarmStartBuffer | None, rows: list[dict[str, Any]],
+             old_rows: list[dict[str, Any]] | None, on_episode: OnEpisode, stats: dict[str, Any]
+             ) -> TrainResult:
     """Algorithm 2 with SB3 SAC: K - K_w episodes (K for "sac"), checkpoints, metrics."""
-    m, seed, t = get_method(info["method"]), info["seed"], config.train
+    seed, t = info["seed"], config.train
     K_w = config.explore.K_w if m.needs_buffer else 0
     n_sac = t.K - K_w
     ck_dir = rd.checkpoints_dir
@@ -366,7 +371,7 @@ def _run_sac(rd: RunDir, config: Config, info: dict[str, Any], buf: WarmStartBuf
     rd.write_metrics(rows)
     counters = {"episodes_done": done}
     model.watchdog = Watchdog(episode=K_w + done + 1)
-    callback = EpisodeMetrics(_on_finished(rd, config, model, env, rows, counters, K_w, n_sac,
+    callback = EpisodeMetrics(_on_finished(rd, config, m, model, env, rows, counters, K_w, n_sac,
                                            on_episode, evals), model.watchdog)
     try:
         if n_sac - done > 0:
@@ -399,7 +404,7 @@ class _Evaluations:
     def __init__(self, rd: RunDir, config: Config, m: Method, K_w: int) -> None:
         self.rd, self.m, self.K_w = rd, m, K_w
         self.points = set(eval_points(config.train.K, config.train.eval_every))
-        planner = config.planner if (m.needs_buffer or not m.learns or m.plus) else None
+        planner = config.explore.planner if (m.needs_buffer or not m.learns or m.plus) else None
         self.evaluator = Evaluator(config, planner)
         self.with_planner = m.plus and config.train.planner_in_loop == "q_select"
         self.rows: list[dict[str, Any]] = []
@@ -432,14 +437,13 @@ class _Evaluations:
         self.seconds += time.perf_counter() - t0
 
 
-def _on_finished(rd: RunDir, config: Config, model: HbrlSAC, env: TrainEnv,
+def _on_finished(rd: RunDir, config: Config, m: Method, model: HbrlSAC, env: TrainEnv,
                  rows: list[dict[str, Any]], counters: dict[str, Any], K_w: int, n_sac: int,
                  on_episode: OnEpisode, evals: _Evaluations) -> Callable[[dict[str, Any]], None]:
     """What happens after each SAC episode: its metrics row (with the temperature, the mean
     losses of its updates and the plus learner's diagnostics), TensorBoard, the schedules, the
     evaluation at its points, periodic checkpoints."""
     clock = {"t": time.perf_counter(), "planner_steps": model.planner_steps}
-    m = get_method(config.train.method)
 
     def finished(row: dict[str, Any]) -> None:
         counters["episodes_done"] += 1
@@ -468,18 +472,18 @@ def _on_finished(rd: RunDir, config: Config, model: HbrlSAC, env: TrainEnv,
     return finished
 
 
-def _run_lgcp(rd: RunDir, config: Config, info: dict[str, Any], old_rows: list[dict[str, Any]],
-              on_episode: OnEpisode) -> TrainResult:
-    """The pure LGCP-PathMI baseline: K planner episodes (``config.planner``), no learning. The
+def _run_lgcp(rd: RunDir, config: Config, m: Method, info: dict[str, Any],
+              old_rows: list[dict[str, Any]], on_episode: OnEpisode) -> TrainResult:
+    """The pure LGCP-PathMI baseline: K planner episodes (``explore.planner``), no learning. The
     episode loop is Phase 1's, so its first K_w episodes equal Phase 1 of a run with the same seed.
     Checkpoint: the env's (and planner's) RNG state at an episode boundary, as JSON."""
     import json
 
     seed, K = info["seed"], config.train.K
     env = MultiUAVEnv(config.env)
-    plan = make_planner(config.planner, config=config.explore, seed=seed)
+    plan = make_planner(config.explore.planner, config=config.explore, seed=seed)
     policy = planner_policy(plan)
-    evals = _Evaluations(rd, config, get_method("lgcp"), 0)
+    evals = _Evaluations(rd, config, m, 0)
     ck = rd.checkpoints_dir / "lgcp.json"
     rows: list[dict[str, Any]] = []
     start = 0
@@ -531,7 +535,7 @@ def load_policy(run_dir: Path) -> tuple[Config, Policy | None]:
         config = rd.read_config()
     except FileNotFoundError:
         raise FileNotFoundError(f"{rd.config_path}: not a training run (missing)") from None
-    if not get_method(config.train.method).learns:
+    if not resolve(config).method.learns:
         return config, None
     path = rd.model_path
     if not path.is_file():
