@@ -1,10 +1,14 @@
 """hbrl: Hybrid Belief-Reinforcement Learning for multi-agent spatial exploration.
 
-Modules, in the order data flows: `config` (the paper's parameters), `grid` (cells, subregions,
-footprints), `demand` (ground truth), `belief` (LGCP belief; Rust core in `_core`), `env`
-(Gymnasium environment; `observation` its observation modes, `vector` its native vector
-env, `pettingzoo` its multi-agent API), `planners` (PathMI and Appendix A baselines), `buffer`
-(the warm-start file), `explore` (Phase 1), `training` (Phase 2, SAC), `report` (metrics and figures), `cli`.
+Modules, in the order data flows (docs/architecture.md has them all): `errors` (every
+exception), `config` (the paper's parameters; imports nothing above `errors` and `grid`), `grid`
+(cells, subregions, footprints), `demand` (ground truth), `belief` (LGCP belief; Rust core in
+`_core`, the NumPy reference `NumpyBelief` beside it), `env` (Gymnasium environment; `observation` its
+observation modes, `vector` its native vector env, `pettingzoo` its multi-agent API),
+`pathmi` and `planners` (PathMI and Appendix A baselines), `methods` and `resolve` (the method
+records; a config resolved against them), `buffer` (the warm-start file), `explore` (Phase 1),
+`training` (Phase 2, SAC: `sac`, `policies`, `wrappers`, `replay`, ...), `runs`, `metrics`,
+`comparison` and `report` (results), `sweep` (experiments), `cli` (the ``hbrl`` command).
 """
 
 from __future__ import annotations

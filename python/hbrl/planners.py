@@ -74,11 +74,6 @@ class Planner(abc.ABC):
         """The planner for these settings (default: no settings)."""
         return cls()
 
-    @classmethod
-    def from_config(cls, explore_cfg: ExploreConfig, seed: int | None = None) -> Planner:
-        """The planner for an ``explore`` config section."""
-        return cls.from_settings(seed=seed, **explore_cfg.to_dict())
-
     def reset(self, env: MultiUAVEnv) -> None:  # noqa: B027 - optional hook, default no-op
         """Called after ``env.reset``."""
 

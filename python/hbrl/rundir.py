@@ -118,10 +118,6 @@ class RunDir:
         """True when training has started here (``run.json`` exists)."""
         return self.info_path.is_file()
 
-    def is_run(self) -> bool:
-        """True when this looks like a run folder (a config and metrics)."""
-        return self.config_path.is_file() and self.metrics_path.is_file()
-
     def resumable(self) -> bool:
         """True when a started run can be continued with ``resume`` (config and run.json)."""
         return self.config_path.is_file() and self.info_path.is_file()
