@@ -109,7 +109,8 @@ def prepare(root: Path) -> dict[str, Path]:
     from hbrl import training
     from hbrl.config import Config
     from hbrl.rundir import RunDir
-    from hbrl.sweep import _spec_record, export, load_experiment
+    from hbrl.sweep import export, load_experiment
+    from hbrl.sweep_run import _spec_record
 
     root.mkdir(parents=True, exist_ok=True)
     done = root / "ready"

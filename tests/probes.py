@@ -91,7 +91,7 @@ _HOLD_AFTER = {"k": 0}
 
 
 def held_execute_run(spec: Any, run_dir: str, *args: Any, **kwargs: Any) -> dict[str, Any]:
-    """`hbrl.sweep.execute_run` in a worker, where a run with a seed >= 1 holds still after its
+    """`hbrl.sweep_run.execute_run` in a worker, where a run with a seed >= 1 holds still after its
     episode ``k`` (a planner-only run: `hbrl.training.run_episode`), ``<run>/held`` written."""
     import hbrl.training as training
     from hbrl.sweep import execute_run
@@ -113,7 +113,7 @@ def held_execute_run(spec: Any, run_dir: str, *args: Any, **kwargs: Any) -> dict
 def _hold_runs_after(k: int) -> None:
     import functools
 
-    import hbrl.sweep as sweep
+    import hbrl.sweep_run as sweep
 
     sweep.execute_run = functools.partial(held_execute_run, hold_after=k)  # type: ignore[assignment]
 

@@ -160,7 +160,7 @@ def _interrupt(exp: Any, out: Path, at: int) -> None:
     """Run every run of ``exp`` into ``out/runs`` as a sweep's worker would, and stop each after
     episode ``at`` (Ctrl-C, the deadline's SIGINT or SIGTERM: a checkpoint, ``interrupted``)."""
     from hbrl.rundir import RunDir
-    from hbrl.sweep import _spec_record
+    from hbrl.sweep_run import _spec_record
 
     for s in exp.runs():
         rd = RunDir(out / "runs" / s.name)

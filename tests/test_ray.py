@@ -43,7 +43,7 @@ def wait_for(what: str, ready: Callable[[], bool], proc: subprocess.Popen[str]) 
 
 
 def worker_folders(name: str, before: set[Path] | frozenset[Path] = frozenset()) -> list[Path]:
-    """The temporary folders of the Ray tasks running run ``name`` (`hbrl.sweep.execute_run`
+    """The temporary folders of the Ray tasks running run ``name`` (`hbrl.sweep_run.execute_run`
     names them ``hbrl-<run>-<pid>-*``), less those in ``before`` (a killed worker leaves its
     folder behind: an earlier session's must not be taken for this one's)."""
     return sorted(set(Path(tempfile.gettempdir()).glob(f"hbrl-{name}-*")) - set(before))

@@ -114,7 +114,7 @@ def test_runs_are_queued_seed_by_seed(tmp_path: Path, monkeypatch: pytest.Monkey
     f.write_text('name = "e"\npreset = "small"\nmethods = ["sac", "lgcp", "hbrl"]\nseeds = 3\n')
     exp = load_experiment(f)
     queued: list[tuple[int, str]] = []
-    monkeypatch.setattr("hbrl.sweep._local", lambda todo, root, workers, done, *rest: queued.extend(
+    monkeypatch.setattr("hbrl.sweep_run._local", lambda todo, root, workers, done, *rest: queued.extend(
         (s.seed, s.method) for s in todo))
     run_sweep(exp, tmp_path / "s")
     assert queued == [(k, m) for k in range(3) for m in ("sac", "lgcp", "hbrl")]
