@@ -32,8 +32,8 @@ from pathlib import Path
 from hbrl.comparison import Baseline, compare, comparison_rows
 from hbrl.errors import ReportError
 from hbrl.io import atomic_write
-from hbrl.metrics import stopping_decision
 from hbrl.runs import Run, load_folder
+from hbrl.stats import stopping_decision
 from hbrl.sweep import run_wall_s
 from hbrl.tables import paired_markdown, pct_text, per_seed_markdown
 

@@ -15,7 +15,7 @@ from typing import TYPE_CHECKING, Any
 from hbrl.config import Config
 from hbrl.methods import PLANNER_LABEL
 from hbrl.metric_registry import METRICS, SUMMARY
-from hbrl.metrics import fmt_num, fmt_stat
+from hbrl.stats import fmt_num, fmt_stat
 
 if TYPE_CHECKING:
     from rich.console import Console
