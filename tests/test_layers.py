@@ -83,20 +83,24 @@ def _hbrl_imports(path: Path) -> set[str]:
 def test_the_config_and_the_errors_import_nothing_above_them() -> None:
     assert _hbrl_imports(PACKAGE / "errors.py") == set()
     assert _hbrl_imports(PACKAGE / "grid.py") <= {"hbrl._core"}  # the compiled core only
-    assert _hbrl_imports(PACKAGE / "config.py") <= {"hbrl.errors", "hbrl.grid", "hbrl.resolve"}
+    below = {"hbrl.errors", "hbrl.grid", "hbrl.config_fields", "hbrl.env_config"}
+    assert _hbrl_imports(PACKAGE / "config_fields.py") == {"hbrl.errors"}
+    assert _hbrl_imports(PACKAGE / "env_config.py") <= below
+    assert _hbrl_imports(PACKAGE / "config.py") <= below | {"hbrl.resolve"}
     # the one name above it: hbrl.resolve, inside the config's two delegates (Config.planner,
     # Config.resolved), not when the module loads
     tree = ast.parse((PACKAGE / "config.py").read_text(encoding="utf-8"))
     for node in tree.body:
         if isinstance(node, ast.ImportFrom) and node.module and node.module.startswith("hbrl"):
-            assert node.module in {"hbrl.errors", "hbrl.grid"}, node.module
+            assert node.module in below, node.module
     lazy = [n for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.module == "hbrl"]
     assert all([a.name for a in n.names] == ["resolve"] for n in lazy) and len(lazy) == 2
 
 
 @pytest.mark.slow
 def test_the_config_imports_nothing_above_it() -> None:
-    assert _loaded_after_import("hbrl.config") == {"hbrl", "hbrl.errors", "hbrl.grid"}
+    assert _loaded_after_import("hbrl.config") == {"hbrl", "hbrl.errors", "hbrl.grid",
+                                                   "hbrl.config_fields", "hbrl.env_config"}
     assert _loaded_after_import("hbrl.errors") == {"hbrl"}
     assert _loaded_after_import("hbrl.grid") == {"hbrl"}
 
