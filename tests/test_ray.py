@@ -135,3 +135,36 @@ def test_a_killed_ray_worker_fails_only_its_run(tmp_path: Path) -> None:
     assert "Ray worker died" in (out / "runs" / long.name / "error.txt").read_text()
     assert run_status(out / "runs" / short.name) == "complete"
     assert len(read_metrics(out / "runs" / short.name / "metrics.csv")) == 8
+
+
+def test_sigterm_to_a_ray_worker_checkpoints_its_run(tmp_path: Path) -> None:
+    """SIGTERM to the Ray worker process itself (a scheduler that signals every process of the
+    job): the task takes it as the local workers do, checkpoints and reports ``interrupted``,
+    its files come back, the sweep ends without a failure, and the next sweep finishes the run
+    with every episode once."""
+    f = tmp_path / "e.toml"
+    f.write_text('name = "e"\npreset = "small"\nmethods = ["sac"]\nseeds = 1\nepisodes = 6\n'
+                 "[base]\nenv = { T = 25 }\ntrain = { checkpoint_every = 100, learning_starts = "
+                 "10, hidden = [32, 32], batch_size = 32 }\n")
+    (spec,) = load_experiment(f).runs()
+    out = tmp_path / "o"
+    before = set(worker_folders(spec.name))
+    with sweep(f, out, "--ray", "--workers", "1") as proc:
+        wait_for("two finished episodes in the Ray task",
+                 lambda: rows_in_worker(spec.name, before) >= 2, proc)
+        (folder,) = worker_folders(spec.name, before)
+        os.kill(int(folder.name[len(f"hbrl-{spec.name}-"):].split("-")[0]), signal.SIGTERM)
+        _, stderr = proc.communicate(timeout=TIMEOUT_S)
+    assert proc.returncode == 0, stderr
+    assert "Traceback" not in stderr and "failed" not in stderr, stderr
+    run = out / "runs" / spec.name
+    assert json.loads((run / "run.json").read_text())["status"] == "interrupted"
+    assert run_status(run) == "partial" and not (run / "error.txt").exists()
+    assert 2 <= len(read_metrics(run / "metrics.csv")) < 6
+    assert list((run / "checkpoints").glob("step*.pt"))  # only the signal wrote one
+    assert not folder.exists()  # the task cleaned up after itself
+    with sweep(f, out, "--ray", "--workers", "1") as again:
+        _, stderr = again.communicate(timeout=TIMEOUT_S)
+    assert again.returncode == 0, stderr
+    assert [r["episode"] for r in read_metrics(run / "metrics.csv")] == [1, 2, 3, 4, 5, 6]
+    assert run_status(run) == "complete"
