@@ -313,7 +313,7 @@ def test_two_sweep_processes_never_run_a_run_twice(tmp_path: Path) -> None:
 @pytest.mark.slow
 def test_a_dead_sweep_leaves_no_claim(tmp_path: Path) -> None:
     code = ("import sys, os, time; from pathlib import Path; from hbrl.executor import claim_run;"
-            "c = claim_run(Path(sys.argv[1])); print('held', flush=True); time.sleep(60)")
+            "c = claim_run(Path(sys.argv[1])); print('held', flush=True); time.sleep(3600)")
     p = subprocess.Popen([sys.executable, "-c", code, str(tmp_path / "a")], stdout=subprocess.PIPE,
                          text=True)
     assert p.stdout is not None and p.stdout.readline().strip() == "held"

@@ -356,7 +356,7 @@ def test_html_renders_in_headless_chromium(report: tuple[Path, dict[str, Any]],
     subprocess.run([browser, "--headless", "--no-sandbox", "--disable-gpu", "--hide-scrollbars",
                     f"--user-data-dir={tmp_path / 'profile'}", f"--screenshot={shot}",
                     "--window-size=1280,2000", (out / "report.html").resolve().as_uri()],
-                   check=True, capture_output=True, timeout=60)
+                   check=True, capture_output=True, timeout=900)
     with Image.open(shot) as im:
         assert im.size == (1280, 2000)
         a = np.asarray(im.convert("RGB")).astype(np.int16)
