@@ -54,3 +54,38 @@ def test_help_texts_keep_their_brackets() -> None:
     assert "[env] [explore] [train]" in r.output
     r = runner.invoke(app, ["sweep", "--help"], env={"COLUMNS": "240"})
     assert "env.L=[1, 5]" in r.output
+
+
+@pytest.mark.slow
+def test_evaluate_set_changes_the_evaluation_only(tmp_path: Path) -> None:
+    import json
+
+    run = tmp_path / "run"
+    r = runner.invoke(app, ["train", "--preset", "small", "--method", "hbrl", "--episodes", "3",
+                            "--set", "explore.K_w=2", "--set", f"env.backend={BACKEND}",
+                            "--set", "train.eval_every=0", "--out", str(run)])
+    assert r.exit_code == 0, r.output
+    T = Config.load(run / "config.toml").env.T
+
+    def evaluate(name: str, *sets: str) -> dict:
+        args = ["evaluate", str(run), "--episodes", "2", "--reference-episodes", "0",
+                "--out", str(tmp_path / name)]
+        for s in sets:
+            args += ["--set", s]
+        res = runner.invoke(app, args)
+        assert res.exit_code == 0, res.output
+        return json.loads((tmp_path / name / "summary.json").read_text())
+
+    plain, same, short = (evaluate("plain"), evaluate("same", f"env.T={T}"),
+                          evaluate("short", f"env.T={T // 2}"))
+    value = [s["runs"][0]["metrics"]["eval_reward"] for s in (plain, same, short)]
+    assert value[0] == value[1]  # its own value: the same evaluation
+    assert value[2] != value[0]  # half the steps: another return
+    assert short["overrides"] == {"env": {"T": T // 2}}
+    assert any("env.T" in n for n in short["notes"])
+    assert Config.load(run / "config.toml").env.T == T  # the run's files are untouched
+    for bad, field in (("env.N=3", "env.N"), ("train.K=5", "train.K")):
+        res = runner.invoke(app, ["evaluate", str(run), "--episodes", "1", "--set", bad,
+                                  "--out", str(tmp_path / "bad")])
+        assert res.exit_code == 2 and field in res.output and "Traceback" not in res.output
+        assert not (tmp_path / "bad").exists()

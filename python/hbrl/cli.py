@@ -257,16 +257,37 @@ def evaluate(
                                       help="First evaluation seed.")] = 10_000,
     align: AlignOpt = "total",
     reference_episodes: ReferenceEpisodesOpt = 20,
+    sets: Annotated[list[str] | None, typer.Option(
+        "--set", help="Change an env or explore field of every run for its evaluation, e.g. "
+        "--set env.T=400 (repeatable, TOML values; fields that change what the policies "
+        "observe or do, such as env.N, are refused).")] = None,
 ) -> None:
     """Evaluate trained runs and the pure LGCP planner on the same seeds; optionally report."""
     with _errors():
         from hbrl.report import evaluate as run_evaluate
         from hbrl.resources import check_run_dirs
 
+        overrides = _eval_overrides(sets or [])
         check_run_dirs(runs)  # before any large allocation
         folder = out_dir if out_dir is not None else (Path("report") if report else None)
         run_evaluate(list(runs), out=folder, episodes=episodes, seed=seed, report=report,
-                     console=out, align=align, reference_episodes=reference_episodes)
+                     console=out, align=align, reference_episodes=reference_episodes,
+                     overrides=overrides)
+
+
+def _eval_overrides(sets: list[str]) -> dict[str, dict[str, Any]]:
+    """``hbrl evaluate --set``: ``{"env": {...}, "explore": {...}}``; a train field is refused (the
+    policies are trained already)."""
+    from hbrl.experiment import parse_override
+
+    values: dict[str, dict[str, Any]] = {}
+    for text in sets:
+        section, name, value = parse_override(text)
+        if section not in ("env", "explore"):
+            raise ConfigError(f"--set {text}: hbrl evaluate changes env and explore fields only "
+                              "(the policies are trained)")
+        values.setdefault(section, {})[name] = value
+    return values
 
 
 @app.command("export")

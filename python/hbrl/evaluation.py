@@ -13,7 +13,7 @@ from __future__ import annotations
 import hashlib
 import json
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -22,7 +22,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from hbrl import resolve
-from hbrl.errors import ReportError
+from hbrl.errors import ConfigError, ReportError
 from hbrl.io import atomic_write
 from hbrl.methods import METHODS
 from hbrl.metrics import FINAL_WINDOW
@@ -30,7 +30,8 @@ from hbrl.render import Snapshot
 from hbrl.runs import Run, assign_labels, load_exported, load_run, load_runs, method_rank
 
 __all__ = ["EvalResult", "ReportError", "Run", "assign_labels", "evaluate_policies",
-           "load_exported", "load_run", "load_runs", "method_rank", "reference_rewards"]
+           "load_exported", "load_run", "load_runs", "method_rank", "reference_rewards",
+           "with_overrides"]
 
 GIF_DPI = 72
 GIF_FRAMES = 10  #: about this many frames per animation (plus the last state), whatever T is
@@ -142,6 +143,36 @@ def _load_policy(run: Run) -> Callable[..., Any] | None:
         raise ReportError(f"{run.name or run.path}: cannot load the trained policy ({exc})") \
             from exc
     return policy
+
+
+def with_overrides(runs: Sequence[Run], overrides: Mapping[str, Mapping[str, Any]]) -> None:
+    """Change the env and explore fields ``overrides`` (``hbrl evaluate --set``) in each run's
+    config, in place, for its evaluation only (the run's files are not touched). A change of what
+    a policy observes or does (the agents, the observation mode or its width) is a `ReportError`
+    naming the field."""
+    from hbrl.observation import flat_width, map_shape
+
+    if not overrides:
+        return
+
+    def shape(cfg: Any) -> tuple[Any, ...]:
+        env = cfg.env
+        return (env.N, env.observation,
+                map_shape(env) if env.observation == "map" else flat_width(env))
+
+    fields = ", ".join(f"{s}.{k}" for s, sub in overrides.items() for k in sub)
+    for r in runs:
+        if r.config is None:
+            continue
+        try:
+            new = r.config.override({k: dict(v) for k, v in overrides.items()}, " (--set)")
+            resolve.check(new)
+        except ConfigError as exc:
+            raise ReportError(str(exc)) from None
+        if shape(new) != shape(r.config):
+            raise ReportError(f"--set {fields}: changes what {r.name or r.path}'s policy observes "
+                              "or does (its agents, observation mode or width)")
+        r.config = new
 
 
 @dataclass

@@ -17,7 +17,7 @@ import json
 import math
 import os
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -25,7 +25,7 @@ import numpy as np
 
 from hbrl.comparison import RunIndex, group_rows, run_values
 from hbrl.errors import ReportError
-from hbrl.evaluation import Evaluations, evaluate_policies, reference_rewards
+from hbrl.evaluation import Evaluations, evaluate_policies, reference_rewards, with_overrides
 from hbrl.figures import DPI, display_name, figures
 from hbrl.io import atomic_write
 from hbrl.metric_registry import METRICS, sac_final
@@ -71,7 +71,8 @@ def evaluate(runs: Sequence[str | Path], *, out: Path | None = None, episodes: i
              seed: int = 10_000, report: bool = False, console: Console | None = None,
              map_episodes: Sequence[int] = (0,), baseline: str | None = None,
              align: str = "total", reference_episodes: int = FINAL_WINDOW,
-             references: Path | None = None) -> dict[str, Any]:
+             references: Path | None = None,
+             overrides: Mapping[str, Mapping[str, Any]] | None = None) -> dict[str, Any]:
     """Evaluate runs and summarise them (see the module docstring and docs/report.md).
 
     Args:
@@ -91,6 +92,9 @@ def evaluate(runs: Sequence[str | Path], *, out: Path | None = None, episodes: i
         reference_episodes: episodes of the random and the oracle planner per seed and scenario
             for ``normalized_final_reward`` (0: no normalised score).
         references: JSON file caching those references across calls (default: none).
+        overrides: env and explore fields changed in every run's config for its evaluation
+            and references (``hbrl evaluate --set``; `hbrl.evaluation.with_overrides`), kept
+            in the summary as ``overrides``.
 
     Returns the summary dict (also ``out/summary.json``). Raises `ReportError` for a missing,
     empty or foreign run directory, or a bad option.
@@ -100,6 +104,7 @@ def evaluate(runs: Sequence[str | Path], *, out: Path | None = None, episodes: i
     loaded = load_runs(runs)
     for r in loaded:
         r.name = _relative(r.path, out)
+    with_overrides(loaded, overrides or {})
     assign_labels(loaded)
     groups = _groups(loaded)
     labels = list(groups)
@@ -109,6 +114,10 @@ def evaluate(runs: Sequence[str | Path], *, out: Path | None = None, episodes: i
         baseline = "sac"
     notes = [f"{r.name}: status {r.status!r} (metrics up to episode {r.rows[-1]['episode']} of "
              f"K = {r.K})" for r in loaded if r.status != "complete"]
+    if overrides:
+        notes.append("evaluated with " + ", ".join(
+            f"{sec}.{k} = {v!r}" for sec, sub in overrides.items() for k, v in sub.items())
+            + " (--set); the training metrics are the runs' own")
     eval_seeds = list(range(seed, seed + episodes))
     snap_at = [i for i in map_episodes if 0 <= i < episodes]
     gif_label = next((lab for lab in labels if groups[lab][0].method == "hbrl"), labels[0])
@@ -122,6 +131,7 @@ def evaluate(runs: Sequence[str | Path], *, out: Path | None = None, episodes: i
     per_run = _run_metrics(groups, baseline)
     summary = _summary(loaded, groups, per_run, ev, eval_seeds, notes)
     summary["baseline"], summary["align"] = baseline, align
+    summary["overrides"] = {k: dict(v) for k, v in (overrides or {}).items()}
     summary["paired"] = group_rows(groups, baseline, "final_reward", align) if baseline else []
     scores = {lab: [per_run[r.path].get("normalized_final_reward") for r in rs]
               for lab, rs in groups.items()}
