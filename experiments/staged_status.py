@@ -26,7 +26,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from hbrl.runs import ReportError
-from hbrl.staged import status, write_between
+from hbrl.staged import PRIMARY, status, write_between
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -35,6 +35,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--baseline", default="sac", help="the method compared against (sac)")
     p.add_argument("--look", type=int, default=20, help="pairs at the rule's first look (20)")
     p.add_argument("--workers", type=int, default=2, help="workers for the time estimate (2)")
+    p.add_argument("--metric", default="final_reward", choices=sorted(PRIMARY),
+                   help="the primary metric (final_reward)")
+    p.add_argument("--sign-guard", action="store_true",
+                   help="an effect also needs the sign test at p < 0.05")
     p.add_argument("--write", type=Path, metavar="DOC",
                    help="write the block between the markers of DOC instead of printing it")
     args = p.parse_args(argv)
@@ -42,7 +46,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         print("error: --look must be >= 2 and --workers >= 1", file=sys.stderr)
         return 2
     try:
-        block = status(args.folder, args.baseline, args.look, args.workers)
+        block = status(args.folder, args.baseline, args.look, args.workers,
+                       metric=args.metric, sign_guard=args.sign_guard)
         if args.write is None:
             print(block)
         else:

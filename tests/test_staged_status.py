@@ -312,3 +312,33 @@ def test_bad_input_one_line_exit_2(tmp_path: Path) -> None:
         assert r.returncode == 2 and r.stderr.count("\n") == 1 and needle in r.stderr, args
         assert r.stderr.startswith("error: ")
     assert doc.read_text() == "no markers here\n"
+
+
+def _write_eval(path: Path, value: float) -> None:
+    with path.open("w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["episode", "policy", "scenario", "reward"])
+        w.writerows([[10, "actor", 0, value * 0.8], [30, "actor", 0, value - 1.0],
+                     [30, "actor", 1, value + 1.0]])
+
+
+def test_final_evaluation_return_as_the_primary_metric_and_the_sign_guard(
+        tmp_path: Path) -> None:
+    # 5 pairs, every one won (ratios 1.4 to 1.6): the interval excludes 0, but the exact sign
+    # test of 5 wins out of 5 is 2 / 2^5 = 0.0625, so the guarded rule does not claim the effect
+    ratios = [1.4, 1.5, 1.6, 1.45, 1.55]
+    for seed, ratio in enumerate(ratios):
+        for method, value in (("sac_plus", 100.0), ("hbrl_plus", 100.0 * ratio)):
+            write_metrics(tmp_path / f"{method}-seed{seed}.csv", _rows([1.0] * 30))
+            _write_eval(tmp_path / f"{method}-seed{seed}.eval.csv", value)
+    plain = status(tmp_path, "sac_plus", look=5, workers=2, metric="final_eval_return")
+    guarded = status(tmp_path, "sac_plus", look=5, workers=2, metric="final_eval_return",
+                     sign_guard=True)
+    # the per-seed table holds the last evaluation's mean (the training rewards are all 1.0)
+    assert "| 0 | 100.0 | 140.0 | 1.40x |" in plain
+    gm = math.exp(sum(math.log(r) for r in ratios) / 5)
+    assert f"+{100 * (gm - 1):.1f}%" in plain and "| hbrl_plus vs sac_plus | 5 |" in plain
+    assert "| effect |" in plain
+    assert "| extend (sign test p = 0.062) |" in guarded and "| effect |" not in guarded
+    with pytest.raises(ReportError, match="primary metric"):
+        status(tmp_path, "sac_plus", look=5, workers=2, metric="switch_dip")

@@ -5,7 +5,8 @@ A staged run (the paper-scale headline, ``experiments/methods_paper.toml``) is e
 sitting to one folder. `status` reads that folder and writes, as Markdown:
 
 - which seeds each method has (and any seed left out of ``0, 1, 2, ...``);
-- the final reward per seed and its ratio to the baseline;
+- the primary metric per seed (`PRIMARY`: the final reward, or the final evaluation return of
+  the deployed policy) and its ratio to the baseline;
 - the paired comparisons against the baseline at equal total episodes, at equal SAC episodes,
   and in episodes to reach the baseline's final level (`hbrl.comparison`);
 - the pre-registered stopping rule per comparison (`hbrl.metrics.stopping_decision`): ``wait``
@@ -37,7 +38,7 @@ from hbrl.stats import stopping_decision
 from hbrl.sweep import run_wall_s
 from hbrl.tables import paired_markdown, pct_text, per_seed_markdown
 
-__all__ = ["BEGIN", "END", "extend_line", "machines_line", "run_minutes", "seed_text", "status",
+__all__ = ["BEGIN", "END", "PRIMARY", "extend_line", "machines_line", "run_minutes", "seed_text", "status",
            "write_between"]
 
 BEGIN = "<!-- staged-status:begin -->"
@@ -91,10 +92,37 @@ def machines_line(folder: Path, methods: Sequence[str]) -> str:
         for label in order) + "."
 
 
+#: The primary metrics a staged run may be judged on: their per-seed table's title and the
+#: secondary comparisons after the primary one (title, metric, alignment).
+PRIMARY: dict[str, tuple[str, tuple[tuple[str, str, str], ...]]] = {
+    "final_reward": ("Final reward (mean of the last 20 episodes) per seed:", (
+        ("At equal SAC episodes (`--align sac`, the last 20 of the SAC episodes both runs "
+         "have):", "final_reward", "sac"),
+        ("Episodes to reach `{b}`'s final level on the same seed, counted from Phase 1's "
+         "first episode (lower is faster, so here \"wins\" counts the seeds on which the "
+         "method needed more episodes; a pair in which either run never reaches that level "
+         "is left out):", "episodes_to_sac_final", "total"))),
+    "final_eval_return": ("Final evaluation return (the deterministic policy as deployed, mean "
+                          "over the evaluation scenarios at the last evaluation) per seed:", (
+        ("The actor alone's final evaluation return:", "final_actor_return", "total"),
+        ("Episodes to reach `{b}`'s final evaluation return, at the evaluation points, "
+         "counted from Phase 1's first episode (lower is faster; \"wins\" counts the seeds on "
+         "which the method needed more):", "eval_episodes_to_baseline_final", "total"))),
+}
+
+
 def status(folder: Path, baseline: str, look: int, workers: int,
-           margin_pct: float = 10.0) -> str:
-    """The Markdown block (see the module's docstring). A `ReportError` for a folder that is not
-    an export, holds runs with grid values or lacks the baseline."""
+           margin_pct: float = 10.0, metric: str = "final_reward",
+           sign_guard: bool = False) -> str:
+    """The Markdown block (see the module's docstring), on the primary ``metric`` (a key of
+    `PRIMARY`). With ``sign_guard`` an ``effect`` also needs the exact sign test of the pairs
+    at p < 0.05 (so that one outlying seed cannot make it); without it the rule reads
+    ``extend``. A `ReportError` for a folder that is not an export, holds runs with grid values
+    or lacks the baseline, or an unknown metric."""
+    if metric not in PRIMARY:
+        raise ReportError(f"metric: {metric!r} is not a staged run's primary metric "
+                          f"({', '.join(PRIMARY)})")
+    title0, secondary = PRIMARY[metric]
     runs = load_folder(folder)
     if any(r.point for r in runs):
         raise ReportError(f"{folder}: runs with grid values; a staged run compares methods")
@@ -110,19 +138,13 @@ def status(folder: Path, baseline: str, look: int, workers: int,
     if any(gaps.values()):
         lines.append("Seeds left out so far: " + "; ".join(
             f"`{m}` {seed_text(g)}" for m, g in gaps.items() if g) + ".")
-    pairs = compare(runs, base, "final_reward", "total")
-    lines += ["", "Final reward (mean of the last 20 episodes) per seed:", "",
-              per_seed_markdown(pairs, baseline)]
-    for title, metric, align in (
-            ("Against `{b}`, paired by seed, at equal total episodes (the primary metric):",
-             "final_reward", "total"),
-            ("At equal SAC episodes (`--align sac`, the last 20 of the SAC episodes both runs "
-             "have):", "final_reward", "sac"),
-            ("Episodes to reach `{b}`'s final level on the same seed, counted from Phase 1's "
-             "first episode (lower is faster, so here \"wins\" counts the seeds on which the "
-             "method needed more episodes; a pair in which either run never reaches that level "
-             "is left out):", "episodes_to_sac_final", "total")):
-        rows = comparison_rows(compare(runs, base, metric, align), base, metric, align)
+    pairs = compare(runs, base, metric, "total")
+    lines += ["", title0, "", per_seed_markdown(pairs, baseline)]
+    named = "" if metric == "final_reward" else f", {metric}"
+    primary = (f"Against `{{b}}`, paired by seed, at equal total episodes (the primary "
+               f"metric{named}):", metric, "total")
+    for title, name, align in (primary, *secondary):
+        rows = comparison_rows(compare(runs, base, name, align), base, name, align)
         lines += ["", title.format(b=baseline), "", paired_markdown(rows) if rows else "(no pair)"]
     lines += ["", f"The stopping rule (first look at {look} pairs; a change within "
               f"±{margin_pct:g}% counts as no effect):", "",
@@ -133,6 +155,8 @@ def status(folder: Path, baseline: str, look: int, workers: int,
         a, b = [x for _, x, _ in c.pairs], [y for _, _, y in c.pairs]
         d = stopping_decision(a, b, look=look, margin_pct=margin_pct)
         decision = d["decision"]
+        if sign_guard and decision == "effect" and not d["sign_p"] < 0.05:
+            decision = f"extend (sign test p = {d['sign_p']:.2g})"
         if decision == "extend" and d["n_needed"] is not None:
             extend[c.method] = int(d["n_needed"])
             if d["n_pairs"] > look:
