@@ -3,12 +3,13 @@
 Modules, in the order data flows (docs/architecture.md has them all): `errors` (every
 exception), `config` (the paper's parameters; imports nothing above `errors` and `grid`), `grid`
 (cells, subregions, footprints), `demand` (ground truth), `belief` (LGCP belief; Rust core in
-`_core`, the NumPy reference `NumpyBelief` beside it), `env` (Gymnasium environment; `observation` its
-observation modes, `vector` its native vector env, `pettingzoo` its multi-agent API),
-`pathmi` and `planners` (PathMI and Appendix A baselines), `methods` and `resolve` (the method
-records; a config resolved against them), `buffer` (the warm-start file), `explore` (Phase 1),
-`training` (Phase 2, SAC: `sac`, `policies`, `wrappers`, `replay`, ...), `runs`, `metrics`,
-`comparison` and `report` (results), `sweep` (experiments), `cli` (the ``hbrl`` command).
+`_core`), `reference` (the NumPy references of the belief, the env's step and PathMI), `env`
+(Gymnasium environment; `observation` its observation modes, `vector` its native vector env,
+`pettingzoo` its multi-agent API), `pathmi` and `planners` (PathMI and Appendix A baselines),
+`methods` and `resolve` (the method records; a config resolved against them), `buffer` (the
+warm-start file), `explore` (Phase 1), `training` (Phase 2, SAC: `sac`, `policies`, `wrappers`,
+`replay`, `runners`, ...), `runs`, `metrics`, `stats`, `comparison` and `report` (results),
+`sweep` (experiments), `cli` (the ``hbrl`` command).
 """
 
 from __future__ import annotations

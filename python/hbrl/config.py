@@ -43,12 +43,20 @@ from hbrl.config_fields import (
     _Section,
     _short,
 )
-from hbrl.env_config import BELIEF_FIELDS, Backend, BeliefParams, EnvConfig, Likelihood, Solver
+from hbrl.env_config import (
+    BELIEF_FIELDS,
+    U_BOUND,
+    Backend,
+    BeliefParams,
+    EnvConfig,
+    Likelihood,
+    Solver,
+)
 from hbrl.errors import ConfigError
 from hbrl.grid import CNN_MIN, pooled_shape
 
 __all__ = ["BELIEF_FIELDS", "MAX_LENGTH", "MAX_PARAM", "MAX_SCALED_REWARD", "MIN_LENGTH",
-           "MIN_PARAM", "PRESETS", "Backend", "BeliefParams", "Config", "ConfigError", "EnvConfig",
+           "MIN_PARAM", "PRESETS", "U_BOUND", "Backend", "BeliefParams", "Config", "ConfigError", "EnvConfig",
            "ExploreConfig", "Likelihood", "Solver", "TrainConfig"]
 
 

@@ -30,8 +30,9 @@ from numpy.typing import NDArray
 from hbrl.belief import STATE_KEYS, U_BOUND, LGCPBelief
 from hbrl.config import EnvConfig
 from hbrl.demand import Demand, make_demand
-from hbrl.grid import Grid, footprint_cells
+from hbrl.grid import Grid
 from hbrl.observation import ObservationBuilder
+from hbrl.reference.env_step import step_python
 
 __all__ = ["INFO_TERMS", "MultiUAVEnv"]
 
@@ -206,51 +207,9 @@ class MultiUAVEnv(gym.Env[Any, NDArray[np.float32]]):
 
     def _step_python(self, a: NDArray[np.float64]) -> tuple[float, float, float, float, int]:
         """Steps 1 to 5 and the coverage bookkeeping in NumPy (the reference path; `backend =
-        "numpy"`). Returns the reward terms and the overlap cell count."""
-        cfg, grid = self.cfg, self.grid
-        a = np.clip(a, -1.0, 1.0)
-        if not np.isfinite(a).all():
-            raise ValueError("action: must be finite")
-        # 1. eqs. (action_mapping), (position_update): clip to the agent's subregion A_i
-        old = self.positions
-        self.positions = np.clip(old + a * cfg.d_max, self._lo, self._hi)
-        # 2. footprints C_i(t), eq. (coverage_footprint), and overlap counts m_c
-        fps = footprint_cells(grid.mask, self.positions, cfg.delta, cfg.r_c, cfg.backend)
-        self._footprints = fps
-        allc = np.concatenate(fps) if fps else np.zeros(0, np.int64)
-        m = np.bincount(allc, minlength=self._ncell)
-        covered = np.flatnonzero(m)
-        exposure = np.zeros(self._ncell, dtype=bool)
-        exposure[covered] = True
-        # 3. eq. (observation_model): one binomial count per covered cell
-        y = np.zeros(self._ncell)
-        y[covered] = self._draw_counts(covered)
-        # 4. belief step (variance predict, Laplace/Newton, variance update)
-        var_pred, var_post = self.belief.step(y.reshape(grid.shape), exposure.reshape(grid.shape))
-        vp, vq = var_pred.ravel(), var_post.ravel()
-        # 5. reward terms
-        service = float(y[covered].sum())  # eqs. (total_requests), (service_reward)
-        explore = float((vp[covered] - vq[covered]).sum())  # eq. (explore_reward)
-        multi = np.flatnonzero(m >= 2)
-        if cfg.overlap_penalty == "variance":  # eq. (overlap_penalty)
-            overlap = float((1.0 - vp[multi] / cfg.sigma2_max).sum())
-        elif cfg.overlap_penalty == "fixed":
-            overlap = float(multi.size)
-        else:
-            overlap = 0.0
-        travel = cfg.delta_t * float(np.linalg.norm(self.positions - old, axis=1).sum())
-        # for agent_reward_terms: the fields at the covered cells
-        self._last_step = (old, covered, y[covered], vp[covered], vq[covered], m[covered])
-        # coverage progress, eq. (coverage_progress): cells of G_i seen by agent i
-        for i, fp in enumerate(fps):
-            own = fp[self._region_flat[i, fp]]
-            fresh = own[~self._visited[i, own]]
-            self._visited[i, fresh] = True
-            self._visited_count[i] += fresh.size
-        fresh_any = covered[~self._seen[covered]]
-        self._seen[fresh_any] = True
-        self._seen_count += fresh_any.size
-        return service, explore, overlap, travel, int(multi.size)
+        "numpy"`): `hbrl.reference.env_step.step_python`. Returns the reward terms and the
+        overlap cell count."""
+        return step_python(self, a)
 
     def _obs(self, phi: tuple[float, float, float] | None = None) -> Any:
         """The observation in the configured mode (`hbrl.observation`), built on `state`."""

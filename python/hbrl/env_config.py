@@ -31,7 +31,13 @@ from hbrl.config_fields import (
 from hbrl.errors import ConfigError
 from hbrl.grid import OVERLAP_LEVELS, empty_subregion, strip_subregions
 
-__all__ = ["BELIEF_FIELDS", "Backend", "BeliefParams", "EnvConfig", "Likelihood", "Solver"]
+__all__ = ["BELIEF_FIELDS", "U_BOUND", "Backend", "BeliefParams", "EnvConfig", "Likelihood",
+           "Solver"]
+
+#: Bound on the log-intensity: exponent arguments and ``u`` itself are clamped to
+#: ``[-U_BOUND, U_BOUND]`` so that ``exp(u)`` stays finite for any count (documented deviation; it
+#: never binds for counts below ~1e13). The core and the NumPy reference share it.
+U_BOUND = 30.0
 
 
 Likelihood = Literal["cumulative", "instant"]
