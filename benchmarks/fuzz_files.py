@@ -841,8 +841,8 @@ def _warm_imports() -> None:
     of an import would leave a module half made for the cases after it."""
     import torch._dynamo  # noqa: F401  # torch imports it on first use of some functions
 
-    import hbrl.evaluation
-    import hbrl.report
+    import hbrl.results.evaluation
+    import hbrl.results.report
     import hbrl.sweep
     import hbrl.training  # noqa: F401
 

@@ -2,8 +2,8 @@
 
 A folder ``docs/results/raw/<name>/`` holds one metrics CSV per run, named
 ``<method>[-<field>=<value>...]-seed<k>.csv`` (`hbrl.sweep.export`). This command reads them
-(`hbrl.runs.load_folder`) and pairs them as ``hbrl sweep --baseline`` does, with the same engine
-(`hbrl.comparison`: same seed; against a method at the same grid point, or against a grid value
+(`hbrl.results.runs.load_folder`) and pairs them as ``hbrl sweep --baseline`` does, with the same engine
+(`hbrl.results.comparison`: same seed; against a method at the same grid point, or against a grid value
 for the same method and the same other values; per-seed log ratio with its 95% interval, wins and
 sign test; difference in % of the baseline mean with its interval and MDE).
 
@@ -24,12 +24,12 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from hbrl.comparison import check_against, compare, comparison_rows, parse_baseline, summary_rows
-from hbrl.metric_registry import COMPARABLE
-from hbrl.metrics import ALIGNMENTS
-from hbrl.runs import ReportError, load_folder
+from hbrl.results.comparison import check_against, compare, comparison_rows, parse_baseline, summary_rows
+from hbrl.results.metric_registry import COMPARABLE
+from hbrl.results.metrics import ALIGNMENTS
+from hbrl.results.runs import ReportError, load_folder
+from hbrl.results.tables import paired_markdown, per_seed_markdown, summary_markdown
 from hbrl.sweep import write_rows
-from hbrl.tables import paired_markdown, per_seed_markdown, summary_markdown
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -23,7 +23,7 @@ import statistics
 import time
 
 from hbrl.experiment import load_experiment
-from hbrl.metrics import ratio_stats
+from hbrl.results.metrics import ratio_stats
 from hbrl.oracle import planner_returns
 from hbrl.planners import make_planner
 

@@ -1,7 +1,7 @@
 """Where a staged, paired run stands: the tables of its exported folder and its stopping rule.
 
 A staged run (the paper-scale headline, ``experiments/methods_paper.toml``) is exported sitting by
-sitting to one folder. This command prints, as Markdown, the block `hbrl.staged.status` writes of
+sitting to one folder. This command prints, as Markdown, the block `hbrl.results.staged.status` writes of
 that folder: the seeds each method has, the final reward per seed, the paired comparisons against
 the baseline (equal total episodes, equal SAC episodes, episodes to the baseline's final level),
 the pre-registered stopping rule per comparison, wall times and what is still to run, and the
@@ -25,8 +25,8 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from hbrl.runs import ReportError
-from hbrl.staged import PRIMARY, status, write_between
+from hbrl.results.runs import ReportError
+from hbrl.results.staged import PRIMARY, status, write_between
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from hbrl.evaluation import load_runs
+from hbrl.results.evaluation import load_runs
 
 BINS = ((31, 40), (41, 60), (61, 100), (101, 150), (151, 200))
 TRAIN = ("ent_coef", "entropy", "entropy_tanh", "saturation", "planner_share", "q_gap", "reward")

@@ -3,7 +3,7 @@
 Reads ``<method>-seed<k>.csv`` files and their ``.eval.csv`` (`hbrl.sweep.export`) of the
 warm-started learner (default ``hbrl_plus``), the same learner trained cold (``sac_plus``), pure
 SAC (``sac``) and the planner alone (``lgcp`` flying the demonstrator), and checks the goals of
-`hbrl.takeover_goals` (fixed in docs/results.md before the runs) on the shared seeds.
+`hbrl.results.takeover_goals` (fixed in docs/results.md before the runs) on the shared seeds.
 
     python3 experiments/takeover_goals.py docs/results/raw/takeover-T100-K40-Kw10
     python3 experiments/takeover_goals.py DIR --csv DIR/goals.csv
@@ -17,9 +17,9 @@ import argparse
 import sys
 from pathlib import Path
 
-from hbrl.runs import ReportError, load_folder
-from hbrl.takeover_goals import scorecard, summarise
-from hbrl.warmstart_goals import write_card
+from hbrl.results.runs import ReportError, load_folder
+from hbrl.results.takeover_goals import scorecard, summarise
+from hbrl.results.warmstart_goals import write_card
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -2,7 +2,7 @@
 
 Reads ``<method>-seed<k>.csv`` files (`hbrl.sweep.export`) of a warm-started method (default
 ``hbrl_plus``), of pure SAC (``sac``) and of the demonstrator flying alone (default ``lgcp``, run
-with the same planner), and checks the three goals of `hbrl.warmstart_goals` on each shared seed:
+with the same planner), and checks the three goals of `hbrl.results.warmstart_goals` on each shared seed:
 the final reward against pure SAC, no collapse after the switch (none of the first 5 SAC episodes
 below ``--dip-floor`` times the run's mean Phase-1 episode, the final not below the
 demonstrator's; the demonstrator's own dip as a yardstick), and the speed to pure SAC's final
@@ -20,9 +20,9 @@ import argparse
 import sys
 from pathlib import Path
 
-from hbrl.metrics import warmstart_scorecard
-from hbrl.runs import ReportError, load_folder
-from hbrl.warmstart_goals import demo_dips, runs_of, summarise, write_card
+from hbrl.results.metrics import warmstart_scorecard
+from hbrl.results.runs import ReportError, load_folder
+from hbrl.results.warmstart_goals import demo_dips, runs_of, summarise, write_card
 
 
 def main(argv: list[str] | None = None) -> int:

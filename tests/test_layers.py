@@ -44,7 +44,7 @@ def test_every_exception_class_is_defined_in_errors() -> None:
 @pytest.mark.parametrize(("module", "name"), [
     ("hbrl.config", "ConfigError"), ("hbrl.filecheck", "FileCheckError"),
     ("hbrl.buffer", "BufferFileError"), ("hbrl.buffer", "BufferError"),
-    ("hbrl.runs", "ReportError"), ("hbrl.report", "ReportError"), ("hbrl.io", "OutputError"),
+    ("hbrl.results.runs", "ReportError"), ("hbrl.results.report", "ReportError"), ("hbrl.io", "OutputError"),
     ("hbrl.training", "TrainInterrupted"), ("hbrl.training", "TrainDiverged"),
     ("hbrl.callbacks", "TrainDiverged"), ("hbrl.cli", "Interrupted"),
 ])

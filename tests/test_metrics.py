@@ -1,4 +1,4 @@
-"""`hbrl.metrics` on hand-computed numbers (ratio statistics, sign test, alignment, rliable
+"""`hbrl.results.metrics` on hand-computed numbers (ratio statistics, sign test, alignment, rliable
 aggregates), the sweep's paired statistics on hand-made run folders, the normalised score with a
 stand-in for the reference planners, older metrics files, and console tables at 80 columns."""
 
@@ -19,7 +19,7 @@ import pytest
 from rich.console import Console
 
 from hbrl.io import read_metrics, write_eval, write_metrics
-from hbrl.metrics import (
+from hbrl.results.metrics import (
     align_rows,
     fmt_num,
     fmt_stat,
@@ -29,8 +29,8 @@ from hbrl.metrics import (
     score_aggregates,
     sign_test_p,
 )
+from hbrl.results.tables import fit_table, fmt_compact, paired_table, summary_table
 from hbrl.sweep import aggregate, load_experiment, paired
-from hbrl.tables import fit_table, fmt_compact, paired_table, summary_table
 
 T975_2 = 4.302652729749464  # Student t, 97.5 % quantile, 2 degrees of freedom
 
@@ -122,7 +122,7 @@ def _eval(points: dict[int, dict[str, list[float]]]) -> list[dict[str, Any]]:
 
 
 def test_final_eval_and_actor_returns_by_hand() -> None:
-    from hbrl.metrics import (
+    from hbrl.results.metrics import (
         eval_episodes_to_reach,
         eval_returns,
         final_actor_return,
@@ -150,8 +150,8 @@ def test_final_eval_and_actor_returns_by_hand() -> None:
 
 def test_registry_lists_each_metric_once_with_its_source() -> None:
     from hbrl.config import ConfigError
-    from hbrl.metric_registry import COMPARABLE, METRICS, SUMMARY, Targets, check_metric
-    from hbrl.runs import Run
+    from hbrl.results.metric_registry import COMPARABLE, METRICS, SUMMARY, Targets, check_metric
+    from hbrl.results.runs import Run
 
     assert list(METRICS)[:10] == ["final_reward", "normalized_final_reward", "final_service",
                                   "final_overlap", "convergence_episode", "episodes_to_sac_final",
@@ -179,7 +179,7 @@ def test_registry_lists_each_metric_once_with_its_source() -> None:
 
 
 def test_canonical_grid_values() -> None:
-    from hbrl.comparison import canonical, point_key, same_value
+    from hbrl.results.comparison import canonical, point_key, same_value
 
     assert canonical(2) == canonical("2") == canonical("2.0") == canonical(2.0) == "2.0"
     assert canonical(True) == canonical("True") == canonical("true") == "true"
@@ -412,7 +412,7 @@ def test_fit_table_keeps_every_number_whole_down_to_narrow_widths() -> None:
 
 
 def test_evaluate_table_fits_80_columns(tmp_path: Path) -> None:
-    from hbrl.report import evaluate
+    from hbrl.results.report import evaluate
     from test_report import make_run
 
     runs = [make_run(tmp_path / f"{m}_{s}", m, s, [64052.3 + 1000 * s + 10 * k for k in range(8)])
@@ -436,7 +436,7 @@ def _phase_rows(explore: list[float], train: list[float]) -> list[dict[str, obje
 
 
 def test_switch_dip_is_the_worst_early_sac_episode_over_the_phase1_mean() -> None:
-    from hbrl.metrics import switch_dip
+    from hbrl.results.metrics import switch_dip
 
     rows = _phase_rows([100.0, 300.0], [250.0, 90.0, 400.0, 500.0, 600.0, 10.0])
     # Phase-1 mean 200; the first 5 SAC episodes' minimum is 90 (the 10 is episode 6)
@@ -448,7 +448,7 @@ def test_switch_dip_is_the_worst_early_sac_episode_over_the_phase1_mean() -> Non
 
 
 def test_warmstart_scorecard_by_hand() -> None:
-    from hbrl.metrics import warmstart_scorecard
+    from hbrl.results.metrics import warmstart_scorecard
 
     # seed 0: SAC climbs 10..40 (final = 40 over its last 20 episodes when all are 40 at the end)
     sac = {0: _phase_rows([], [10.0, 20.0] + [40.0] * 20), 1: _phase_rows([], [5.0] * 22)}

@@ -1,6 +1,6 @@
-"""Comparisons of an exported results folder (`hbrl.runs.load_folder`, `hbrl.comparison`) and
+"""Comparisons of an exported results folder (`hbrl.results.runs.load_folder`, `hbrl.results.comparison`) and
 experiments/paired_from_raw.py over them: file names, pairing by seed and grid point, the
-statistics taken from `hbrl.metrics`, agreement with the sweep's committed paired.csv, and bad
+statistics taken from `hbrl.results.metrics`, agreement with the sweep's committed paired.csv, and bad
 input."""
 
 from __future__ import annotations
@@ -15,17 +15,17 @@ from typing import Any
 import numpy as np
 import pytest
 
-from hbrl.comparison import (
+from hbrl.io import write_metrics
+from hbrl.results.comparison import (
     check_against,
     compare,
     paired_rows,
     parse_baseline,
     summary_rows,
 )
-from hbrl.io import write_metrics
-from hbrl.runs import ReportError, Run, load_folder
+from hbrl.results.runs import ReportError, Run, load_folder
+from hbrl.results.tables import per_seed_markdown
 from hbrl.sweep import write_rows
-from hbrl.tables import per_seed_markdown
 
 ROOT = Path(__file__).resolve().parents[1]
 RAW = ROOT / "docs" / "results" / "raw"

@@ -1,4 +1,4 @@
-"""`hbrl evaluate --report` (`hbrl.report`): the metric definitions on hand-made numbers, run
+"""`hbrl evaluate --report` (`hbrl.results.report`): the metric definitions on hand-made numbers, run
 directory errors, the report files and figures on small-preset runs, an HTML rendering check in
 headless Chromium and a real (small) SAC run."""
 
@@ -20,7 +20,7 @@ from PIL import Image
 from conftest import BACKEND
 from hbrl.config import Config
 from hbrl.io import write_metrics
-from hbrl.report import (
+from hbrl.results.report import (
     DPI,
     ReportError,
     convergence_episode,
@@ -426,7 +426,7 @@ def test_exported_results_folder_is_read_as_runs(tmp_path: Path) -> None:
     assert str(tmp_path) not in md and "hbrl [gamma_v=0.002]" in md
     with pytest.raises(ReportError, match="not an exported run"):
         (folder / "hbrl-seedX.csv").write_text("x", encoding="utf-8")
-        from hbrl.evaluation import load_exported
+        from hbrl.results.evaluation import load_exported
 
         load_exported(folder / "hbrl-seedX.csv")
 
@@ -453,8 +453,8 @@ def test_paired_comparison_leads_the_report(report: tuple[Path, dict[str, Any]])
 
 
 def test_planner_only_runs_are_labelled_with_their_planner() -> None:
-    from hbrl.evaluation import Run, assign_labels
-    from hbrl.figures import display_name
+    from hbrl.results.evaluation import Run, assign_labels
+    from hbrl.results.figures import display_name
 
     def run(method: str, seed: int, planner: str) -> Run:
         return Run(Path(f"/x/{method}-{planner}-{seed}"), method, seed, "complete", 4, 2, None, [],
@@ -509,8 +509,8 @@ def test_report_targets_each_run_at_its_grid_point(tmp_path: Path) -> None:
 def test_report_pairs_with_the_per_pair_sac_target(tmp_path: Path) -> None:
     """The report's paired comparison is the sweep's: each run of a pair against the SAC run of
     its seed cut as the pair is (at equal SAC episodes SAC's first 2 episodes, final 15)."""
-    from hbrl.comparison import group_rows
-    from hbrl.runs import assign_labels, load_runs
+    from hbrl.results.comparison import group_rows
+    from hbrl.results.runs import assign_labels, load_runs
 
     folder = tmp_path / "export"
     folder.mkdir()

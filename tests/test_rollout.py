@@ -17,7 +17,7 @@ from hbrl import rollout as ro
 from hbrl.cli import app
 from hbrl.config import Config
 from hbrl.io import read_eval
-from hbrl.metrics import fmt_num
+from hbrl.results.metrics import fmt_num
 from hbrl.training import train
 
 runner = CliRunner()

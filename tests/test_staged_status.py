@@ -1,5 +1,5 @@
-"""The staged run's stopping rule (`hbrl.metrics.stopping_decision`, `pairs_for_power`) and its
-status block (`hbrl.staged`, the command experiments/staged_status.py): its tables against the
+"""The staged run's stopping rule (`hbrl.results.metrics.stopping_decision`, `pairs_for_power`) and its
+status block (`hbrl.results.staged`, the command experiments/staged_status.py): its tables against the
 sweep's committed paired.csv, the seeds it counts, the block it writes between markers, and bad
 input."""
 
@@ -19,11 +19,11 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from hbrl.comparison import Baseline, check_against, compare, paired_rows
 from hbrl.io import write_metrics
-from hbrl.metrics import pairs_for_power, stopping_decision, t_quantile
-from hbrl.runs import ReportError, load_folder
-from hbrl.staged import BEGIN, END, machines_line, status, write_between
+from hbrl.results.comparison import Baseline, check_against, compare, paired_rows
+from hbrl.results.metrics import pairs_for_power, stopping_decision, t_quantile
+from hbrl.results.runs import ReportError, load_folder
+from hbrl.results.staged import BEGIN, END, machines_line, status, write_between
 
 ROOT = Path(__file__).resolve().parents[1]
 PAPER = ROOT / "docs" / "results" / "raw" / "methods-paper"

@@ -94,7 +94,7 @@ def test_local_pool_runs_resumes_and_aggregates(tmp_path: Path) -> None:
     assert {row["method"] for row in table} == {"lgcp", "sac"}
     assert all(row["seeds"] == 2 and row["final_reward_ci95"] is not None for row in table)
     assert (out / "summary.csv").is_file()
-    from hbrl.report import run_metrics
+    from hbrl.results.report import run_metrics
 
     pair = paired(exp, out, "sac")
     assert len(pair) == 1 and pair[0]["method"] == "lgcp" and pair[0]["n"] == 2
@@ -185,7 +185,7 @@ def test_cli_sweep_end_to_end(tmp_path: Path) -> None:
 def test_cli_sweep_paired_on_a_grid_axis_and_export(tmp_path: Path) -> None:
     """--baseline env.L=1 pairs L = 3 with L = 1 seed by seed; --export copies the runs' metrics
     under readable names, with summary.csv, paired.csv and the report's figures."""
-    from hbrl.report import run_metrics
+    from hbrl.results.report import run_metrics
 
     f = tmp_path / "grid.toml"
     f.write_text('name = "grid"\npreset = "small"\nmethods = ["lgcp"]\nseeds = 2\n'
@@ -290,7 +290,7 @@ def test_export_then_import_continues_a_sweep_elsewhere(tmp_path: Path) -> None:
     counts = run_sweep(more, tmp_path / "b")
     assert counts["skipped"] == 1 and counts["complete"] == 1  # only seed 1 ran
     # so the report puts the imported and the trained run of a method in one group
-    from hbrl.report import evaluate
+    from hbrl.results.report import evaluate
 
     summary = evaluate([tmp_path / "b" / "runs" / r.name for r in more.runs()],
                        out=tmp_path / "rep", episodes=0, baseline="lgcp")
@@ -341,8 +341,8 @@ def test_exported_names_read_back(method: str, fields: dict[str, Any], seed: int
 
 
 def test_exported_run_with_a_negative_grid_value_loads(tmp_path: Path) -> None:
-    from hbrl.evaluation import load_exported
     from hbrl.io import METRIC_COLUMNS, write_metrics
+    from hbrl.results.evaluation import load_exported
 
     path = tmp_path / "lgcp-w2=-0.5-planner=ucb-seed3.csv"
     row = {c: 0.0 for c in METRIC_COLUMNS} | {"episode": 0, "phase": "explore"}

@@ -118,8 +118,8 @@ def test_evaluation_scenarios_are_shared_by_the_methods_of_a_seed(tmp_path: Path
 @pytest.mark.slow
 def test_planner_only_run_is_evaluated_with_its_own_planner(tmp_path: Path) -> None:
     """`hbrl evaluate` flies a planner-only run with the planner it ran, not PathMI."""
-    from hbrl.evaluation import evaluate_policies, load_run, rollouts
     from hbrl.planners import make_planner
+    from hbrl.results.evaluation import evaluate_policies, load_run, rollouts
 
     cfg = small(method="lgcp", eval_every=0).override({"explore": {"planner": "ucb"}})
     train(cfg, tmp_path / "r", seed=1)

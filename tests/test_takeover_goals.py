@@ -1,4 +1,4 @@
-"""The takeover study's goals (hbrl.takeover_goals, experiments/takeover_goals.py) on hand-made
+"""The takeover study's goals (hbrl.results.takeover_goals, experiments/takeover_goals.py) on hand-made
 runs whose every number is worked out by hand below."""
 
 from __future__ import annotations
@@ -13,8 +13,8 @@ from typing import Any
 import pytest
 
 from hbrl.io import METRIC_COLUMNS
-from hbrl.runs import Run
-from hbrl.takeover_goals import scorecard, summarise
+from hbrl.results.runs import Run
+from hbrl.results.takeover_goals import scorecard, summarise
 
 ROOT = Path(__file__).resolve().parents[1]
 

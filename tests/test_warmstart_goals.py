@@ -1,4 +1,4 @@
-"""The warm start's goals (`hbrl.warmstart_goals`, the command experiments/warmstart_goals.py) on
+"""The warm start's goals (`hbrl.results.warmstart_goals`, the command experiments/warmstart_goals.py) on
 a hand-made exported folder: the three goals' lines, the per-seed CSV, and bad input (one line,
 exit 2)."""
 
@@ -13,9 +13,9 @@ from pathlib import Path
 import pytest
 
 from hbrl.io import write_metrics
-from hbrl.metrics import warmstart_scorecard
-from hbrl.runs import load_folder
-from hbrl.warmstart_goals import demo_dips, runs_of, summarise
+from hbrl.results.metrics import warmstart_scorecard
+from hbrl.results.runs import load_folder
+from hbrl.results.warmstart_goals import demo_dips, runs_of, summarise
 
 SCRIPT = Path(__file__).resolve().parents[1] / "experiments" / "warmstart_goals.py"
 

@@ -2,7 +2,7 @@
 ``sweep``, ``config show``.
 
 Each command resolves a `Config` (``--preset``, then ``--config FILE.toml`` field by field), calls
-one library function (`hbrl.explore.explore`, `hbrl.training.train`, `hbrl.report.evaluate`) and
+one library function (`hbrl.explore.explore`, `hbrl.training.train`, `hbrl.results.report.evaluate`) and
 shows progress with rich. Exit codes: 0 success, 2 bad input (usage, config, file: one line on
 stderr naming the field or file), 1 internal error (``--debug`` shows the traceback), 130 after
 Ctrl-C, 143 after SIGTERM (both save what is finished first: `hbrl.interrupts`). Outputs are
@@ -264,8 +264,8 @@ def evaluate(
 ) -> None:
     """Evaluate trained runs and the pure LGCP planner on the same seeds; optionally report."""
     with _errors():
-        from hbrl.report import evaluate as run_evaluate
         from hbrl.resources import check_run_dirs
+        from hbrl.results.report import evaluate as run_evaluate
 
         overrides = _eval_overrides(sets or [])
         check_run_dirs(runs)  # before any large allocation

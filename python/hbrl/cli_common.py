@@ -160,8 +160,8 @@ def _explore_summary(rows: list[dict[str, Any]], steps_per_s: float, path: Path)
 
 
 def _rollout_table(result: Any, source: str) -> None:
+    from hbrl.results.tables import fit_table
     from hbrl.rollout import table_cells
-    from hbrl.tables import fit_table
 
     n = len(result.rows)
     out.print(fit_table(f"{source}: {result.label}, {n} episode{'s' if n != 1 else ''}",

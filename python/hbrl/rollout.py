@@ -266,8 +266,8 @@ def table_cells(result: RolloutResult, reward_fmt: Callable[[float], str] | None
                 ) -> tuple[list[str], list[list[str]]]:
     """The heading and rows of the console table: one row per episode (``episode``, ``seed``,
     the `COLUMNS`, ``planner`` share where flown) and their mean. ``reward_fmt`` formats the
-    return and the service (default `hbrl.metrics.fmt_num`), the others have three decimals."""
-    from hbrl.metrics import fmt_num
+    return and the service (default `hbrl.results.metrics.fmt_num`), the others have three decimals."""
+    from hbrl.results.metrics import fmt_num
 
     big = reward_fmt or fmt_num
     fmts: dict[str, Callable[[float], str]] = {"reward": big, "service": big, "explore": fmt_num,

@@ -44,14 +44,15 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from hbrl.comparison import Baseline, aggregate_rows, paired_rows
 from hbrl.config import ConfigError
 from hbrl.experiment import Experiment, RunSpec, check_baseline, load_experiment, parse_override
 from hbrl.io import atomic_write
-from hbrl.metric_registry import check_metric
-from hbrl.metrics import ALIGNMENTS, fmt_stat
+from hbrl.results.comparison import Baseline, aggregate_rows, paired_rows
+from hbrl.results.metric_registry import check_metric
+from hbrl.results.metrics import ALIGNMENTS, fmt_stat
+from hbrl.results.runs import Run, load_run
+from hbrl.results.tables import paired_table, summary_table
 from hbrl.rundir import RunDir
-from hbrl.runs import Run, load_run
 from hbrl.sweep_export import EXPORTED_CHECKPOINTS, MANIFEST, export
 from hbrl.sweep_import import check_resume, import_checkpoints, import_exported, imported_config
 from hbrl.sweep_run import (
@@ -64,7 +65,6 @@ from hbrl.sweep_run import (
     run_sweep,
     run_wall_s,
 )
-from hbrl.tables import paired_table, summary_table
 
 __all__ = ["DEADLINE_QUANTILE", "EXPORTED_CHECKPOINTS", "MANIFEST", "REFERENCES", "Experiment",
            "RunSpec", "aggregate", "check_baseline", "check_comparisons", "check_resume",
@@ -81,16 +81,16 @@ REFERENCES = "references.json"
 
 
 def finished_runs(exp: Experiment, out: Path, reference_episodes: int = 0) -> list[Run]:
-    """The complete runs of ``exp`` in ``out/runs`` as run records (`hbrl.runs.load_run`, each
+    """The complete runs of ``exp`` in ``out/runs`` as run records (`hbrl.results.runs.load_run`, each
     at its grid point of ``exp``), in the experiment's order; with ``reference_episodes`` also
     each run's random and oracle references for the normalised score
-    (`hbrl.evaluation.reference_rewards`: once per env config and seed, cached in
+    (`hbrl.results.evaluation.reference_rewards`: once per env config and seed, cached in
     ``out/references.json``)."""
     root = out / "runs"
     done = [load_run(root / s.name, point=s.overrides) for s in exp.runs()
             if RunDir(root / s.name).status() == "complete"]
     if reference_episodes and done:
-        from hbrl.evaluation import reference_rewards
+        from hbrl.results.evaluation import reference_rewards
 
         refs = reference_rewards(done, out / REFERENCES, reference_episodes)
         for r in done:
@@ -101,7 +101,7 @@ def finished_runs(exp: Experiment, out: Path, reference_episodes: int = 0) -> li
 def aggregate(exp: Experiment, out: Path, *, reference_episodes: int = 0
               ) -> list[dict[str, Any]]:
     """Per (method, grid point): mean and 95% CI over seeds of the metrics of
-    `hbrl.metric_registry.SUMMARY`, from the finished runs (`hbrl.comparison.aggregate_rows`).
+    `hbrl.results.metric_registry.SUMMARY`, from the finished runs (`hbrl.results.comparison.aggregate_rows`).
     ``episodes_to_sac_final`` is paired: each run's target is the pure-SAC final reward of the
     same grid point and seed (the mean over SAC's seeds where that seed is missing). With
     ``reference_episodes``, ``normalized_final_reward`` too, with its rliable IQM and
@@ -115,7 +115,7 @@ def aggregate(exp: Experiment, out: Path, *, reference_episodes: int = 0
 def paired(exp: Experiment, out: Path, baseline: str, metric: str = "final_reward", *,
            align: str = "total", reference_episodes: int = 0) -> list[dict[str, Any]]:
     """The rows of ``paired.csv`` for one ``baseline`` and ``metric``
-    (`hbrl.comparison.paired_rows` over the finished runs, seed by seed in the experiment's
+    (`hbrl.results.comparison.paired_rows` over the finished runs, seed by seed in the experiment's
     order). ``baseline`` is a method (``"sac"``: every other method against it at each grid
     point) or a grid value (``"env.overlap_penalty=none"``: every other value of that axis
     against it, for the same method and the same values of the other axes); both runs of a pair
@@ -131,7 +131,7 @@ def paired(exp: Experiment, out: Path, baseline: str, metric: str = "final_rewar
 def check_comparisons(exp: Experiment, baselines: list[str], metrics: list[str], align: str
                       ) -> dict[str, tuple[str | None, Any]]:
     """The one check of the comparisons' options, before anything runs: each of ``metrics`` a
-    metric of `hbrl.metric_registry.COMPARABLE`, ``align`` one of `hbrl.metrics.ALIGNMENTS`,
+    metric of `hbrl.results.metric_registry.COMPARABLE`, ``align`` one of `hbrl.results.metrics.ALIGNMENTS`,
     each of ``baselines`` a method or a grid value of ``exp`` (`hbrl.experiment.check_baseline`,
     whose result it returns per baseline). Each is a `ConfigError` naming the option."""
     for metric in metrics:

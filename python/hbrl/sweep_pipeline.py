@@ -134,7 +134,7 @@ def run(opts: SweepOptions, console: Console, progress: Progress = _no_progress
     for line in _outcome(counts, folder, time.perf_counter() - t0, stop_by is not None):
         console.print(line)
     if opts.report and table:
-        from hbrl.report import evaluate
+        from hbrl.results.report import evaluate
 
         dirs = [folder / "runs" / s.name for s in specs
                 if sw.run_status(folder / "runs" / s.name) == "complete"]

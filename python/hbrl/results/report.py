@@ -1,11 +1,11 @@
 """`hbrl evaluate RUN... [--report]`: the summary over seeds, and the Markdown and HTML report.
 
-`evaluate` loads runs (`hbrl.evaluation`), computes each run's metrics and the statistics over seeds
-(`hbrl.metrics`), evaluates every trained policy deterministically on the same fresh episode seeds
+`evaluate` loads runs (`hbrl.results.evaluation`), computes each run's metrics and the statistics over seeds
+(`hbrl.results.metrics`), evaluates every trained policy deterministically on the same fresh episode seeds
 as the pure LGCP planner (PathMI) on the same scenario, compares every group with a baseline on
 the same seeds (paired difference and per-seed log ratio), aggregates normalised scores with
 rliable, prints the tables and returns (and writes) a summary. With ``report=True`` it also writes
-``report.md``, a self-contained ``report.html`` and the figures (`hbrl.figures`). See
+``report.md``, a self-contained ``report.html`` and the figures (`hbrl.results.figures`). See
 docs/report.md for each definition, each figure and the output layout.
 """
 
@@ -23,13 +23,13 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from hbrl.comparison import RunIndex, group_rows, run_values
 from hbrl.errors import ReportError
-from hbrl.evaluation import Evaluations, evaluate_policies, reference_rewards, with_overrides
-from hbrl.figures import DPI, display_name, figures
 from hbrl.io import atomic_write
-from hbrl.metric_registry import METRICS, sac_final
-from hbrl.metrics import (
+from hbrl.results.comparison import RunIndex, group_rows, run_values
+from hbrl.results.evaluation import Evaluations, evaluate_policies, reference_rewards, with_overrides
+from hbrl.results.figures import DPI, display_name, figures
+from hbrl.results.metric_registry import METRICS, sac_final
+from hbrl.results.metrics import (
     ALIGNMENTS,
     CONFIDENCE,
     CONVERGENCE_FRACTION,
@@ -47,8 +47,8 @@ from hbrl.metrics import (
     run_metrics,
     score_aggregates,
 )
-from hbrl.runs import Run, assign_labels, load_run, load_runs, method_rank
-from hbrl.tables import fit_table, lead_tables, print_tables, seed_range, tables
+from hbrl.results.runs import Run, assign_labels, load_run, load_runs, method_rank
+from hbrl.results.tables import fit_table, lead_tables, print_tables, seed_range, tables
 
 if TYPE_CHECKING:
     from rich.console import Console
@@ -93,7 +93,7 @@ def evaluate(runs: Sequence[str | Path], *, out: Path | None = None, episodes: i
             for ``normalized_final_reward`` (0: no normalised score).
         references: JSON file caching those references across calls (default: none).
         overrides: env and explore fields changed in every run's config for its evaluation
-            and references (``hbrl evaluate --set``; `hbrl.evaluation.with_overrides`), kept
+            and references (``hbrl evaluate --set``; `hbrl.results.evaluation.with_overrides`), kept
             in the summary as ``overrides``.
 
     Returns the summary dict (also ``out/summary.json``). Raises `ReportError` for a missing,
@@ -197,7 +197,7 @@ def _groups(loaded: list[Run]) -> dict[str, list[Run]]:
 
 def _run_metrics(groups: dict[str, list[Run]], baseline: str | None
                  ) -> dict[Path, dict[str, Any]]:
-    """Every run's metrics alone (`hbrl.comparison.run_values`: each run against the pure-SAC
+    """Every run's metrics alone (`hbrl.results.comparison.run_values`: each run against the pure-SAC
     final reward of its grid point and seed, and the final evaluation return of the baseline
     group's run of its seed), with its pure-SAC target and its references."""
     index = RunIndex(r for rs in groups.values() for r in rs)

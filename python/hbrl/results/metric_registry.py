@@ -1,19 +1,19 @@
 """The per-run metrics by name: one record per metric, the one list of their names.
 
-A `Metric` computes one number of one run record (`hbrl.runs.Run`), given what it is measured
+A `Metric` computes one number of one run record (`hbrl.results.runs.Run`), given what it is measured
 against (`Targets`: the pure-SAC final reward of the run's grid point and seed, the final
 evaluation return of the pair's baseline run), and says how tables head and format it. `METRICS`
 holds every metric in the order of ``summary.csv``; `hbrl sweep --metric`, the sweep's summary,
 `hbrl evaluate`'s tables and the scripts under ``experiments/`` all read it. Each metric comes
 from one of three places (`Metric.source`):
 
-- ``metrics``: the run's metrics rows (`hbrl.metrics`);
+- ``metrics``: the run's metrics rows (`hbrl.results.metrics`);
 - ``eval``: its evaluation rows, the evaluation during training (``eval.csv``,
   `hbrl.train_eval`); a run without them has none of these;
 - ``rollout``: the deterministic evaluation episodes `hbrl evaluate` flies (`Run.rollout`).
 
 Adding a metric is adding its record here (and, for a new kind of input, its function in
-`hbrl.metrics`); docs/report.md defines each.
+`hbrl.results.metrics`); docs/report.md defines each.
 """
 
 from __future__ import annotations
@@ -24,7 +24,7 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING, Literal
 
 from hbrl.errors import ConfigError
-from hbrl.metrics import (
+from hbrl.results.metrics import (
     belief_corr_final,
     eval_episodes_to_reach,
     final_actor_return,
@@ -42,7 +42,7 @@ from hbrl.metrics import (
 )
 
 if TYPE_CHECKING:
-    from hbrl.runs import Run
+    from hbrl.results.runs import Run
 
 __all__ = ["COMPARABLE", "METRICS", "SUMMARY", "Metric", "Targets", "check_metric", "finite",
            "get_metric", "sac_final"]
@@ -57,7 +57,7 @@ Needs = Literal["", "sac", "baseline_eval", "reference"]
 @dataclass(frozen=True)
 class Targets:
     """What a run's metrics are measured against. ``sac_final``: the pure-SAC final reward of the
-    run's grid point and seed (`hbrl.comparison` finds it). ``baseline_eval``: the final
+    run's grid point and seed (`hbrl.results.comparison` finds it). ``baseline_eval``: the final
     evaluation return of the run's pair baseline (the baseline run of the same seed and grid
     point), in a paired comparison only."""
 
@@ -68,7 +68,7 @@ class Targets:
 @dataclass(frozen=True)
 class Metric:
     """One per-run metric: ``compute(run, targets)``, its table ``heading`` and number format
-    ``fmt`` (``reward``: the reward formatter of the table, `hbrl.metrics.fmt_num` or a compact
+    ``fmt`` (``reward``: the reward formatter of the table, `hbrl.results.metrics.fmt_num` or a compact
     one; ``1`` and ``3``: that many decimals), where it comes from (``source``), what it needs
     (``needs``), the `hbrl evaluate` table it is a column of (``table``, "" for none) and whether
     it counts episodes to a level that a run may never reach (``reached``: tables add how many
@@ -107,7 +107,7 @@ class Metric:
 
 
 def sac_final(run: Run) -> float:
-    """The run's final reward, as a pure-SAC target: `hbrl.metrics.run_final_reward`."""
+    """The run's final reward, as a pure-SAC target: `hbrl.results.metrics.run_final_reward`."""
     return run_final_reward(run.rows)
 
 

@@ -1,6 +1,6 @@
 """Tables of results: an evaluation summary's paired comparisons (ratio first), rliable
 aggregates, training and evaluation tables, as rows of strings for Markdown and HTML
-(`hbrl.report`) and as rich tables that fit the terminal (`fit_table`: every number whole at any
+(`hbrl.results.report`) and as rich tables that fit the terminal (`fit_table`: every number whole at any
 width); the sweep's summary and paired tables for the console; and the Markdown tables of
 comparisons that the scripts under ``experiments/`` print (`paired_markdown`,
 `per_seed_markdown`, `summary_markdown`).
@@ -14,14 +14,14 @@ from typing import TYPE_CHECKING, Any
 
 from hbrl.config import Config
 from hbrl.methods import PLANNER_LABEL
-from hbrl.metric_registry import METRICS, SUMMARY
-from hbrl.stats import fmt_num, fmt_stat
+from hbrl.results.metric_registry import METRICS, SUMMARY
+from hbrl.results.stats import fmt_num, fmt_stat
 
 if TYPE_CHECKING:
     from rich.console import Console
     from rich.table import Table
 
-    from hbrl.comparison import Comparison
+    from hbrl.results.comparison import Comparison
 
 __all__ = ["EVAL_COLUMNS", "TRAIN_COLUMNS", "fit_table", "fmt_compact", "lead_tables",
            "paired_cells", "paired_markdown", "paired_table", "pct_text", "per_seed_markdown",
@@ -30,7 +30,7 @@ __all__ = ["EVAL_COLUMNS", "TRAIN_COLUMNS", "fit_table", "fmt_compact", "lead_ta
 
 
 #: (key, heading, formatter) of the training and the evaluation tables, the metrics of
-#: `hbrl.metric_registry` with that ``table``; a formatter of None is the reward formatter,
+#: `hbrl.results.metric_registry` with that ``table``; a formatter of None is the reward formatter,
 #: `fmt_num` (or a compact one in a narrow terminal).
 Columns = tuple[tuple[str, str, Callable[[float], str] | None], ...]
 
@@ -223,7 +223,7 @@ def print_tables(summary: dict[str, Any], console: Console | None) -> None:
 
 def summary_table(name: str, rows: list[dict[str, Any]], width: int) -> Any:
     """The rich table of `aggregate`'s rows for a terminal ``width`` columns wide: mean ± 95% CI
-    per metric, every number whole (`hbrl.tables.fit_table` chooses formats and columns)."""
+    per metric, every number whole (`hbrl.results.tables.fit_table` chooses formats and columns)."""
     axes = [k for k in dict.fromkeys(k for r in rows for k in r)
             if "." in k and k.split(".", 1)[0] in Config.SECTIONS]
     metrics = [METRICS[k] for k in SUMMARY if any(r.get(k) is not None for r in rows)]
@@ -276,7 +276,7 @@ def pct_text(x: float) -> str:
 
 def ratio_text(row: dict[str, Any]) -> str:
     """``-34.4% [-48.2, -16.8], wins 0/8, sign p = 0.008`` (+ pairs left out, if any) of a
-    paired row (`hbrl.comparison.paired_rows`)."""
+    paired row (`hbrl.results.comparison.paired_rows`)."""
     n = row["n_ratio"] + row["n_nonpositive"]
     text = (f"{pct_text(row['ratio_pct'])}% [{pct_text(row['ratio_ci_low_pct'])}, "
             f"{pct_text(row['ratio_ci_high_pct'])}], wins {row['wins']}/{n}, "
@@ -312,7 +312,7 @@ def paired_markdown(rows: Sequence[dict[str, Any]]) -> str:
 
 
 def per_seed_markdown(comparisons: Sequence[Comparison], baseline: str) -> str:
-    """A Markdown table of comparisons (`hbrl.comparison.compare`), one row per seed: the
+    """A Markdown table of comparisons (`hbrl.results.comparison.compare`), one row per seed: the
     baseline's value, then each comparison's value and its ratio to the baseline (``x``; "–"
     when a side is not positive)."""
     seeds = sorted({s for c in comparisons for s, _, _ in c.pairs})
@@ -334,7 +334,7 @@ def per_seed_markdown(comparisons: Sequence[Comparison], baseline: str) -> str:
 
 
 def summary_markdown(rows: Sequence[dict[str, Any]]) -> str:
-    """A Markdown table of `hbrl.comparison.summary_rows`: n, mean ± 95% CI and median per run
+    """A Markdown table of `hbrl.results.comparison.summary_rows`: n, mean ± 95% CI and median per run
     group."""
     fields = _fields(rows)
     lines = ["| run group | n | mean ± 95% CI | median |", "| --- | ---: | ---: | ---: |"]

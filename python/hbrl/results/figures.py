@@ -16,11 +16,11 @@ import numpy as np
 from numpy.typing import NDArray
 
 from hbrl.methods import METHODS, PLANNER_LABEL
-from hbrl.metrics import FINAL_WINDOW, curve_stats
+from hbrl.results.metrics import FINAL_WINDOW, curve_stats
 
 if TYPE_CHECKING:
-    from hbrl.evaluation import Evaluations, Run
     from hbrl.render import Snapshot
+    from hbrl.results.evaluation import Evaluations, Run
 
 __all__ = ["DPI", "display_name", "figures", "profile_figure"]
 
@@ -244,7 +244,7 @@ def figures(summary: dict[str, Any], groups: dict[str, list[Run]], ev: Evaluatio
             taus: Sequence[float] = ()) -> list[tuple[str, str, bytes]]:
     """Every figure of the report as ``(file name, caption, bytes)``: the training figures, the
     performance profile of normalised scores (with ``profiles``, see
-    `hbrl.metrics.performance_profiles`) and, with evaluations, the belief maps, trajectories and
+    `hbrl.results.metrics.performance_profiles`) and, with evaluations, the belief maps, trajectories and
     the animation of the group ``gif_label``."""
     labels = list(groups)
     colours = _colours(labels)

@@ -1,6 +1,6 @@
 """Rollouts for `hbrl evaluate`: every run's policy and the reference planners on fresh episodes.
 
-The runs are `hbrl.runs.Run` records (loaded by `hbrl.runs.load_runs`; their names are
+The runs are `hbrl.results.runs.Run` records (loaded by `hbrl.results.runs.load_runs`; their names are
 re-exported here). Every trained policy runs deterministically on the same fresh episode seeds as
 the pure LGCP planner (PathMI) on the same scenario (`evaluate_policies`; a planner-only run flies
 its own planner; an exported run has no policy and is not evaluated), and the random and oracle
@@ -25,9 +25,9 @@ from hbrl import resolve
 from hbrl.errors import ConfigError, ReportError
 from hbrl.io import atomic_write
 from hbrl.methods import METHODS
-from hbrl.metrics import FINAL_WINDOW
 from hbrl.render import Snapshot
-from hbrl.runs import Run, assign_labels, load_exported, load_run, load_runs, method_rank
+from hbrl.results.metrics import FINAL_WINDOW
+from hbrl.results.runs import Run, assign_labels, load_exported, load_run, load_runs, method_rank
 
 __all__ = ["EvalResult", "ReportError", "Run", "assign_labels", "evaluate_policies",
            "load_exported", "load_run", "load_runs", "method_rank", "reference_rewards",

@@ -14,7 +14,7 @@ A run comes from one of three places, and `load_runs` reads all of them:
   ``<stem>.config.toml`` when they are beside it. An exported run has no model: it is never
   evaluated by `hbrl evaluate` (`Run.has_policy`).
 
-The grid point is what pairs runs (`hbrl.comparison`): a sweep's runs carry the experiment's
+The grid point is what pairs runs (`hbrl.results.comparison`): a sweep's runs carry the experiment's
 overrides (``{"env.L": 3}``), an exported run the fields of its name (``{"L": "3"}``), a run
 directory from ``hbrl train`` none.
 """

@@ -6,7 +6,7 @@ each with its evaluation during training (``<stem>.eval.csv``). `scorecard` give
 seed, `summarise` the Markdown lines of the goals that docs/results.md ("The learner takes over:
 the design") fixed before the runs:
 
-1. **learns past its teacher**: the final evaluation return (`hbrl.metrics.final_eval_return`:
+1. **learns past its teacher**: the final evaluation return (`hbrl.results.metrics.final_eval_return`:
    the deterministic actor with its planner where the planner is in the loop) against the planner
    alone's on the same scenarios, per-seed log ratio: geometric mean at least +20%, its 95%
    interval above +10% (the actor alone is reported beside it);
@@ -34,14 +34,14 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
-from hbrl.metrics import (
+from hbrl.results.metrics import (
     eval_episodes_to_reach,
     final_actor_return,
     final_eval_return,
     mean_ci,
     ratio_stats,
 )
-from hbrl.runs import Run
+from hbrl.results.runs import Run
 
 __all__ = ["GOALS", "Goal", "scorecard", "summarise"]
 

@@ -1,8 +1,8 @@
 """Statistics over seeds: means and intervals, paired comparisons, the staged stopping rule,
 rliable's aggregates, and the one formatter of numbers and mean ± CI in tables.
 
-Pure functions on numbers; `hbrl.metrics` computes the per-run numbers they take (and re-exports
-these names), `hbrl.comparison` pairs runs and applies them. The definitions are those of
+Pure functions on numbers; `hbrl.results.metrics` computes the per-run numbers they take (and re-exports
+these names), `hbrl.results.comparison` pairs runs and applies them. The definitions are those of
 docs/sweep.md:
 
 - `mean_ci`: mean and Student-t interval over seeds (`Stat`); `curve_stats` per episode;

@@ -1,12 +1,12 @@
 """The warm start's goals, per seed, from an exported results folder.
 
 A warm-started method (``hbrl_plus``), pure SAC (``sac``) and the demonstrator flying alone
-(``lgcp`` with the same planner) on shared seeds: `hbrl.metrics.warmstart_scorecard` gives each
+(``lgcp`` with the same planner) on shared seeds: `hbrl.results.metrics.warmstart_scorecard` gives each
 seed's row, `demo_dips` adds the demonstrator's own dip as a yardstick, and `summarise` the
 Markdown lines of the three goals:
 
 1. the final reward against pure SAC: the per-seed log ratio's geometric mean with its 95%
-   t-interval (`hbrl.metrics.ratio_stats`), wins out of n and the sign test;
+   t-interval (`hbrl.results.metrics.ratio_stats`), wins out of n and the sign test;
 2. no collapse after the switch: none of the first 5 SAC episodes below ``dip_floor`` (0.9)
    times the run's own mean Phase-1 episode, and the final reward not below the demonstrator's;
    as a yardstick the same dip on the demonstrator flying alone: its episodes K_w + 1 to
@@ -27,15 +27,15 @@ from pathlib import Path
 from typing import Any
 
 from hbrl.io import atomic_write
-from hbrl.metrics import SWITCH_EPISODES, mean_ci, ratio_stats, switch_dip
-from hbrl.runs import Run
+from hbrl.results.metrics import SWITCH_EPISODES, mean_ci, ratio_stats, switch_dip
+from hbrl.results.runs import Run
 
 __all__ = ["demo_dips", "runs_of", "summarise", "write_card"]
 
 
 def runs_of(runs: list[Run], method: str) -> dict[int, list[dict[str, Any]]]:
     """``seed -> metrics rows`` of the runs of ``method`` that are at no grid point (the
-    ``<method>-seed<k>.csv`` files of a folder, `hbrl.runs.load_folder`)."""
+    ``<method>-seed<k>.csv`` files of a folder, `hbrl.results.runs.load_folder`)."""
     return {r.seed: r.rows for r in runs if r.method == method and not r.point}
 
 

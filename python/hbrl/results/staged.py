@@ -8,8 +8,8 @@ sitting to one folder. `status` reads that folder and writes, as Markdown:
 - the primary metric per seed (`PRIMARY`: the final reward, or the final evaluation return of
   the deployed policy) and its ratio to the baseline;
 - the paired comparisons against the baseline at equal total episodes, at equal SAC episodes,
-  and in episodes to reach the baseline's final level (`hbrl.comparison`);
-- the pre-registered stopping rule per comparison (`hbrl.metrics.stopping_decision`): ``wait``
+  and in episodes to reach the baseline's final level (`hbrl.results.comparison`);
+- the pre-registered stopping rule per comparison (`hbrl.results.metrics.stopping_decision`): ``wait``
   before the look, then ``effect``, ``no effect`` or ``extend`` with the pairs for 80% power;
 - each method's wall time per run (the sum of its episodes' ``wall_s``) and the seeds and machine
   time still needed for the look, and after it, when the rule says ``extend``, the seeds and
@@ -30,13 +30,13 @@ import statistics
 from collections.abc import Sequence
 from pathlib import Path
 
-from hbrl.comparison import Baseline, compare, comparison_rows
 from hbrl.errors import ReportError
 from hbrl.io import atomic_write
-from hbrl.runs import Run, load_folder
-from hbrl.stats import stopping_decision
+from hbrl.results.comparison import Baseline, compare, comparison_rows
+from hbrl.results.runs import Run, load_folder
+from hbrl.results.stats import stopping_decision
+from hbrl.results.tables import paired_markdown, pct_text, per_seed_markdown
 from hbrl.sweep import run_wall_s
-from hbrl.tables import paired_markdown, pct_text, per_seed_markdown
 
 __all__ = ["BEGIN", "END", "PRIMARY", "extend_line", "machines_line", "run_minutes", "seed_text", "status",
            "write_between"]

@@ -8,15 +8,15 @@
   values of the other axes). Grid values match as equal strings, equal numbers (``2`` and
   ``2.0``) or equal booleans (TOML's ``true`` and Python's ``True``).
 - **Alignment.** Before a metric is computed, both runs of a pair are cut to a common length
-  (`hbrl.metrics.align_rows`: ``total`` or ``sac`` episodes); their evaluation rows are cut to
-  the episodes kept (`hbrl.metrics.eval_rows_within`).
+  (`hbrl.results.metrics.align_rows`: ``total`` or ``sac`` episodes); their evaluation rows are cut to
+  the episodes kept (`hbrl.results.metrics.eval_rows_within`).
 - **Targets.** ``episodes_to_sac_final`` is measured against the pure-SAC final reward of the
   run's own grid point and seed, that SAC run cut the same way as the run (else SAC's mean final
   reward at that point, uncut); ``eval_episodes_to_baseline_final`` against the final evaluation
-  return of the pair's baseline run, cut the same way (`hbrl.metric_registry.Targets`).
-- **Statistics.** Per comparison, the per-seed log ratios (`hbrl.metrics.ratio_stats`: the
+  return of the pair's baseline run, cut the same way (`hbrl.results.metric_registry.Targets`).
+- **Statistics.** Per comparison, the per-seed log ratios (`hbrl.results.metrics.ratio_stats`: the
   geometric-mean change, its interval, wins, sign test), the paired differences with their MDE
-  (`hbrl.metrics.paired_stats`) and, for ``normalized_final_reward``, rliable's probability of
+  (`hbrl.results.metrics.paired_stats`) and, for ``normalized_final_reward``, rliable's probability of
   improvement.
 - **Aggregates.** Per method and grid point, mean and 95% CI over seeds of every metric, with
   rliable's IQM of the normalised scores (`aggregate_rows`, the sweep's ``summary.csv``), and
@@ -36,7 +36,7 @@ from typing import Any
 import numpy as np
 
 from hbrl.errors import ReportError
-from hbrl.metric_registry import (
+from hbrl.results.metric_registry import (
     METRICS,
     SUMMARY,
     Metric,
@@ -45,7 +45,7 @@ from hbrl.metric_registry import (
     get_metric,
     sac_final,
 )
-from hbrl.metrics import (
+from hbrl.results.metrics import (
     align_rows,
     eval_rows_within,
     final_eval_return,
@@ -55,7 +55,7 @@ from hbrl.metrics import (
     run_final_reward,
     score_aggregates,
 )
-from hbrl.runs import Run
+from hbrl.results.runs import Run
 
 __all__ = ["STAT_KEYS", "Baseline", "Comparison", "RunIndex", "aggregate_rows", "canonical",
            "check_against", "compare", "comparison_rows", "cut", "group_rows", "pair_stats",
@@ -337,7 +337,7 @@ def group_rows(groups: Mapping[str, Sequence[Run]], baseline: str, metric: str =
 def aggregate_rows(runs: Sequence[Run], methods: Sequence[str]) -> list[dict[str, Any]]:
     """Per grid point (in the runs' order) and method (in ``methods``' order): ``seeds`` and the
     mean and 95% CI half width (``<metric>_ci95``) over seeds of every metric of a run alone
-    (`hbrl.metric_registry.SUMMARY`; those of the evaluation rows only when a run has some),
+    (`hbrl.results.metric_registry.SUMMARY`; those of the evaluation rows only when a run has some),
     each run against the pure-SAC final reward of its grid point and seed; with normalised
     scores, rliable's IQM and its stratified-bootstrap interval
     (``normalized_final_reward_iqm``, ``..._iqm_low``, ``..._iqm_high``)."""

@@ -1,12 +1,12 @@
 """Metrics: the per-run metrics of a run's metrics and evaluation rows.
 
-Pure functions on numbers, shared by `hbrl.report`, `hbrl.sweep` and the CLI. The definitions are
+Pure functions on numbers, shared by `hbrl.results.report`, `hbrl.sweep` and the CLI. The definitions are
 those of docs/report.md (per run); the statistics over seeds and the paired comparisons are
-`hbrl.stats` (its names are importable from here too):
+`hbrl.results.stats` (its names are importable from here too):
 
 - `run_metrics`: final reward, convergence episode, episodes to the pure-SAC final reward, ...,
   one function per metric over a run's metrics rows (`run_final_reward`, `final_service`, ...);
-  `hbrl.metric_registry` names them.
+  `hbrl.results.metric_registry` names them.
 - `final_eval_return`, `final_actor_return`, `eval_returns`, `eval_episodes_to_reach`: over a
   run's evaluation rows (the evaluation during training, `hbrl.train_eval`).
 - `align_rows`: cut two runs' episodes to equal total or equal SAC (Phase-2) episodes
@@ -24,7 +24,7 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import NDArray
 
-from hbrl.stats import (
+from hbrl.results.stats import (
     BOOTSTRAP_REPS,
     BOOTSTRAP_SEED,
     CONFIDENCE,
@@ -210,7 +210,7 @@ def run_metrics(rows: Sequence[dict[str, Any]], sac_target: float | None = None,
     sums of the reward's service and overlap terms, same window), ``convergence_episode``,
     ``episodes_to_sac_final`` (when ``sac_target`` is given), ``mean_var``, `belief_corr_final`,
     `wall_s_per_episode` and `switch_dip`. NaN entries (not recorded) are left out of these
-    means; None if all are NaN. `hbrl.metric_registry` names the same functions, one per
+    means; None if all are NaN. `hbrl.results.metric_registry` names the same functions, one per
     metric."""
     out: dict[str, float | int | None] = {
         "final_reward": run_final_reward(rows, window),
