@@ -117,11 +117,11 @@ def test_loader_names_what_is_wrong(explored: Path, tmp_path: Path) -> None:
         pass
     cases["missing keys "] = empty
     for msg, path in cases.items():
-        with pytest.raises(buffer.BufferError, match=msg.strip()) as info:
+        with pytest.raises(buffer.BufferFileError, match=msg.strip()) as info:
             buffer.load(path)
         assert str(path) in str(info.value)
     other = Config.preset("small").override({"env": {"N": 3}})
-    with pytest.raises(buffer.BufferError, match="N"):
+    with pytest.raises(buffer.BufferFileError, match="N"):
         buffer.load(explored, other)
 
 

@@ -12,7 +12,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import hbrl
-from hbrl.buffer import BufferError, WarmStartBuffer, load, save
+from hbrl.buffer import BufferFileError, WarmStartBuffer, load, save
 from hbrl.config import Config, ConfigError, EnvConfig
 from hbrl.env import MultiUAVEnv
 from hbrl.observation import flat_width, flatten_observation, unflatten_observations
@@ -177,11 +177,11 @@ def test_buffer_records_its_observation_and_the_loader_names_a_mismatch(
     buf = load(path, cfg)
     assert buf.config.env.observation == mode and buf.obs.shape == (6, flat_width(cfg.env))
     state_cfg = cfg.override({"env": {"observation": "state"}})
-    with pytest.raises(BufferError, match=rf"env\.observation = '{mode}'.*"
+    with pytest.raises(BufferFileError, match=rf"env\.observation = '{mode}'.*"
                                           r"trains on env\.observation = 'state'"):
         load(path, state_cfg)
     if mode == "patch":
-        with pytest.raises(BufferError, match=r"env\.patch_size 5 does not match the config's 3"):
+        with pytest.raises(BufferFileError, match=r"env\.patch_size 5 does not match the config's 3"):
             load(path, cfg.override({"env": {"patch_size": 3}}))
 
 

@@ -372,7 +372,7 @@ def test_lgcp_resume(tmp_path: Path) -> None:
 @pytest.mark.slow
 def test_incompatible_buffer_is_rejected_before_writing(warm: Path, tmp_path: Path) -> None:
     cfg = small().override({"env": {"N": 3}})
-    with pytest.raises(buffer_io.BufferError, match=r"N \(fleet size\) 2 does not match"):
+    with pytest.raises(buffer_io.BufferFileError, match=r"N \(fleet size\) 2 does not match"):
         train(tuned(cfg, method="hbrl"), tmp_path / "run", warm_start=warm)
     assert not (tmp_path / "run").exists()
     with pytest.raises(ConfigError, match=r"train\.K"):

@@ -50,16 +50,12 @@ from hbrl.io import atomic_write
 from hbrl.observation import flat_width
 from hbrl.resolve import check
 
-__all__ = ["KEYS", "SCHEMA_VERSION", "BufferError", "BufferFileError", "WarmStartBuffer", "load", "save"]
+__all__ = ["KEYS", "SCHEMA_VERSION", "BufferFileError", "WarmStartBuffer", "load", "save"]
 
 SCHEMA_VERSION = 1
 KEYS = ("obs", "actions", "rewards", "next_obs", "dones", "belief_u", "belief_var",
         "belief_counts", "belief_exposure", "episode_rewards", "config_json", "schema_version",
         "hbrl_version")
-
-
-#: The old name of `BufferFileError` (it shadowed Python's builtin ``BufferError``).
-BufferError = BufferFileError
 
 
 @dataclass
