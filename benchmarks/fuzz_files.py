@@ -109,8 +109,8 @@ def prepare(root: Path) -> dict[str, Path]:
     from hbrl import training
     from hbrl.config import Config
     from hbrl.rundir import RunDir
-    from hbrl.sweep import export, load_experiment
-    from hbrl.sweep_run import _spec_record
+    from hbrl.sweeps.run import _spec_record
+    from hbrl.sweeps.sweep import export, load_experiment
 
     root.mkdir(parents=True, exist_ok=True)
     done = root / "ready"
@@ -843,7 +843,7 @@ def _warm_imports() -> None:
 
     import hbrl.results.evaluation
     import hbrl.results.report
-    import hbrl.sweep
+    import hbrl.sweeps.sweep
     import hbrl.training  # noqa: F401
 
 

@@ -1,7 +1,7 @@
 """Paired comparisons from an exported results folder, without the sweep's run folders.
 
 A folder ``docs/results/raw/<name>/`` holds one metrics CSV per run, named
-``<method>[-<field>=<value>...]-seed<k>.csv`` (`hbrl.sweep.export`). This command reads them
+``<method>[-<field>=<value>...]-seed<k>.csv`` (`hbrl.sweeps.sweep.export`). This command reads them
 (`hbrl.results.runs.load_folder`) and pairs them as ``hbrl sweep --baseline`` does, with the same engine
 (`hbrl.results.comparison`: same seed; against a method at the same grid point, or against a grid value
 for the same method and the same other values; per-seed log ratio with its 95% interval, wins and
@@ -29,7 +29,7 @@ from hbrl.results.metric_registry import COMPARABLE
 from hbrl.results.metrics import ALIGNMENTS
 from hbrl.results.runs import ReportError, load_folder
 from hbrl.results.tables import paired_markdown, per_seed_markdown, summary_markdown
-from hbrl.sweep import write_rows
+from hbrl.sweeps.sweep import write_rows
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -22,7 +22,7 @@ HBRL_NUM_THREADS=1 python3 - <<'PY'
 import statistics
 import time
 
-from hbrl.experiment import load_experiment
+from hbrl.sweeps.experiment import load_experiment
 from hbrl.results.metrics import ratio_stats
 from hbrl.oracle import planner_returns
 from hbrl.planners import make_planner

@@ -1,6 +1,6 @@
 """The takeover study's goals, per seed, from an exported results folder with evaluation rows.
 
-Reads ``<method>-seed<k>.csv`` files and their ``.eval.csv`` (`hbrl.sweep.export`) of the
+Reads ``<method>-seed<k>.csv`` files and their ``.eval.csv`` (`hbrl.sweeps.sweep.export`) of the
 warm-started learner (default ``hbrl_plus``), the same learner trained cold (``sac_plus``), pure
 SAC (``sac``) and the planner alone (``lgcp`` flying the demonstrator), and checks the goals of
 `hbrl.results.takeover_goals` (fixed in docs/results.md before the runs) on the shared seeds.

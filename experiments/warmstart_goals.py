@@ -1,6 +1,6 @@
 """The warm start's goals, per seed, from an exported results folder.
 
-Reads ``<method>-seed<k>.csv`` files (`hbrl.sweep.export`) of a warm-started method (default
+Reads ``<method>-seed<k>.csv`` files (`hbrl.sweeps.sweep.export`) of a warm-started method (default
 ``hbrl_plus``), of pure SAC (``sac``) and of the demonstrator flying alone (default ``lgcp``, run
 with the same planner), and checks the three goals of `hbrl.results.warmstart_goals` on each shared seed:
 the final reward against pure SAC, no collapse after the switch (none of the first 5 SAC episodes

@@ -91,10 +91,10 @@ _HOLD_AFTER = {"k": 0}
 
 
 def held_execute_run(spec: Any, run_dir: str, *args: Any, **kwargs: Any) -> dict[str, Any]:
-    """`hbrl.sweep_run.execute_run` in a worker, where a run with a seed >= 1 holds still after its
+    """`hbrl.sweeps.run.execute_run` in a worker, where a run with a seed >= 1 holds still after its
     episode ``k`` (a planner-only run: `hbrl.training.run_episode`), ``<run>/held`` written."""
     import hbrl.training as training
-    from hbrl.sweep import execute_run
+    from hbrl.sweeps.sweep import execute_run
 
     real = training.run_episode
     after = int(kwargs.pop("hold_after", 0) or _HOLD_AFTER["k"])
@@ -113,7 +113,7 @@ def held_execute_run(spec: Any, run_dir: str, *args: Any, **kwargs: Any) -> dict
 def _hold_runs_after(k: int) -> None:
     import functools
 
-    import hbrl.sweep_run as sweep
+    import hbrl.sweeps.run as sweep
 
     sweep.execute_run = functools.partial(held_execute_run, hold_after=k)  # type: ignore[assignment]
 

@@ -327,8 +327,8 @@ def test_a_dead_sweep_leaves_no_claim(tmp_path: Path) -> None:
 
 def test_a_full_disk_during_export_leaves_the_previous_export_whole(
         tmp_path: Path, monkeypatch: Any) -> None:
-    from hbrl import sweep_export as sweep
     from hbrl.io import OutputError
+    from hbrl.sweeps import export as sweep
 
     dest = tmp_path / "export"
     src = tmp_path / "src"

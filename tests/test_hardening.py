@@ -409,7 +409,7 @@ def test_a_stop_signal_in_sweep_keeps_finished_runs_and_resumes(tmp_path: Path, 
     """Ctrl-C (SIGINT to the whole process group, as a terminal sends it) or SIGTERM (to the
     sweep process alone, as ``kill`` sends it) stops the sweep; finished runs stay complete,
     interrupted ones are not marked failed, and the next call finishes."""
-    from hbrl.sweep import load_experiment, run_status
+    from hbrl.sweeps.sweep import load_experiment, run_status
 
     f = tmp_path / "e.toml"
     f.write_text('name = "e"\npreset = "small"\nmethods = ["lgcp"]\nseeds = 2\nepisodes = 6\n'

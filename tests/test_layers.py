@@ -33,8 +33,7 @@ def test_every_exception_class_is_defined_in_errors() -> None:
         for name, bases in _classes(path):
             if name.endswith(("Error", "Interrupted", "Diverged")) or exception_bases & set(bases):
                 found[name] = path.relative_to(PACKAGE).as_posix()
-    outside = {name: where for name, where in found.items()
-               if where != "errors.py" and name != "SweepInterrupted"}
+    outside = {name: where for name, where in found.items() if where != "errors.py"}
     assert outside == {}, outside
     for name in errors.__all__:
         if name != "INPUT_ERRORS":
@@ -43,14 +42,14 @@ def test_every_exception_class_is_defined_in_errors() -> None:
 
 @pytest.mark.parametrize(("module", "name"), [
     ("hbrl.config", "ConfigError"), ("hbrl.filecheck", "FileCheckError"),
-    ("hbrl.buffer", "BufferFileError"), ("hbrl.buffer", "BufferError"),
+    ("hbrl.buffer", "BufferFileError"),
     ("hbrl.results.runs", "ReportError"), ("hbrl.results.report", "ReportError"), ("hbrl.io", "OutputError"),
     ("hbrl.training", "TrainInterrupted"), ("hbrl.training", "TrainDiverged"),
     ("hbrl.callbacks", "TrainDiverged"), ("hbrl.cli", "Interrupted"),
+    ("hbrl.sweeps.pipeline", "SweepInterrupted"),
 ])
 def test_old_names_are_the_errors_modules_classes(module: str, name: str) -> None:
-    new = "BufferFileError" if name == "BufferError" else name
-    assert getattr(importlib.import_module(module), name) is getattr(errors, new)
+    assert getattr(importlib.import_module(module), name) is getattr(errors, name)
 
 
 def test_the_buffer_error_no_longer_shadows_the_builtin() -> None:

@@ -135,7 +135,7 @@ def test_a_sac_run_resumed_on_another_machine_says_so(tmp_path: Path,
 @pytest.mark.slow
 def test_an_export_made_before_the_record_imports_and_exports_without_it(
         tmp_path: Path) -> None:
-    from hbrl.sweep import export, import_exported, load_experiment, run_sweep
+    from hbrl.sweeps.sweep import export, import_exported, load_experiment, run_sweep
 
     f = tmp_path / "e.toml"
     f.write_text('name = "e"\npreset = "small"\nmethods = ["lgcp"]\nseeds = 1\nepisodes = 2\n')
@@ -160,7 +160,7 @@ def _interrupt(exp: Any, out: Path, at: int) -> None:
     """Run every run of ``exp`` into ``out/runs`` as a sweep's worker would, and stop each after
     episode ``at`` (Ctrl-C, the deadline's SIGINT or SIGTERM: a checkpoint, ``interrupted``)."""
     from hbrl.rundir import RunDir
-    from hbrl.sweep_run import _spec_record
+    from hbrl.sweeps.run import _spec_record
 
     for s in exp.runs():
         rd = RunDir(out / "runs" / s.name)
@@ -179,7 +179,7 @@ def test_an_interrupted_run_finishes_on_another_machine_from_an_export(tmp_path:
     each, the run's record lists both machines, and the sweep warns that the run continued on
     another machine. A later export carries the finished run, not its checkpoint."""
     from hbrl.io import read_metrics
-    from hbrl.sweep import export, load_experiment
+    from hbrl.sweeps.sweep import export, load_experiment
 
     f = tmp_path / "e.toml"
     f.write_text('name = "e"\npreset = "small"\nmethods = ["sac"]\nseeds = 1\nepisodes = 5\n'
@@ -238,7 +238,7 @@ def test_carried_checkpoints_only_move_forward(tmp_path: Path) -> None:
     run here only with a checkpoint further along; a checkpoint of another config under the
     run's name is refused, naming the file, before anything is written."""
     from hbrl.io import read_metrics
-    from hbrl.sweep import export, import_checkpoints, load_experiment
+    from hbrl.sweeps.sweep import export, import_checkpoints, load_experiment
 
     f = tmp_path / "e.toml"
     f.write_text('name = "e"\npreset = "small"\nmethods = ["lgcp"]\nseeds = 1\nepisodes = 6\n'

@@ -30,7 +30,7 @@ from hbrl.results.metrics import (
     sign_test_p,
 )
 from hbrl.results.tables import fit_table, fmt_compact, paired_table, summary_table
-from hbrl.sweep import aggregate, load_experiment, paired
+from hbrl.sweeps.sweep import aggregate, load_experiment, paired
 
 T975_2 = 4.302652729749464  # Student t, 97.5 % quantile, 2 degrees of freedom
 

@@ -25,7 +25,7 @@ from hbrl.results.comparison import (
 )
 from hbrl.results.runs import ReportError, Run, load_folder
 from hbrl.results.tables import per_seed_markdown
-from hbrl.sweep import write_rows
+from hbrl.sweeps.sweep import write_rows
 
 ROOT = Path(__file__).resolve().parents[1]
 RAW = ROOT / "docs" / "results" / "raw"

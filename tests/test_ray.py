@@ -20,7 +20,7 @@ from pathlib import Path
 import pytest
 
 from hbrl.io import read_metrics
-from hbrl.sweep import load_experiment, run_status
+from hbrl.sweeps.sweep import load_experiment, run_status
 
 pytest.importorskip("ray", reason="ray is installed by the dev extra")
 pytestmark = pytest.mark.slow
@@ -43,7 +43,7 @@ def wait_for(what: str, ready: Callable[[], bool], proc: subprocess.Popen[str]) 
 
 
 def worker_folders(name: str, before: set[Path] | frozenset[Path] = frozenset()) -> list[Path]:
-    """The temporary folders of the Ray tasks running run ``name`` (`hbrl.sweep_run.execute_run`
+    """The temporary folders of the Ray tasks running run ``name`` (`hbrl.sweeps.run.execute_run`
     names them ``hbrl-<run>-<pid>-*``), less those in ``before`` (a killed worker leaves its
     folder behind: an earlier session's must not be taken for this one's)."""
     return sorted(set(Path(tempfile.gettempdir()).glob(f"hbrl-{name}-*")) - set(before))

@@ -9,9 +9,9 @@ import pytest
 from typer.testing import CliRunner
 
 from hbrl.config import Config, ConfigError, TrainConfig
-from hbrl.experiment import run_name
 from hbrl.methods import METHODS, method_names
 from hbrl.resolve import Resolved, check, planner, resolve, resolved
+from hbrl.sweeps.experiment import run_name
 
 
 def test_resolve_gives_the_methods_record_and_its_auto_values() -> None:

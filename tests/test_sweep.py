@@ -17,7 +17,7 @@ from hypothesis import strategies as st
 from hbrl.config import ConfigError
 from hbrl.io import OutputError, read_metrics
 from hbrl.machine import machine_info
-from hbrl.sweep import aggregate, load_experiment, paired, run_status, run_sweep
+from hbrl.sweeps.sweep import aggregate, load_experiment, paired, run_status, run_sweep
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = ROOT / "experiments" / "tiny.toml"
@@ -114,7 +114,7 @@ def test_runs_are_queued_seed_by_seed(tmp_path: Path, monkeypatch: pytest.Monkey
     f.write_text('name = "e"\npreset = "small"\nmethods = ["sac", "lgcp", "hbrl"]\nseeds = 3\n')
     exp = load_experiment(f)
     queued: list[tuple[int, str]] = []
-    monkeypatch.setattr("hbrl.sweep_run._local", lambda todo, root, workers, done, *rest: queued.extend(
+    monkeypatch.setattr("hbrl.sweeps.run._local", lambda todo, root, workers, done, *rest: queued.extend(
         (s.seed, s.method) for s in todo))
     run_sweep(exp, tmp_path / "s")
     assert queued == [(k, m) for k in range(3) for m in ("sac", "lgcp", "hbrl")]
@@ -259,7 +259,7 @@ def test_export_then_import_continues_a_sweep_elsewhere(tmp_path: Path) -> None:
     export lacks; the imported runs aggregate to the same numbers, and the export merges."""
     import csv
 
-    from hbrl.sweep import export, import_exported
+    from hbrl.sweeps.sweep import export, import_exported
 
     f = tmp_path / "e.toml"
     f.write_text('name = "e"\npreset = "small"\nmethods = ["lgcp"]\nseeds = 1\nepisodes = 2\n')
@@ -354,7 +354,7 @@ def test_exported_run_with_a_negative_grid_value_loads(tmp_path: Path) -> None:
 def test_parse_deadline_forms_and_errors() -> None:
     import datetime as dt
 
-    from hbrl.sweep import parse_deadline
+    from hbrl.sweeps.sweep import parse_deadline
 
     now = dt.datetime(2026, 12, 18, 9, 15, 30, tzinfo=dt.UTC)
     assert parse_deadline("+90m", now) == (now + dt.timedelta(minutes=90)).timestamp()
@@ -379,7 +379,7 @@ def test_run_estimates_from_finished_runs(tmp_path: Path) -> None:
     episodes a started run still has to go; None for a method with no finished run."""
     from hbrl.io import write_metrics
     from hbrl.rundir import RunDir
-    from hbrl.sweep import DEADLINE_QUANTILE, run_estimates
+    from hbrl.sweeps.sweep import DEADLINE_QUANTILE, run_estimates
 
     f = tmp_path / "e.toml"
     f.write_text('name = "e"\npreset = "small"\nmethods = ["sac", "lgcp"]\nseeds = 4\n'
@@ -445,14 +445,14 @@ def test_cli_sweep_deadline(tmp_path: Path) -> None:
 
 
 def test_the_pipeline_checks_every_option_before_it_writes(tmp_path: Path) -> None:
-    """`hbrl.sweep_pipeline.run` is the whole command: a bad metric, alignment, baseline or
+    """`hbrl.sweeps.pipeline.run` is the whole command: a bad metric, alignment, baseline or
     deadline is a `ConfigError` naming the option before any folder is made; a dry run writes
     nothing either."""
     import io
 
     from rich.console import Console
 
-    from hbrl.sweep_pipeline import SweepOptions, run
+    from hbrl.sweeps.pipeline import SweepOptions, run
 
     f = tmp_path / "p.toml"
     f.write_text('name = "p"\npreset = "small"\nmethods = ["lgcp"]\nseeds = 2\nepisodes = 2\n'
@@ -477,7 +477,7 @@ def test_the_pipeline_runs_aggregates_pairs_and_exports(tmp_path: Path) -> None:
 
     from rich.console import Console
 
-    from hbrl.sweep_pipeline import SweepOptions, run
+    from hbrl.sweeps.pipeline import SweepOptions, run
 
     f = tmp_path / "p.toml"
     f.write_text('name = "p"\npreset = "small"\nmethods = ["lgcp"]\nseeds = 2\nepisodes = 2\n'

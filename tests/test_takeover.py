@@ -15,10 +15,10 @@ from stable_baselines3.common.vec_env import DummyVecEnv
 from conftest import BACKEND, tuned
 from hbrl.config import Config, ConfigError
 from hbrl.env import MultiUAVEnv
-from hbrl.experiment import run_name
 from hbrl.io import METRIC_COLUMNS, read_eval, read_metrics
 from hbrl.planner_loop import choose
 from hbrl.sac import aggregate, make_model
+from hbrl.sweeps.experiment import run_name
 from hbrl.train_eval import EVAL_STREAM, eval_points, eval_seed, final_eval_return
 from hbrl.training import train
 from hbrl.wrappers import TrainEnv
@@ -326,7 +326,7 @@ def test_train_env_stack_records_unscaled_rewards() -> None:
 def test_experiment_files_set_fields_per_method(tmp_path: Path) -> None:
     """A ``[method.<name>]`` table sets fields of that method's runs only; unknown methods and
     fields are errors naming the file."""
-    from hbrl.experiment import load_experiment
+    from hbrl.sweeps.experiment import load_experiment
 
     f = tmp_path / "e.toml"
     f.write_text('name = "e"\npreset = "small"\nmethods = ["hbrl", "lgcp"]\nseeds = 2\n'

@@ -278,7 +278,7 @@ def evaluate(
 def _eval_overrides(sets: list[str]) -> dict[str, dict[str, Any]]:
     """``hbrl evaluate --set``: ``{"env": {...}, "explore": {...}}``; a train field is refused (the
     policies are trained already)."""
-    from hbrl.experiment import parse_override
+    from hbrl.sweeps.experiment import parse_override
 
     values: dict[str, dict[str, Any]] = {}
     for text in sets:
@@ -445,7 +445,7 @@ def sweep(
 ) -> None:
     """Run an experiment grid (methods x overrides x seeds), skip finished runs, aggregate."""
     with _errors():
-        from hbrl.sweep_pipeline import SweepOptions, run
+        from hbrl.sweeps.pipeline import SweepOptions, run
 
         counts = run(SweepOptions(
             experiment, out=out_dir, workers=workers, ray=ray, ray_address=ray_address,

@@ -113,7 +113,7 @@ def _resolve(preset: str | None, config: Path | None, seed: int | None = None,
     method and planner registries (`hbrl.resolve.check`)."""
     cfg = Config.load(config, preset)
     if sets:
-        from hbrl.experiment import parse_override
+        from hbrl.sweeps.experiment import parse_override
 
         values: dict[str, dict[str, Any]] = {}
         for text in sets:

@@ -328,7 +328,7 @@ class Config:
                        ) -> dict[str, Any]:
         """The fields whose values differ from ``reference`` (``{section: {field: value}}``;
         default: the declared defaults), by section, with the preset's name: what
-        `hbrl.experiment.run_name` digests."""
+        `hbrl.sweeps.experiment.run_name` digests."""
         changed: dict[str, Any] = {"preset": self.preset_name}
         for name, section in (("env", self.env), ("explore", self.explore), ("train", self.train)):
             default = (reference or {}).get(name) or type(section)().to_dict()

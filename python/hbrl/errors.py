@@ -3,7 +3,8 @@
 Bad input (the CLI's exit 2, one line naming the field, file or option): `ConfigError`,
 `FileCheckError` and its `BufferFileError`, `ReportError`, `OutputError`. A run that stopped:
 `TrainDiverged` (exit 1: a non-finite value), `TrainInterrupted` and `Interrupted` (Ctrl-C after
-saving what was finished: exit 130, or 143 on SIGTERM). The modules that raise them re-export
+saving what was finished: exit 130, or 143 on SIGTERM), `SweepInterrupted` (Ctrl-C or SIGTERM
+while a sweep's runs went). The modules that raise them re-export
 them (``from hbrl.config import ConfigError`` keeps working).
 """
 
@@ -11,7 +12,7 @@ from __future__ import annotations
 
 __all__ = [
     "INPUT_ERRORS", "BufferFileError", "ConfigError", "FileCheckError", "Interrupted",
-    "OutputError", "ReportError", "TrainDiverged", "TrainInterrupted",
+    "OutputError", "ReportError", "SweepInterrupted", "TrainDiverged", "TrainInterrupted",
 ]
 
 
@@ -53,3 +54,7 @@ class Interrupted(Exception):
 INPUT_ERRORS: tuple[type[Exception], ...] = (
     ConfigError, FileCheckError, ReportError, OutputError,
 )
+
+
+class SweepInterrupted(KeyboardInterrupt):
+    """Ctrl-C or SIGTERM while the runs went: finished runs are kept; the message says so."""

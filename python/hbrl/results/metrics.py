@@ -1,8 +1,8 @@
 """Metrics: the per-run metrics of a run's metrics and evaluation rows.
 
-Pure functions on numbers, shared by `hbrl.results.report`, `hbrl.sweep` and the CLI. The definitions are
-those of docs/report.md (per run); the statistics over seeds and the paired comparisons are
-`hbrl.results.stats` (its names are importable from here too):
+Pure functions on numbers, shared by `hbrl.results.report`, `hbrl.sweeps.sweep` and the CLI. The
+definitions are those of docs/report.md (per run); the statistics over seeds and the paired
+comparisons are `hbrl.results.stats` (its names are importable from here too):
 
 - `run_metrics`: final reward, convergence episode, episodes to the pure-SAC final reward, ...,
   one function per metric over a run's metrics rows (`run_final_reward`, `final_service`, ...);

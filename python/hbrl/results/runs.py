@@ -9,7 +9,7 @@ A run comes from one of three places, and `load_runs` reads all of them:
 - a **sweep's run directory** (``OUT/runs/<name>`` of ``hbrl sweep``): the same, plus
   ``spec.json``, which says which grid point of the experiment the run is (`Run.point`);
 - one CSV of an **exported results folder** (``<method>[-<field>=<value>...]-seed<k>.csv``, as
-  `hbrl.sweep.export` writes them): method, grid point and seed from the name, K its episodes and
+  `hbrl.sweeps.sweep.export` writes them): method, grid point and seed from the name, K its episodes and
   K_w its Phase-1 ones; the evaluation rows from ``<stem>.eval.csv`` and the config from
   ``<stem>.config.toml`` when they are beside it. An exported run has no model: it is never
   evaluated by `hbrl evaluate` (`Run.has_policy`).

@@ -36,7 +36,7 @@ from hbrl.results.comparison import Baseline, compare, comparison_rows
 from hbrl.results.runs import Run, load_folder
 from hbrl.results.stats import stopping_decision
 from hbrl.results.tables import paired_markdown, pct_text, per_seed_markdown
-from hbrl.sweep import run_wall_s
+from hbrl.sweeps.sweep import run_wall_s
 
 __all__ = ["BEGIN", "END", "PRIMARY", "extend_line", "machines_line", "run_minutes", "seed_text", "status",
            "write_between"]
@@ -57,7 +57,7 @@ def seed_text(seeds: Sequence[int]) -> str:
 
 
 def run_minutes(run: Run) -> float:
-    """The run's wall time in minutes (`hbrl.sweep.run_wall_s`: the sum of its episodes'
+    """The run's wall time in minutes (`hbrl.sweeps.sweep.run_wall_s`: the sum of its episodes'
     ``wall_s``)."""
     return run_wall_s(run.rows) / 60.0
 

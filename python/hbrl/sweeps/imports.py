@@ -1,9 +1,9 @@
 """A sweep continued on another machine (``--import DIR``): a fresh checkout has no ``OUT/runs``, so
-the runs an export (`hbrl.sweep_export`) lists as finished are recreated from their CSVs (metrics
+the runs an export (`hbrl.sweeps.export`) lists as finished are recreated from their CSVs (metrics
 only: no model or belief) and not run again (`import_exported`), and the unfinished runs it
 carries are recreated from their checkpoints, every file checked first, so that the sweep resumes
 them (`import_checkpoints`). Runs are matched by name, so by config, method and seed.
-`hbrl.sweep` re-exports the public names.
+`hbrl.sweeps.sweep` re-exports the public names.
 """
 
 from __future__ import annotations
@@ -17,7 +17,6 @@ from typing import Any
 import numpy as np
 
 from hbrl.config import Config, ConfigError
-from hbrl.experiment import Experiment, RunSpec
 from hbrl.io import (
     OutputError,
     atomic_write,
@@ -28,8 +27,9 @@ from hbrl.io import (
 )
 from hbrl.machine import machine_list
 from hbrl.rundir import RunDir
-from hbrl.sweep_export import MANIFEST, _check_carried, _check_runs, _read_body
-from hbrl.sweep_run import _spec_record
+from hbrl.sweeps.experiment import Experiment, RunSpec
+from hbrl.sweeps.export import MANIFEST, _check_carried, _check_runs, _read_body
+from hbrl.sweeps.run import _spec_record
 
 __all__ = ["check_resume", "import_checkpoints", "import_exported", "imported_config"]
 

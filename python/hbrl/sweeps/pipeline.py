@@ -4,9 +4,9 @@ report and export (docs/sweep.md).
 `run` takes the parsed options (`SweepOptions`), a rich console for its tables and lines, and
 a progress display for the runs; the command line only parses its options into `SweepOptions`,
 shows the progress and turns the counts into an exit code. Every option is checked before
-anything is written or run: the experiment and its overrides (`hbrl.experiment`), the metrics,
-the alignment and the baselines (`hbrl.sweep.check_comparisons`), the deadline
-(`hbrl.sweep.parse_deadline`), the memory the runs need (`hbrl.resources.check_sweep`).
+anything is written or run: the experiment and its overrides (`hbrl.sweeps.experiment`), the metrics,
+the alignment and the baselines (`hbrl.sweeps.sweep.check_comparisons`), the deadline
+(`hbrl.sweeps.sweep.parse_deadline`), the memory the runs need (`hbrl.resources.check_sweep`).
 """
 
 from __future__ import annotations
@@ -20,11 +20,12 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from hbrl.config import ConfigError
+from hbrl.errors import SweepInterrupted
 
 if TYPE_CHECKING:
     from rich.console import Console
 
-    from hbrl.experiment import RunSpec
+    from hbrl.sweeps.experiment import RunSpec
 
 __all__ = ["Progress", "SweepInterrupted", "SweepOptions", "dry_run", "run"]
 
@@ -62,10 +63,6 @@ class SweepOptions:
     reference_episodes: int = 20
 
 
-class SweepInterrupted(KeyboardInterrupt):
-    """Ctrl-C or SIGTERM while the runs went: finished runs are kept; the message says so."""
-
-
 @contextlib.contextmanager
 def _no_progress(_description: str, _total: int, _finished: int
                  ) -> Iterator[Callable[[dict[str, Any]], None]]:
@@ -80,7 +77,7 @@ def run(opts: SweepOptions, console: Console, progress: Progress = _no_progress
     (finished before), ``failed``, ...; empty for ``dry_run``). Bad options are a `ConfigError`
     (or the error of the file concerned) before anything is written; Ctrl-C during the runs is
     `SweepInterrupted`."""
-    from hbrl import sweep as sw
+    from hbrl.sweeps import sweep as sw
 
     exp = sw.load_experiment(opts.experiment, seeds=opts.seeds, episodes=opts.episodes,
                              overrides=list(opts.overrides), grid=list(opts.grid),
@@ -175,11 +172,11 @@ def _outcome(counts: dict[str, int], folder: Path, wall_s: float, deadline: bool
 def dry_run(console: Console, name: str, specs: list[RunSpec], folder: Path, workers: int
             ) -> None:
     """``--dry-run``: every run with its status and, for the unfinished ones, the minutes it is
-    expected to take (`hbrl.sweep.run_estimates`), and their total; nothing runs."""
+    expected to take (`hbrl.sweeps.sweep.run_estimates`), and their total; nothing runs."""
     from rich.markup import escape
     from rich.table import Table
 
-    from hbrl.sweep import run_estimates, run_status
+    from hbrl.sweeps.sweep import run_estimates, run_status
 
     estimate = run_estimates(specs, folder / "runs")
     t = Table(title=f"{name}: {len(specs)} runs in {folder}")

@@ -1,8 +1,8 @@
 """A sweep's export (``--export DIR``): every finished run's metrics under a readable name, the
 sweep's tables and figures, and ``DIR/runs.json``, the manifest saying which run (config, method
 and seed) each CSV is and the machines it ran on (`hbrl.machine`); with ``--export-checkpoints``
-also the unfinished runs' newest complete checkpoints, which `hbrl.sweep_import` resumes on
-another machine. An export replaces its folder in one change (`_replace_folder`). `hbrl.sweep`
+also the unfinished runs' newest complete checkpoints, which `hbrl.sweeps.imports` resumes on
+another machine. An export replaces its folder in one change (`_replace_folder`). `hbrl.sweeps.sweep`
 re-exports the public names.
 """
 
@@ -16,7 +16,6 @@ from pathlib import Path
 from typing import Any
 
 from hbrl.config import ConfigError
-from hbrl.experiment import Experiment, RunSpec
 from hbrl.io import (
     OutputError,
     atomic_write,
@@ -26,6 +25,7 @@ from hbrl.io import (
 )
 from hbrl.machine import machine_list
 from hbrl.rundir import RunDir
+from hbrl.sweeps.experiment import Experiment, RunSpec
 
 __all__ = ["EXPORTED_CHECKPOINTS", "MANIFEST", "export"]
 

@@ -34,8 +34,8 @@ finishes normally, so its aggregation and export still run (for batch jobs with 
 and sittings of a long sweep).
 
 The work is in four modules: this one (the experiment's runs as records, their aggregates and
-paired comparisons), `hbrl.sweep_run` (running the runs, claims, the deadline),
-`hbrl.sweep_export` (``--export``) and `hbrl.sweep_import` (``--import``); their public names are
+paired comparisons), `hbrl.sweeps.run` (running the runs, claims, the deadline),
+`hbrl.sweeps.export` (``--export``) and `hbrl.sweeps.imports` (``--import``); their public names are
 importable from here.
 """
 
@@ -45,7 +45,6 @@ from pathlib import Path
 from typing import Any
 
 from hbrl.config import ConfigError
-from hbrl.experiment import Experiment, RunSpec, check_baseline, load_experiment, parse_override
 from hbrl.io import atomic_write
 from hbrl.results.comparison import Baseline, aggregate_rows, paired_rows
 from hbrl.results.metric_registry import check_metric
@@ -53,9 +52,10 @@ from hbrl.results.metrics import ALIGNMENTS, fmt_stat
 from hbrl.results.runs import Run, load_run
 from hbrl.results.tables import paired_table, summary_table
 from hbrl.rundir import RunDir
-from hbrl.sweep_export import EXPORTED_CHECKPOINTS, MANIFEST, export
-from hbrl.sweep_import import check_resume, import_checkpoints, import_exported, imported_config
-from hbrl.sweep_run import (
+from hbrl.sweeps.experiment import Experiment, RunSpec, check_baseline, load_experiment, parse_override
+from hbrl.sweeps.export import EXPORTED_CHECKPOINTS, MANIFEST, export
+from hbrl.sweeps.imports import check_resume, import_checkpoints, import_exported, imported_config
+from hbrl.sweeps.run import (
     DEADLINE_QUANTILE,
     execute_run,
     pack_run,
@@ -132,7 +132,7 @@ def check_comparisons(exp: Experiment, baselines: list[str], metrics: list[str],
                       ) -> dict[str, tuple[str | None, Any]]:
     """The one check of the comparisons' options, before anything runs: each of ``metrics`` a
     metric of `hbrl.results.metric_registry.COMPARABLE`, ``align`` one of `hbrl.results.metrics.ALIGNMENTS`,
-    each of ``baselines`` a method or a grid value of ``exp`` (`hbrl.experiment.check_baseline`,
+    each of ``baselines`` a method or a grid value of ``exp`` (`hbrl.sweeps.experiment.check_baseline`,
     whose result it returns per baseline). Each is a `ConfigError` naming the option."""
     for metric in metrics:
         check_metric(metric)

@@ -7,7 +7,7 @@ A sweep with a deadline (``--deadline 17:30``) starts a run only if it is expect
 then (the upper quartile of the wall times of the finished runs of the same method), starts a
 shorter one instead where one fits, and at the deadline checkpoints the runs still going
 (``interrupted``: the next sweep resumes them) and finishes normally, so its aggregation and
-export still run (for batch jobs with a time limit, and sittings of a long sweep). `hbrl.sweep`
+export still run (for batch jobs with a time limit, and sittings of a long sweep). `hbrl.sweeps.sweep`
 re-exports the public names.
 """
 
@@ -30,9 +30,9 @@ from typing import Any
 import numpy as np
 
 from hbrl.config import ConfigError
-from hbrl.experiment import Experiment, RunSpec
 from hbrl.io import atomic_write
 from hbrl.rundir import RunDir
+from hbrl.sweeps.experiment import Experiment, RunSpec
 
 __all__ = ["DEADLINE_QUANTILE", "execute_run", "pack_run", "parse_deadline", "run_estimates",
            "run_status", "run_sweep", "run_wall_s"]

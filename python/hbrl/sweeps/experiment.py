@@ -1,6 +1,6 @@
 """An experiment file and the runs it expands into (methods x override grid x seeds).
 
-See `hbrl.sweep` for the file's format and docs/sweep.md for every field. A run's name is
+See `hbrl.sweeps.sweep` for the file's format and docs/sweep.md for every field. A run's name is
 ``<method>-<hash>`` (`run_name`), the hash a stable digest of its config, method and seed.
 """
 
