@@ -4,7 +4,7 @@ A test that must stop a command in the middle of its work (a signal, a sweep's d
 the command to be in that work when it acts. Waiting a few seconds and hoping fails on a loaded
 machine; these helpers make the moment an event instead:
 
-* `EventClock` stands in for the ``time`` module of `hbrl.executor`: real time until an event
+* `EventClock` stands in for the ``time`` module of `hbrl.runtime.executor`: real time until an event
   (a file appears), then a time past any deadline, so ``--deadline`` fires exactly then;
 * ``python tests/probes.py [--deadline-when GLOB] [--print-episodes] [--hold-runs-after K]
   -- ARGS`` runs ``hbrl ARGS`` with them: the sweep's deadline reached once a file matching
@@ -27,7 +27,7 @@ HOLD_S = 3600.0  #: how long a held run waits for the signal that the test sends
 
 
 class EventClock:
-    """``time.time`` as `hbrl.executor` reads it: the real time until ``ready()``, then a time
+    """``time.time`` as `hbrl.runtime.executor` reads it: the real time until ``ready()``, then a time
     past any deadline; everything else is the real ``time`` module."""
 
     def __init__(self, ready: Callable[[], bool]) -> None:
@@ -49,8 +49,8 @@ def short_waits(objects: Any, timeout: float | None = None) -> Any:
 
 
 def install_deadline_event(ready: Callable[[], bool]) -> EventClock:
-    """Make `hbrl.executor`'s deadline fire when ``ready()`` first holds."""
-    import hbrl.executor as ex
+    """Make `hbrl.runtime.executor`'s deadline fire when ``ready()`` first holds."""
+    import hbrl.runtime.executor as ex
 
     clock = EventClock(ready)
     ex.time = clock  # type: ignore[assignment]

@@ -14,14 +14,14 @@ from typing import Any
 
 import pytest
 
-from hbrl.executor import claim_run, run_local
 from hbrl.rundir import RunDir
+from hbrl.runtime.executor import claim_run, run_local
 
 HOLD_S = 3600.0  #: how long a run that waits for a signal waits: far beyond any test's end
 
 
 class FrozenClock:
-    """``time`` for `hbrl.executor` whose ``time()`` stands still: a deadline in the future is
+    """``time`` for `hbrl.runtime.executor` whose ``time()`` stands still: a deadline in the future is
     never reached, whatever the machine's load."""
 
     def __init__(self) -> None:
@@ -94,10 +94,10 @@ def test_a_deadline_starts_only_the_runs_that_fit(tmp_path: Path,
     """The queue's order is kept among the runs that fit; a run whose estimate ends after the
     deadline is deferred and never started; a run with no estimate starts. (The executor's
     clock stands still: the deadline is 120 s ahead however long the runs take here.)"""
-    import hbrl.executor
+    import hbrl.runtime.executor
 
     clock = FrozenClock()
-    monkeypatch.setattr(hbrl.executor, "time", clock)
+    monkeypatch.setattr(hbrl.runtime.executor, "time", clock)
     est = {"long": 3600.0, "short1": 0.5, "short2": 0.5, "unknown": None, "later": 3600.0}
     specs = [Spec("long", "ok"), Spec("short1", "ok"), Spec("unknown", "ok"),
              Spec("later", "ok"), Spec("short2", "ok")]
@@ -123,12 +123,12 @@ def test_at_the_deadline_running_workers_are_interrupted(tmp_path: Path,
     """SIGINT at the deadline: a run that catches it reports interrupted, one that dies of it
     counts as interrupted as well (no error.txt: it is resumable), and the call returns. The
     deadline falls once both runs are in their work (tests/probes.py), not at a time."""
-    import hbrl.executor
+    import hbrl.runtime.executor
     import probes
 
     clock = probes.EventClock(lambda: all((tmp_path / n / "sleeping").is_file() for n in "ab"))
-    monkeypatch.setattr(hbrl.executor, "time", clock)
-    monkeypatch.setattr(hbrl.executor, "wait", probes.short_waits)
+    monkeypatch.setattr(hbrl.runtime.executor, "time", clock)
+    monkeypatch.setattr(hbrl.runtime.executor, "wait", probes.short_waits)
     results = _run([Spec("a", "sleep"), Spec("b", "die_on_int"), Spec("c", "ok")], tmp_path,
                    workers=2, deadline=time.time() + HOLD_S / 2, estimate=lambda s: None)
     assert clock.fired
@@ -147,7 +147,7 @@ def test_the_deadline_stops_workers_of_a_sweep_started_in_the_background(tmp_pat
     stopped by its own handler within seconds, not killed after the grace period."""
     code = ("import sys, time; sys.path.insert(0, sys.argv[2]);"
             "from pathlib import Path; from test_executor import Spec, fake_run;"
-            "import probes; from hbrl.executor import run_local;"
+            "import probes; from hbrl.runtime.executor import run_local;"
             "probes.install_deadline_event(lambda: Path(sys.argv[1], 'a', 'sleeping').exists());"
             "res = {};"
             "run_local([Spec('a', 'sleep')], Path(sys.argv[1]), 1, 1, fake_run,"
@@ -170,7 +170,7 @@ def test_sigterm_to_the_sweep_process_stops_its_workers(tmp_path: Path) -> None:
     worker, which checkpoints and reports ``interrupted``, then raises KeyboardInterrupt."""
     code = ("import sys, time; sys.path.insert(0, sys.argv[2]);"
             "from pathlib import Path; from test_executor import Spec, fake_run;"
-            "from hbrl.executor import run_local;"
+            "from hbrl.runtime.executor import run_local;"
             "res = {};\n"
             "try:\n"
             " run_local([Spec('a', 'sleep'), Spec('b', 'ok')], Path(sys.argv[1]), 1, 1, fake_run,"
@@ -194,7 +194,7 @@ def test_a_worker_takes_the_first_stop_signal_and_ignores_later_ones() -> None:
     """In a worker the first SIGINT or SIGTERM raises KeyboardInterrupt; later ones (the group's
     Ctrl-C and the parent's forwarded SIGTERM, or a second Ctrl-C) are ignored, so they cannot
     break the checkpoint the first one started."""
-    code = ("import os, signal, time; from hbrl import interrupts;"
+    code = ("import os, signal, time; from hbrl.runtime import interrupts;"
             "signal.signal(signal.SIGINT, signal.SIG_IGN);"  # as a background job inherits it
             "interrupts.take_once_in_worker();\n"
             "try:\n"
@@ -237,7 +237,7 @@ def test_sigint_while_a_worker_starts_or_exits_prints_no_traceback(tmp_path: Pat
     # start the worker, the second comes right after its start, before its interpreter is up
     code = ("import sys, time; sys.path.insert(0, sys.argv[2]);"
             "from pathlib import Path; from test_executor import Spec, fake_run;"
-            "import probes; from hbrl.executor import run_local;"
+            "import probes; from hbrl.runtime.executor import run_local;"
             "looks = [];"
             "probes.install_deadline_event(lambda: looks.append(1) or len(looks) >= 2);"
             "res = {};"
@@ -261,7 +261,7 @@ def test_a_sigint_at_a_workers_exit_is_ignored(tmp_path: Path) -> None:
     SIGINT in its exit path neither kills it nor prints a traceback."""
     import multiprocessing as mp
 
-    from hbrl import executor
+    from hbrl.runtime import executor
 
     ctx = mp.get_context("spawn")
     parent, child = ctx.Pipe(duplex=False)
@@ -295,7 +295,7 @@ def test_two_sweep_processes_never_run_a_run_twice(tmp_path: Path) -> None:
     names = [f"r{k}" for k in range(6)]
     code = ("import sys; sys.path.insert(0, sys.argv[2]);"
             "from pathlib import Path; from test_executor import Spec, fake_run;"
-            "from hbrl.executor import run_local;"
+            "from hbrl.runtime.executor import run_local;"
             "run_local([Spec(n, 'slow') for n in sys.argv[3:]], Path(sys.argv[1]), 2, 1,"
             " fake_run, lambda r: print(r['name'], r['status'], flush=True))")
     here = str(Path(__file__).parent)
@@ -312,7 +312,7 @@ def test_two_sweep_processes_never_run_a_run_twice(tmp_path: Path) -> None:
 
 @pytest.mark.slow
 def test_a_dead_sweep_leaves_no_claim(tmp_path: Path) -> None:
-    code = ("import sys, os, time; from pathlib import Path; from hbrl.executor import claim_run;"
+    code = ("import sys, os, time; from pathlib import Path; from hbrl.runtime.executor import claim_run;"
             "c = claim_run(Path(sys.argv[1])); print('held', flush=True); time.sleep(3600)")
     p = subprocess.Popen([sys.executable, "-c", code, str(tmp_path / "a")], stdout=subprocess.PIPE,
                          text=True)

@@ -13,7 +13,7 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 import fuzz_files
-from hbrl.resources import ENV_VAR
+from hbrl.runtime.resources import ENV_VAR
 
 pytestmark = pytest.mark.slow
 

@@ -1,4 +1,4 @@
-"""`hbrl.machine`: the record of the machine a run ran on, in ``run.json``, across a resume on
+"""`hbrl.runtime.machine`: the record of the machine a run ran on, in ``run.json``, across a resume on
 another machine, through a sweep's export and import, and in ``hbrl info``."""
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ import hbrl.training
 from conftest import Stop, tuned
 from hbrl import _core
 from hbrl.config import Config
-from hbrl.machine import cpu_model, machine_info
+from hbrl.runtime.machine import cpu_model, machine_info
 from hbrl.training import TrainInterrupted, train
 
 
@@ -40,7 +40,7 @@ def _cpu_flags() -> set[str]:
 
 
 def _machine_in_a_process(**env: str) -> dict[str, str]:
-    code = "import json; from hbrl.machine import machine_info; print(json.dumps(machine_info()))"
+    code = "import json; from hbrl.runtime.machine import machine_info; print(json.dumps(machine_info()))"
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=900,
                        env={**os.environ, **env})
     assert r.returncode == 0, r.stderr

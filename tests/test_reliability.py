@@ -17,7 +17,7 @@ from conftest import BACKEND
 from hbrl.config import MAX_LENGTH, MAX_PARAM, Config, ConfigError, EnvConfig
 from hbrl.grid import OVERLAP_LEVELS, Grid, centre_counts, empty_subregion, strip_subregions
 from hbrl.resolve import resolve
-from hbrl.resources import ENV_VAR, check_resources, estimate, format_bytes, memory_limit
+from hbrl.runtime.resources import ENV_VAR, check_resources, estimate, format_bytes, memory_limit
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 import fuzz_config

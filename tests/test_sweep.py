@@ -16,7 +16,7 @@ from hypothesis import strategies as st
 
 from hbrl.config import ConfigError
 from hbrl.io import OutputError, read_metrics
-from hbrl.machine import machine_info
+from hbrl.runtime.machine import machine_info
 from hbrl.sweeps.sweep import aggregate, load_experiment, paired, run_status, run_sweep
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -5,7 +5,7 @@ Each command resolves a `Config` (``--preset``, then ``--config FILE.toml`` fiel
 one library function (`hbrl.explore.explore`, `hbrl.training.train`, `hbrl.results.report.evaluate`) and
 shows progress with rich. Exit codes: 0 success, 2 bad input (usage, config, file: one line on
 stderr naming the field or file), 1 internal error (``--debug`` shows the traceback), 130 after
-Ctrl-C, 143 after SIGTERM (both save what is finished first: `hbrl.interrupts`). Outputs are
+Ctrl-C, 143 after SIGTERM (both save what is finished first: `hbrl.runtime.interrupts`). Outputs are
 written atomically, so a failed command leaves no partial file.
 
 Typer declares every option in the command's signature; the commands themselves only resolve the
@@ -23,7 +23,6 @@ from typing import Annotated, Any
 import typer
 from rich.markup import escape
 
-from hbrl import interrupts
 from hbrl.cli_common import (
     SEED_MAX,
     AlignOpt,
@@ -46,6 +45,7 @@ from hbrl.cli_common import (
 from hbrl.config import Config
 from hbrl.errors import ConfigError, Interrupted
 from hbrl.methods import METHODS
+from hbrl.runtime import interrupts
 
 app = typer.Typer(
     name="hbrl",
@@ -77,7 +77,7 @@ def _main(
 ) -> None:
     _state["debug"] = debug
     if threads is not None:
-        from hbrl.threads import set_rust_threads
+        from hbrl.runtime.threads import set_rust_threads
 
         set_rust_threads(threads)
 
@@ -87,8 +87,8 @@ def info() -> None:
     """Print the version, the CPU, the Rust core's and torch's instruction sets and the thread counts."""
     with _errors():
         from hbrl import __version__
-        from hbrl.machine import machine_info
-        from hbrl.threads import cpu_count, rust_threads, torch_threads_for
+        from hbrl.runtime.machine import machine_info
+        from hbrl.runtime.threads import cpu_count, rust_threads, torch_threads_for
 
         m = machine_info()
         core = ("no Rust core (NumPy reference backend)" if m["core_isa"] == "numpy"
@@ -130,7 +130,7 @@ def explore(
         from hbrl.resolve import resolve
 
         run = resolve(cfg)  # the one resolution of the command: its planner, its "auto" fields
-        from hbrl.resources import check_resources
+        from hbrl.runtime.resources import check_resources
 
         check_resources(cfg, "explore")  # before any large allocation
         if out_path.exists() and out_path.is_dir():
@@ -219,7 +219,7 @@ def train(
         from hbrl.resolve import check
 
         check(cfg)
-        from hbrl.resources import check_resources
+        from hbrl.runtime.resources import check_resources
 
         check_resources(cfg, "train", method=name)  # before any large allocation
         K = cfg.train.K
@@ -264,8 +264,8 @@ def evaluate(
 ) -> None:
     """Evaluate trained runs and the pure LGCP planner on the same seeds; optionally report."""
     with _errors():
-        from hbrl.resources import check_run_dirs
         from hbrl.results.report import evaluate as run_evaluate
+        from hbrl.runtime.resources import check_run_dirs
 
         overrides = _eval_overrides(sets or [])
         check_run_dirs(runs)  # before any large allocation
@@ -366,7 +366,7 @@ def rollout_cmd(
         else:
             assert planner is not None
             pilot = ro.planner_pilot(_resolve(preset, config, None, sets), planner)
-        from hbrl.resources import check_resources
+        from hbrl.runtime.resources import check_resources
 
         check_resources(pilot.config, "explore")  # before any large allocation
         if seed_list is None:

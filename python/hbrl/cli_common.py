@@ -26,9 +26,9 @@ from rich.progress import (
 )
 from rich.table import Table
 
-from hbrl import interrupts
 from hbrl.config import PRESETS, Config
 from hbrl.errors import INPUT_ERRORS, Interrupted, TrainDiverged, TrainInterrupted
+from hbrl.runtime import interrupts
 
 err = Console(stderr=True)
 out = Console()

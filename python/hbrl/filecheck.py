@@ -14,7 +14,7 @@ checked against itself, from the zip directory and the ``.npy`` headers alone:
 * inflation: a deflated member can grow at most about 1032 times (deflate's limit), and an
   archive that would inflate more than `BOMB_RATIO` times its size to more than `BOMB_BYTES` is
   refused as a zip bomb; so is one whose arrays exceed the memory available
-  (`hbrl.resources.memory_limit`).
+  (`hbrl.runtime.resources.memory_limit`).
 
 Only then are the arrays read, each into an array of its declared size; a member whose data ends
 early, runs on, or fails its CRC is refused. Torch files (checkpoints, the final model) are zip
@@ -259,7 +259,7 @@ def _data_end(fh: IO[bytes], info: zipfile.ZipInfo, where: str) -> int:
 
 def _check_memory(where: str, nbytes: int) -> None:
     from hbrl.errors import ConfigError
-    from hbrl.resources import format_bytes, memory_limit
+    from hbrl.runtime.resources import format_bytes, memory_limit
 
     try:
         limit, source = memory_limit()

@@ -38,7 +38,6 @@ from hbrl.env import MultiUAVEnv
 from hbrl.errors import ConfigError, OutputError, TrainDiverged, TrainInterrupted
 from hbrl.explore import explore, planner_policy, run_episode
 from hbrl.io import atomic_write, read_metrics, write_metrics
-from hbrl.machine import machine_info, machine_list
 from hbrl.methods import Method, resolve_method
 from hbrl.planners import make_planner
 from hbrl.policies import policy_class, policy_spec
@@ -55,8 +54,9 @@ from hbrl.runners import (
     _warm_up,  # noqa: F401 - as _build
     planner_loop,
 )
+from hbrl.runtime.machine import machine_info, machine_list
+from hbrl.runtime.threads import set_torch_threads, torch_threads_for
 from hbrl.sac import HbrlSAC, make_model
-from hbrl.threads import set_torch_threads, torch_threads_for
 from hbrl.wrappers import TrainEnv
 
 __all__ = [
@@ -163,7 +163,7 @@ def _resume(rd: RunDir, on_episode: OnEpisode) -> TrainResult:
     rd.check_record(info, config)
     status = info.get("status")
     # the machines the run has run on, in order, this one added if it moved: SAC's bits follow
-    # the CPU (hbrl.machine)
+    # the CPU (hbrl.runtime.machine)
     here = machine_info()
     machines = machine_list(info.get("machines"))
     moved = bool(machines) and here != machines[-1]
@@ -196,7 +196,7 @@ def _run(rd: RunDir, config: Config, m: Method, info: dict[str, Any],
          on_episode: OnEpisode) -> TrainResult:
     """The resolved run (``config`` and its method's record ``m``) from Phase 1 to its end."""
     # deliberate: env steps (Rust pool) and SAC updates alternate in this process, so torch may use
-    # every core; a sweep with W workers sets cores // W (docs/training.md, hbrl.threads)
+    # every core; a sweep with W workers sets cores // W (docs/training.md, hbrl.runtime.threads)
     set_torch_threads(torch_threads_for(config.train.torch_threads))
     t0 = time.perf_counter()
     stats: dict[str, Any] = {"phase1_s": 0.0}

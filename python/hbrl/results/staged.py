@@ -15,7 +15,7 @@ sitting to one folder. `status` reads that folder and writes, as Markdown:
   time still needed for the look, and after it, when the rule says ``extend``, the seeds and
   time to reach its pairs for 80% power (fixed at the look: later pairs count toward them and
   are not looked at again, `stopping_decision`);
-- the machines that ran each method's seeds, from the export's ``runs.json`` (`hbrl.machine`:
+- the machines that ran each method's seeds, from the export's ``runs.json`` (`hbrl.runtime.machine`:
   SAC's bits follow the CPU), where the runs recorded them.
 
 `write_between` puts that block between the lines ``<!-- staged-status:begin -->`` and

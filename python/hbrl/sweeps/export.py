@@ -1,6 +1,6 @@
 """A sweep's export (``--export DIR``): every finished run's metrics under a readable name, the
 sweep's tables and figures, and ``DIR/runs.json``, the manifest saying which run (config, method
-and seed) each CSV is and the machines it ran on (`hbrl.machine`); with ``--export-checkpoints``
+and seed) each CSV is and the machines it ran on (`hbrl.runtime.machine`); with ``--export-checkpoints``
 also the unfinished runs' newest complete checkpoints, which `hbrl.sweeps.imports` resumes on
 another machine. An export replaces its folder in one change (`_replace_folder`). `hbrl.sweeps.sweep`
 re-exports the public names.
@@ -23,8 +23,8 @@ from hbrl.io import (
     exported_eval_name,
     exported_name,
 )
-from hbrl.machine import machine_list
 from hbrl.rundir import RunDir
+from hbrl.runtime.machine import machine_list
 from hbrl.sweeps.experiment import Experiment, RunSpec
 
 __all__ = ["EXPORTED_CHECKPOINTS", "MANIFEST", "export"]
@@ -199,7 +199,7 @@ def _read_manifest(folder: Path) -> dict[str, dict[str, Any]]:
 
 
 def _machines(rd: RunDir, entry: dict[str, Any]) -> list[dict[str, Any]]:
-    """The machines a run ran on (`hbrl.machine`): its ``run.json``'s, else those of its entry
+    """The machines a run ran on (`hbrl.runtime.machine`): its ``run.json``'s, else those of its entry
     in an earlier export's manifest (runs made before the record was kept have none)."""
     try:
         machines = rd.read_info().get("machines")

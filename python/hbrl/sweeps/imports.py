@@ -25,8 +25,8 @@ from hbrl.io import (
     read_eval,
     read_metrics,
 )
-from hbrl.machine import machine_list
 from hbrl.rundir import RunDir
+from hbrl.runtime.machine import machine_list
 from hbrl.sweeps.experiment import Experiment, RunSpec
 from hbrl.sweeps.export import MANIFEST, _check_carried, _check_runs, _read_body
 from hbrl.sweeps.run import _spec_record
@@ -134,7 +134,7 @@ def import_checkpoints(exp: Experiment, out: Path, src: Path) -> int:
     not a run that fails later. Its ``run.json`` keeps the machines the run ran on, so the
     resume here adds this one and says that it continues on another machine. Returns how many
     were imported."""
-    from hbrl.executor import claim_run
+    from hbrl.runtime.executor import claim_run
 
     body = _read_body(Path(src))
     carried = _check_carried(Path(src), body.get("checkpoints", {}))

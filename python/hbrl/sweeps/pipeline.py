@@ -6,7 +6,7 @@ a progress display for the runs; the command line only parses its options into `
 shows the progress and turns the counts into an exit code. Every option is checked before
 anything is written or run: the experiment and its overrides (`hbrl.sweeps.experiment`), the metrics,
 the alignment and the baselines (`hbrl.sweeps.sweep.check_comparisons`), the deadline
-(`hbrl.sweeps.sweep.parse_deadline`), the memory the runs need (`hbrl.resources.check_sweep`).
+(`hbrl.sweeps.sweep.parse_deadline`), the memory the runs need (`hbrl.runtime.resources.check_sweep`).
 """
 
 from __future__ import annotations
@@ -100,7 +100,7 @@ def run(opts: SweepOptions, console: Console, progress: Progress = _no_progress
         console.print(f"imported {n} finished runs from {opts.import_from}"
                       + (f" and {k} unfinished runs (their checkpoints: they resume)" if k else ""))
     if not opts.no_run:
-        from hbrl.resources import check_sweep
+        from hbrl.runtime.resources import check_sweep
 
         check_sweep(((s.config, s.method) for s in specs), opts.workers)
     t0 = time.perf_counter()

@@ -1,4 +1,4 @@
-"""Running a sweep's runs: each run in a worker process of its own (`hbrl.executor`) or a Ray
+"""Running a sweep's runs: each run in a worker process of its own (`hbrl.runtime.executor`) or a Ray
 task, resumed where it holds an unfinished run, claimed so that two sweep processes on one folder
 never run it twice; and the deadline, by which a run starts only if it is expected to end
 (`parse_deadline`, `run_estimates`).
@@ -56,8 +56,9 @@ def execute_run(spec: RunSpec, run_dir: str, rust_threads: int = 1, pack: bool =
     "status", "error", "files", "warnings"}``."""
     import warnings
 
-    from hbrl import interrupts, training
-    from hbrl.threads import set_rust_threads, set_torch_threads
+    from hbrl import training
+    from hbrl.runtime import interrupts
+    from hbrl.runtime.threads import set_rust_threads, set_torch_threads
 
     set_rust_threads(rust_threads)
     set_torch_threads(rust_threads)
@@ -125,10 +126,10 @@ def _unpack(result: dict[str, Any], run_dir: Path) -> None:
 def _local(specs: list[RunSpec], root: Path, workers: int, on_done: Callable[[dict[str, Any]], None],
            deadline: float | None = None, estimate: Callable[[Any], float | None] | None = None
            ) -> None:
-    """One process per run (`hbrl.executor`): a killed worker fails only its run, and a run
+    """One process per run (`hbrl.runtime.executor`): a killed worker fails only its run, and a run
     claimed by another sweep process on the same folder is skipped."""
-    from hbrl.executor import run_local
-    from hbrl.threads import split_for_workers
+    from hbrl.runtime.executor import run_local
+    from hbrl.runtime.threads import split_for_workers
 
     run_local(specs, root, workers, split_for_workers(workers), execute_run, on_done,
               deadline=deadline, estimate=estimate)
@@ -242,8 +243,8 @@ def _ray(specs: list[RunSpec], root: Path, workers: int, address: str | None,
     except ImportError:
         raise ConfigError("--ray: the ray package is not installed (pip install 'hbrl[ray]')") \
             from None
-    from hbrl import interrupts
-    from hbrl.executor import INTERRUPT_GRACE_S, claim_run, relay_warnings
+    from hbrl.runtime import interrupts
+    from hbrl.runtime.executor import INTERRUPT_GRACE_S, claim_run, relay_warnings
 
     started = False
     if not ray.is_initialized():

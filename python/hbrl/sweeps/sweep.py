@@ -21,7 +21,7 @@ A run is finished when its ``run.json`` says ``complete``; a failed run leaves `
 is retried only with ``--retry-failed``; an interrupted one is resumed from its last checkpoint.
 
 An export (``--export DIR``) also writes ``DIR/runs.json``, the run name behind each CSV (and the
-machines it ran on, `hbrl.machine`, which an import carries over). A sweep
+machines it ran on, `hbrl.runtime.machine`, which an import carries over). A sweep
 continued on another machine (a fresh checkout has no ``OUT/runs``) first imports the exported runs
 (``--import DIR``): every run whose name, so whose config, method and seed, is in the manifest is
 recreated from its CSV as a finished run (metrics only: no model or belief) and is not run again.

@@ -9,7 +9,7 @@ SIGTERM before it kills a job at its time limit, ``kill <pid>``.
 
 `take_sigterm` makes SIGTERM raise `KeyboardInterrupt` in the main thread, as Python's own
 handler does for SIGINT, and remembers it, so `exit_code` can tell the two apart. The sweep's
-executor forwards a SIGTERM to its workers (`hbrl.executor`), which take both signals once; on
+executor forwards a SIGTERM to its workers (`hbrl.runtime.executor`), which take both signals once; on
 Ray the sweep cancels its tasks (a `KeyboardInterrupt` in each) and a task takes SIGTERM sent to
 its worker directly once as well (`stop_once`).
 """

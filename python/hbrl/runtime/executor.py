@@ -19,7 +19,7 @@ inherited torch or rayon thread state). It is built for faults:
 * **SIGTERM** (``kill <pid>``, a batch scheduler's time limit) to the sweep process is sent on to
   the running workers, which stop as after Ctrl-C; a worker takes the first of either signal
   and ignores later ones, so a signal sent twice (to the group and by the parent) cannot break
-  the checkpoint the first one started (`hbrl.interrupts`).
+  the checkpoint the first one started (`hbrl.runtime.interrupts`).
 * **A deadline** (``deadline``, a `time.time` value, with ``estimate(spec)``, the seconds a run
   is expected to take, or None when unknown): a run whose estimate would end after the deadline
   is not started (the next one in the queue that fits is), and is reported ``deferred``; at the
@@ -43,8 +43,8 @@ from multiprocessing.connection import Connection, wait
 from pathlib import Path
 from typing import Any
 
-from hbrl import interrupts
 from hbrl.rundir import RunDir
+from hbrl.runtime import interrupts
 
 __all__ = ["Claim", "claim_run", "relay_warnings", "run_local"]
 
