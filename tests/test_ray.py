@@ -77,14 +77,20 @@ def sweep(f: Path, out: Path, *extra: str) -> Iterator[subprocess.Popen[str]]:
                 proc.communicate()
 
 
-def test_sigterm_to_a_ray_sweep_checkpoints_its_runs(tmp_path: Path) -> None:
-    """SIGTERM to the sweep (a scheduler's time limit) cancels its Ray tasks: the run stops as
-    on Ctrl-C, its checkpoint comes back to the sweep's folder, the sweep exits 143, and the
-    same sweep run again finishes it with every episode once."""
+def _experiment(tmp_path: Path) -> Path:
+    """A one-run sweep of a small SAC run with checkpoints, long enough to be stopped."""
     f = tmp_path / "e.toml"
     f.write_text('name = "e"\npreset = "small"\nmethods = ["sac"]\nseeds = 1\nepisodes = 6\n'
                  "[base]\nenv = { T = 25 }\ntrain = { checkpoint_every = 100, learning_starts = "
                  "10, hidden = [32, 32], batch_size = 32 }\n")
+    return f
+
+
+def test_sigterm_to_a_ray_sweep_checkpoints_its_runs(tmp_path: Path) -> None:
+    """SIGTERM to the sweep (a scheduler's time limit) cancels its Ray tasks: the run stops as
+    on Ctrl-C, its checkpoint comes back to the sweep's folder, the sweep exits 143, and the
+    same sweep run again finishes it with every episode once."""
+    f = _experiment(tmp_path)
     (spec,) = load_experiment(f).runs()
     out = tmp_path / "o"
     before = set(worker_folders(spec.name))
@@ -142,10 +148,7 @@ def test_sigterm_to_a_ray_worker_checkpoints_its_run(tmp_path: Path) -> None:
     job): the task takes it as the local workers do, checkpoints and reports ``interrupted``,
     its files come back, the sweep ends without a failure, and the next sweep finishes the run
     with every episode once."""
-    f = tmp_path / "e.toml"
-    f.write_text('name = "e"\npreset = "small"\nmethods = ["sac"]\nseeds = 1\nepisodes = 6\n'
-                 "[base]\nenv = { T = 25 }\ntrain = { checkpoint_every = 100, learning_starts = "
-                 "10, hidden = [32, 32], batch_size = 32 }\n")
+    f = _experiment(tmp_path)
     (spec,) = load_experiment(f).runs()
     out = tmp_path / "o"
     before = set(worker_folders(spec.name))
