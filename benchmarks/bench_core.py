@@ -32,12 +32,12 @@ from collections.abc import Callable
 import numpy as np
 
 from hbrl import _core
-from hbrl.belief import LGCPBelief
 from hbrl.config import EnvConfig
-from hbrl.env import MultiUAVEnv
-from hbrl.grid import footprint_cells
-from hbrl.pathmi import PathMIParams, ServiceTerms
+from hbrl.envs.env import MultiUAVEnv
+from hbrl.model.belief import LGCPBelief
+from hbrl.model.grid import footprint_cells
 from hbrl.planners import make_planner, pathmi_scores, pathmi_service_scores
+from hbrl.planners.pathmi import PathMIParams, ServiceTerms
 
 PAPER = dict(tau=1.0, beta=0.2, n_newton=3, n_pcg=8, gamma_v=0.002, sigma2_min=0.01,
              sigma2_max=1.0)

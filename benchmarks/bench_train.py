@@ -19,7 +19,7 @@ kinds alternate and the median ratio of paired blocks is printed::
     PYTHONPATH=python python benchmarks/bench_train.py --sampling [--blocks 15 --updates 40]
 
 ``--weight-grads``: the cost of one SAC update with and without the skip of the critics' weight
-gradients in the actor's loss (`hbrl.sac.skip_critic_weight_grads`), hbrl_plus and SAC::
+gradients in the actor's loss (`hbrl.training.sac.skip_critic_weight_grads`), hbrl_plus and SAC::
 
     PYTHONPATH=python python benchmarks/bench_train.py --weight-grads [--blocks 5 --updates 20]
 
@@ -48,7 +48,7 @@ from pathlib import Path
 from typing import Any
 
 from hbrl.config import Config
-from hbrl.training import train
+from hbrl.training.run import train
 
 
 def backend() -> str:
@@ -148,9 +148,9 @@ def _filled_model(args: argparse.Namespace, method: str = "hbrl_plus") -> tuple[
     from stable_baselines3.common.logger import configure
     from stable_baselines3.common.vec_env import DummyVecEnv
 
-    from hbrl.buffer import WarmStartBuffer
-    from hbrl.env import MultiUAVEnv
-    from hbrl.training import TrainEnv, make_model, seed_replay_buffer
+    from hbrl.envs.env import MultiUAVEnv
+    from hbrl.storage.buffer import WarmStartBuffer
+    from hbrl.training.run import TrainEnv, make_model, seed_replay_buffer
 
     th.set_num_threads(args.threads)
     cfg = Config.preset("paper").override({"env": {"backend": args.backend or backend()},
@@ -203,10 +203,10 @@ def bench_sampling(args: argparse.Namespace) -> None:
 
 
 def bench_weight_grads(args: argparse.Namespace) -> None:
-    """Cost per update with and without `hbrl.sac.skip_critic_weight_grads` (the actor's loss
+    """Cost per update with and without `hbrl.training.sac.skip_critic_weight_grads` (the actor's loss
     builds no gradient for the critics' weights), for hbrl_plus (10 LayerNorm critics, IBRL) and
     SAC (2 critics); blocks of the two kinds alternate, medians and the median ratio of pairs."""
-    from hbrl.sac import skip_critic_weight_grads
+    from hbrl.training.sac import skip_critic_weight_grads
 
     for method in ("hbrl_plus", "sac"):
         model, cfg = _filled_model(args, method)
@@ -240,8 +240,8 @@ def bench_observations(args: argparse.Namespace) -> None:
     from stable_baselines3.common.logger import configure
     from stable_baselines3.common.vec_env import DummyVecEnv
 
-    from hbrl.env import MultiUAVEnv
-    from hbrl.training import TrainEnv, make_model
+    from hbrl.envs.env import MultiUAVEnv
+    from hbrl.training.run import TrainEnv, make_model
 
     th.set_num_threads(args.threads)
     models = {}

@@ -20,8 +20,8 @@ import time
 import numpy as np
 
 from hbrl.config import EnvConfig
-from hbrl.env import MultiUAVEnv
-from hbrl.vector import MultiUAVVectorEnv
+from hbrl.envs.env import MultiUAVEnv
+from hbrl.envs.vector import MultiUAVVectorEnv
 
 WARMUP = 3  #: untimed steps first (allocation, caches)
 

@@ -106,11 +106,11 @@ def prepare(root: Path) -> dict[str, Path]:
     """The real files the cases mutate (made once; reused when ``root`` holds them)."""
     import warnings
 
-    from hbrl import training
     from hbrl.config import Config
-    from hbrl.rundir import RunDir
+    from hbrl.storage.rundir import RunDir
     from hbrl.sweeps.run import _spec_record
     from hbrl.sweeps.sweep import export, load_experiment
+    from hbrl.training import run as training
 
     root.mkdir(parents=True, exist_ok=True)
     done = root / "ready"
@@ -844,7 +844,7 @@ def _warm_imports() -> None:
     import hbrl.results.evaluation
     import hbrl.results.report
     import hbrl.sweeps.sweep
-    import hbrl.training  # noqa: F401
+    import hbrl.training.run  # noqa: F401
 
 
 def fuzz(cases: range | list[int], fx: dict[str, Path], budget: float = BUDGET_S,

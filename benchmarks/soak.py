@@ -16,7 +16,7 @@ import time
 import numpy as np
 
 from hbrl.config import EnvConfig
-from hbrl.env import MultiUAVEnv
+from hbrl.envs.env import MultiUAVEnv
 
 
 def rss_mib() -> float:

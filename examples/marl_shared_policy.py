@@ -1,7 +1,7 @@
 """Train one policy shared by all UAVs on the PettingZoo API (REINFORCE, parameter sharing).
 
 Every agent acts with the same Gaussian policy network on its own ego-centric observation
-(`hbrl.pettingzoo`) and learns from its own share of the paper's reward. Seconds on the small
+(`hbrl.envs.pettingzoo`) and learns from its own share of the paper's reward. Seconds on the small
 preset::
 
     python examples/marl_shared_policy.py --episodes 10 --observation patch
@@ -17,7 +17,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from hbrl.pettingzoo import parallel_env
+from hbrl.envs.pettingzoo import parallel_env
 
 
 class SharedPolicy(nn.Module):

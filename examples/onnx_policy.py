@@ -20,7 +20,7 @@ import numpy as np
 import onnxruntime as ort
 
 from hbrl.config import EnvConfig
-from hbrl.env import MultiUAVEnv
+from hbrl.envs.env import MultiUAVEnv
 
 
 def main() -> None:

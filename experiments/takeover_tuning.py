@@ -32,9 +32,9 @@ from typing import Any
 
 import numpy as np
 
-from hbrl.io import exported_eval_name, exported_name, read_eval
 from hbrl.results.metrics import ratio_stats
-from hbrl.train_eval import final_eval_return
+from hbrl.storage.io import exported_eval_name, exported_name, read_eval
+from hbrl.training.train_eval import final_eval_return
 
 HERE = Path(__file__).resolve().parent
 EXPERIMENT = HERE / "takeover_tuning.toml"

@@ -38,7 +38,7 @@ def rewrite_npz(src: Path, dst: Path, **changes: object) -> Path:
 
 
 class Stop:
-    """An ``on_episode`` callback of `hbrl.training.train` that presses Ctrl-C (raises
+    """An ``on_episode`` callback of `hbrl.training.run.train` that presses Ctrl-C (raises
     ``KeyboardInterrupt``) once episode ``at`` is recorded."""
 
     def __init__(self, at: int) -> None:
@@ -51,5 +51,5 @@ class Stop:
 
 def tuned(config: Any, **train: Any) -> Any:
     """``config`` with ``train`` fields set (``method``, ``K``, ``p_loss``, ...): the one route of
-    every knob into `hbrl.training.train`."""
+    every knob into `hbrl.training.run.train`."""
     return config.override({"train": train})

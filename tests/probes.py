@@ -72,8 +72,8 @@ def has_row(pattern: str) -> Callable[[], bool]:
 
 
 def print_episodes() -> None:
-    """Wrap `hbrl.explore.explore` so that each finished episode prints ``episode <k>``."""
-    import hbrl.explore as explore_mod
+    """Wrap `hbrl.training.explore.explore` so that each finished episode prints ``episode <k>``."""
+    import hbrl.training.explore as explore_mod
 
     real = explore_mod.explore
 
@@ -92,8 +92,8 @@ _HOLD_AFTER = {"k": 0}
 
 def held_execute_run(spec: Any, run_dir: str, *args: Any, **kwargs: Any) -> dict[str, Any]:
     """`hbrl.sweeps.run.execute_run` in a worker, where a run with a seed >= 1 holds still after its
-    episode ``k`` (a planner-only run: `hbrl.training.run_episode`), ``<run>/held`` written."""
-    import hbrl.training as training
+    episode ``k`` (a planner-only run: `hbrl.training.run.run_episode`), ``<run>/held`` written."""
+    import hbrl.training.run as training
     from hbrl.sweeps.sweep import execute_run
 
     real = training.run_episode

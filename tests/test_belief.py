@@ -7,8 +7,8 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from hbrl.belief import U_BOUND, BeliefParams, LGCPBelief, precision_matrix
 from hbrl.config import ConfigError, EnvConfig
+from hbrl.model.belief import U_BOUND, BeliefParams, LGCPBelief, precision_matrix
 
 PAPER = dict(tau=1.0, beta=0.2, n_newton=3, n_pcg=8, gamma_v=0.002, sigma2_min=0.01,
              sigma2_max=1.0)

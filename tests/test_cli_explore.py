@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 
 from conftest import rewrite_npz
-from hbrl import buffer
 from hbrl.config import Config
-from hbrl.io import METRIC_COLUMNS, read_metrics
+from hbrl.storage import buffer
+from hbrl.storage.io import METRIC_COLUMNS, read_metrics
 
 pytestmark = pytest.mark.slow  # every test here trains or starts a process
 
@@ -146,8 +146,8 @@ def test_bad_input_exits_2_with_one_line(tmp_path: Path) -> None:
 def test_the_rust_path_starts_without_scipy() -> None:
     """SciPy serves the NumPy reference only: the CLI, Phase 1 and the env on the Rust backend
     import without it (it costs about 0.15 s of every command's start)."""
-    code = ("import sys, hbrl.cli, hbrl.explore, hbrl.env, hbrl.planners, hbrl.buffer\n"
-            "from hbrl.belief import LGCPBelief\n"
+    code = ("import sys, hbrl.cli, hbrl.training.explore, hbrl.envs.env, hbrl.planners, hbrl.storage.buffer\n"
+            "from hbrl.model.belief import LGCPBelief\n"
             "print(sorted(m for m in sys.modules if m.split('.')[0] == 'scipy'))")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=900)
     assert r.returncode == 0, r.stderr

@@ -11,7 +11,7 @@ from typer.testing import CliRunner
 from conftest import BACKEND
 from hbrl.cli import app
 from hbrl.config import Config
-from hbrl.io import read_metrics
+from hbrl.storage.io import read_metrics
 
 runner = CliRunner()
 

@@ -9,11 +9,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from hbrl import _core
-from hbrl.belief import U_BOUND
 from hbrl.config import Config, ConfigError, EnvConfig
-from hbrl.env import MultiUAVEnv
-from hbrl.explore import planner_policy, run_episode
-from hbrl.pathmi import PathMIParams, ServiceTerms
+from hbrl.envs.env import MultiUAVEnv
+from hbrl.model.belief import U_BOUND
 from hbrl.planners import (
     DIRECTIONS,
     HOVER,
@@ -23,7 +21,9 @@ from hbrl.planners import (
     pathmi_scores,
     pathmi_service_scores,
 )
+from hbrl.planners.pathmi import PathMIParams, ServiceTerms
 from hbrl.reference.pathmi import pathmi_service_scores_reference
+from hbrl.training.explore import planner_policy, run_episode
 
 SVC = dict(w1=5.0, n_s=100.0, pi_req=0.05)
 

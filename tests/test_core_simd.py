@@ -8,9 +8,9 @@ import pytest
 
 from hbrl import _core
 from hbrl.config import EnvConfig
-from hbrl.env import MultiUAVEnv
-from hbrl.explore import planner_policy, run_episode
+from hbrl.envs.env import MultiUAVEnv
 from hbrl.planners import make_planner
+from hbrl.training.explore import planner_policy, run_episode
 
 
 @pytest.fixture

@@ -1,5 +1,5 @@
 """``hbrl export``: the deterministic actor as ONNX (run by onnxruntime) and TorchScript gives the
-actions of `hbrl.training.load_policy`, with the observation layout and the action scaling in the
+actions of `hbrl.training.run.load_policy`, with the observation layout and the action scaling in the
 file; planner-only and unfinished runs are refused."""
 
 from __future__ import annotations
@@ -18,8 +18,8 @@ from conftest import BACKEND
 from hbrl import __version__
 from hbrl.cli import app
 from hbrl.config import Config
-from hbrl.env import MultiUAVEnv
-from hbrl.training import load_policy, train
+from hbrl.envs.env import MultiUAVEnv
+from hbrl.training.run import load_policy, train
 
 pytest.importorskip("onnxruntime")
 pytest.importorskip("onnxscript")

@@ -10,9 +10,9 @@ import pytest
 
 import hbrl
 from hbrl.config import ConfigError, EnvConfig
-from hbrl.demand import GaussianHotspots
-from hbrl.env import MultiUAVEnv
-from hbrl.grid import strip_subregions
+from hbrl.envs.env import MultiUAVEnv
+from hbrl.model.demand import GaussianHotspots
+from hbrl.model.grid import strip_subregions
 
 EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
 

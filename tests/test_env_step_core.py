@@ -16,7 +16,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from hbrl.config import EnvConfig
-from hbrl.env import MultiUAVEnv
+from hbrl.envs.env import MultiUAVEnv
 
 _core = pytest.importorskip("hbrl._core")
 

@@ -17,7 +17,7 @@ from typer.testing import CliRunner
 from conftest import BACKEND
 from hbrl.cli import app
 from hbrl.config import Config
-from hbrl.io import read_metrics
+from hbrl.storage.io import read_metrics
 
 EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
 runner = CliRunner()
@@ -78,7 +78,7 @@ def test_onnx_policy_flies_the_exported_actor(tmp_path: Path) -> None:
     pytest.importorskip("onnxruntime")
     pytest.importorskip("onnxscript")
     from hbrl import rollout as ro
-    from hbrl.training import train
+    from hbrl.training.run import train
 
     run = tmp_path / "run"
     cfg = Config.preset("small").override({

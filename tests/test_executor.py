@@ -14,8 +14,8 @@ from typing import Any
 
 import pytest
 
-from hbrl.rundir import RunDir
 from hbrl.runtime.executor import claim_run, run_local
+from hbrl.storage.rundir import RunDir
 
 HOLD_S = 3600.0  #: how long a run that waits for a signal waits: far beyond any test's end
 
@@ -327,7 +327,7 @@ def test_a_dead_sweep_leaves_no_claim(tmp_path: Path) -> None:
 
 def test_a_full_disk_during_export_leaves_the_previous_export_whole(
         tmp_path: Path, monkeypatch: Any) -> None:
-    from hbrl.io import OutputError
+    from hbrl.storage.io import OutputError
     from hbrl.sweeps import export as sweep
 
     dest = tmp_path / "export"

@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 from conftest import BACKEND
-from hbrl import explore as explore_mod
 from hbrl.config import Config
-from hbrl.env import MultiUAVEnv
+from hbrl.envs.env import MultiUAVEnv
+from hbrl.training import explore as explore_mod
 
 K = 3
 

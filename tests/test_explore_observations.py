@@ -7,9 +7,9 @@ import pytest
 
 from conftest import BACKEND
 from hbrl.config import Config
-from hbrl.env import MultiUAVEnv
-from hbrl.explore import explore
-from hbrl.observation import flat_width, flatten_observation, unflatten_observations
+from hbrl.envs.env import MultiUAVEnv
+from hbrl.envs.observation import flat_width, flatten_observation, unflatten_observations
+from hbrl.training.explore import explore
 
 
 @pytest.mark.parametrize("mode", ["state", "patch", "map"])

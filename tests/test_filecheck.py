@@ -1,4 +1,4 @@
-"""`hbrl.filecheck`: array files and torch files are checked before anything is believed.
+"""`hbrl.storage.filecheck`: array files and torch files are checked before anything is believed.
 
 Each test builds the bad file by hand (zip entries and ``.npy`` headers written here), so what
 is checked is the file's own structure, not a copy of the reader's logic."""
@@ -20,7 +20,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
-from hbrl.filecheck import FileCheckError, check_zip, inspect_npz, read_npy, read_npz
+from hbrl.storage.filecheck import FileCheckError, check_zip, inspect_npz, read_npy, read_npz
 
 
 def npy_bytes(a: np.ndarray, *, header: dict[str, object] | None = None) -> bytes:

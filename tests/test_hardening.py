@@ -18,9 +18,9 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from conftest import rewrite_npz
-from hbrl import buffer
-from hbrl.belief import U_BOUND, LGCPBelief
-from hbrl.io import OutputError, atomic_write
+from hbrl.model.belief import U_BOUND, LGCPBelief
+from hbrl.storage import buffer
+from hbrl.storage.io import OutputError, atomic_write
 
 PROBES = str(Path(__file__).resolve().parent / "probes.py")  #: hbrl with event hooks (probes.py)
 TIMEOUT_S = 900.0  #: how long a test waits for an event before it fails, saying which
@@ -318,7 +318,7 @@ def test_fuzz_core_no_panic_finite_bounded(shape, seed, density, scale, tau, bet
 def test_kill_9_during_train_then_resume(tmp_path: Path) -> None:
     """SIGKILL in the middle of training: --resume continues from the last complete checkpoint,
     every file is readable, and the metrics have each episode exactly once."""
-    from hbrl.io import read_metrics
+    from hbrl.storage.io import read_metrics
 
     run = tmp_path / "run"
     cfg = tmp_path / "c.toml"
@@ -349,7 +349,7 @@ def test_sigterm_during_train_checkpoints_then_resumes(tmp_path: Path) -> None:
     """SIGTERM (a scheduler's time limit, ``kill``) stops training as Ctrl-C does: a checkpoint
     of the last finished episode, the resume command on stderr, exit 143; --resume finishes
     with every episode exactly once."""
-    from hbrl.io import read_metrics
+    from hbrl.storage.io import read_metrics
 
     run = tmp_path / "run"
     cfg = tmp_path / "c.toml"
@@ -382,7 +382,7 @@ def test_long_run_memory_stays_flat() -> None:
     """3 x 10^4 env steps: the resident set does not grow (the soak benchmark runs 10^5 at paper
     scale and reports time per block; timing is never asserted in tests)."""
     from hbrl.config import EnvConfig
-    from hbrl.env import MultiUAVEnv
+    from hbrl.envs.env import MultiUAVEnv
 
     def rss_kib() -> int:
         with open("/proc/self/status", encoding="ascii") as fh:
@@ -438,7 +438,7 @@ def test_a_stop_signal_in_sweep_keeps_finished_runs_and_resumes(tmp_path: Path, 
     r = hbrl("sweep", str(f), "--out", str(out), "--no-report", "--reference-episodes", "0")
     assert r.returncode == 0, r.stderr
     assert all(run_status(out / "runs" / x.name) == "complete" for x in exp.runs())
-    from hbrl.io import read_metrics
+    from hbrl.storage.io import read_metrics
 
     assert [row["episode"] for row in read_metrics(out / "runs" / second.name / "metrics.csv")] \
         == [1, 2, 3, 4, 5, 6]
@@ -455,7 +455,7 @@ def stopped_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A SAC run stopped after 3 of its 5 episodes: checkpoints after episodes 2 and 3."""
     from conftest import Stop
     from hbrl.config import Config
-    from hbrl.training import TrainInterrupted, train
+    from hbrl.training.run import TrainInterrupted, train
 
     out = tmp_path_factory.mktemp("stopped") / "run"
     with pytest.raises(TrainInterrupted):
@@ -472,7 +472,7 @@ def _copy(run: Path, tmp_path: Path) -> Path:
 
 
 def _episodes(run: Path) -> list[int]:
-    from hbrl.io import read_metrics
+    from hbrl.storage.io import read_metrics
 
     return [r["episode"] for r in read_metrics(run / "metrics.csv")]
 
@@ -483,7 +483,7 @@ def test_a_damaged_newest_checkpoint_is_skipped_with_a_warning(stopped_run: Path
     """A byte flipped in a weight of the newest ``.pt`` (which ``torch.load`` would read as a
     number): the resume names it, goes on from the checkpoint before, and the metrics hold
     every episode once."""
-    from hbrl.training import train
+    from hbrl.training.run import train
 
     run = _copy(stopped_run, tmp_path)
     newest = run / "checkpoints" / "step000000075.pt"
@@ -509,8 +509,8 @@ def test_a_checkpoint_that_cannot_be_used_stops_the_resume_and_changes_nothing(
     import torch as th
 
     from hbrl.config import Config
-    from hbrl.filecheck import FileCheckError
-    from hbrl.training import train
+    from hbrl.storage.filecheck import FileCheckError
+    from hbrl.training.run import train
 
     def resume_fails(run: Path, match: str) -> None:
         before = {p.name: p.read_bytes() for p in run.iterdir() if p.is_file()}
@@ -543,7 +543,7 @@ def test_a_checkpoint_that_cannot_be_used_stops_the_resume_and_changes_nothing(
     run = _copy(stopped_run, tmp_path / "c")  # the checkpoints of another config's run
     other = tmp_path / "other"
     from conftest import Stop
-    from hbrl.training import TrainInterrupted
+    from hbrl.training.run import TrainInterrupted
 
     with pytest.raises(TrainInterrupted):
         train(Config.from_toml(QUICK.replace("[32, 32]", "[16]")).override(
@@ -567,7 +567,7 @@ def _full_disk_at(monkeypatch: pytest.MonkeyPatch, module: object, name: str) ->
     half the bytes go to the temporary file, then the write raises, as a full disk does."""
     import errno
 
-    from hbrl import io as hio
+    from hbrl.storage import io as hio
 
     real = hio.atomic_write
 
@@ -593,7 +593,7 @@ def test_a_full_disk_keeps_the_last_good_checkpoint_and_says_so(
     is written: the command exits 2 with one line naming the file, the error and the checkpoint
     kept; no partial or orphaned file is left; ``--resume`` once there is room finishes the run
     with every episode once."""
-    import hbrl.checkpoint
+    import hbrl.storage.checkpoint
 
     sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
     import fuzz_config
@@ -602,7 +602,7 @@ def test_a_full_disk_keeps_the_last_good_checkpoint_and_says_so(
     cfg = tmp_path / "c.toml"
     cfg.write_text(QUICK)
     run = tmp_path / "run"
-    _full_disk_at(monkeypatch, hbrl.checkpoint, fails)
+    _full_disk_at(monkeypatch, hbrl.storage.checkpoint, fails)
     res = fuzz_config._run(main, ["train", "--config", str(cfg), "--method", "sac", "--out",
                                   str(run)], 3600.0)
     lines = [x for x in res.stderr.splitlines() if x.strip()]

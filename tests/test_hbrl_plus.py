@@ -19,12 +19,13 @@ from stable_baselines3.common.vec_env import DummyVecEnv
 from typer.testing import CliRunner
 
 from conftest import BACKEND, Stop
-from hbrl import buffer as buffer_io
 from hbrl.config import Config, ConfigError
-from hbrl.env import MultiUAVEnv
-from hbrl.explore import explore
-from hbrl.io import METRIC_COLUMNS, read_metrics, write_metrics
-from hbrl.policies import (
+from hbrl.envs.env import MultiUAVEnv
+from hbrl.resolve import resolve
+from hbrl.storage import buffer as buffer_io
+from hbrl.storage.io import METRIC_COLUMNS, read_metrics, write_metrics
+from hbrl.training.explore import explore
+from hbrl.training.policies import (
     LayerNormCritic,
     LayerNormMultiInputPolicy,
     LayerNormSACPolicy,
@@ -32,16 +33,15 @@ from hbrl.policies import (
     policy_class,
     policy_spec,
 )
-from hbrl.replay import (
+from hbrl.training.replay import (
     DemoStore,
     ThinnedDictReplayBuffer,
     demo_share,
     next_planner_actions,
     seed_replay_buffer,
 )
-from hbrl.resolve import resolve
-from hbrl.schedules import demo_ratio_schedule, roll_in_schedule
-from hbrl.training import TrainEnv, TrainInterrupted, load_policy, make_model, train
+from hbrl.training.run import TrainEnv, TrainInterrupted, load_policy, make_model, train
+from hbrl.training.schedules import demo_ratio_schedule, roll_in_schedule
 
 K_W, K = 2, 3  # 2 warm-start episodes, 1 SAC episode of T = 50 steps
 OWN = 1234.0  #: reward marking SAC's own transitions in the sampling tests

@@ -1,11 +1,11 @@
 """The learner's arithmetic against hand computations on tiny batches.
 
 * The critic target of ``hbrl_plus`` with the planner in the loop (IBRL's bootstrap, in
-  `hbrl.sac.HbrlSAC.plus_update`): ``r + gamma (1 - d) max(min_i Q'_i(s', a') - alpha log pi(a' |
+  `hbrl.training.sac.HbrlSAC.plus_update`): ``r + gamma (1 - d) max(min_i Q'_i(s', a') - alpha log pi(a' |
   s'), min_i Q'_i(s', mu(s')))``, with every target critic evaluated here layer by layer in NumPy
   from its weights, on a batch of 6 transitions where each branch wins at least once and one
   transition is terminal.
-* The planner's proposals kept beside the replay ring and the demo buffer (`hbrl.replay`): every
+* The planner's proposals kept beside the replay ring and the demo buffer (`hbrl.training.replay`): every
   sampled row carries the proposal stored with its own transition, through a wrap-around of the
   ring and the RLPD mix with the demonstrations, whose next proposal is the planner's next action
   within its episode (zeros after a terminal step), written out by hand.
@@ -22,18 +22,18 @@ import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.vec_env import DummyVecEnv
 
-import hbrl.sac
+import hbrl.training.sac
 from conftest import BACKEND
 from hbrl.config import Config
-from hbrl.env import MultiUAVEnv
+from hbrl.envs.env import MultiUAVEnv
 from hbrl.methods import get_method
-from hbrl.replay import (
+from hbrl.training.replay import (
     DemoStore,
     PlannerReplaySamples,
     ThinnedReplayBuffer,
     next_planner_actions,
 )
-from hbrl.training import TrainEnv, make_model, planner_loop
+from hbrl.training.run import TrainEnv, make_model, planner_loop
 
 MODEL_SEED = 7  #: the seed of the model (its networks' initial weights)
 BATCH_SEED = 11  #: the seed of the hand-made batch
@@ -107,7 +107,7 @@ def test_the_ibrl_bootstrap_target_is_the_hand_computed_one(monkeypatch: pytest.
     monkeypatch.setattr(model.actor, "action_log_prob", recording)
     # the target the critics are fitted to: the second argument of every mse_loss
     targets: list[np.ndarray] = []
-    real_mse = hbrl.sac.F.mse_loss
+    real_mse = hbrl.training.sac.F.mse_loss
 
     class F:
         @staticmethod
@@ -115,7 +115,7 @@ def test_the_ibrl_bootstrap_target_is_the_hand_computed_one(monkeypatch: pytest.
             targets.append(target.detach().numpy().copy())
             return real_mse(q, target)
 
-    monkeypatch.setattr(hbrl.sac, "F", F)
+    monkeypatch.setattr(hbrl.training.sac, "F", F)
     alpha = float(np.exp(model.log_ent_coef.detach().numpy()[0]))  # before the update moves it
     q_nets = list(model.critic_target.q_networks)
     weights = [{k: v.clone() for k, v in net.state_dict().items()} for net in q_nets]

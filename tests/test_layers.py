@@ -41,11 +41,12 @@ def test_every_exception_class_is_defined_in_errors() -> None:
 
 
 @pytest.mark.parametrize(("module", "name"), [
-    ("hbrl.config", "ConfigError"), ("hbrl.filecheck", "FileCheckError"),
-    ("hbrl.buffer", "BufferFileError"),
-    ("hbrl.results.runs", "ReportError"), ("hbrl.results.report", "ReportError"), ("hbrl.io", "OutputError"),
-    ("hbrl.training", "TrainInterrupted"), ("hbrl.training", "TrainDiverged"),
-    ("hbrl.callbacks", "TrainDiverged"), ("hbrl.cli", "Interrupted"),
+    ("hbrl.config", "ConfigError"), ("hbrl.storage.filecheck", "FileCheckError"),
+    ("hbrl.storage.buffer", "BufferFileError"),
+    ("hbrl.results.runs", "ReportError"), ("hbrl.results.report", "ReportError"),
+    ("hbrl.storage.io", "OutputError"),
+    ("hbrl.training.run", "TrainInterrupted"), ("hbrl.training.run", "TrainDiverged"),
+    ("hbrl.training.callbacks", "TrainDiverged"), ("hbrl.cli", "Interrupted"),
     ("hbrl.sweeps.pipeline", "SweepInterrupted"),
 ])
 def test_old_names_are_the_errors_modules_classes(module: str, name: str) -> None:
@@ -81,8 +82,8 @@ def _hbrl_imports(path: Path) -> set[str]:
 
 def test_the_config_and_the_errors_import_nothing_above_them() -> None:
     assert _hbrl_imports(PACKAGE / "errors.py") == set()
-    assert _hbrl_imports(PACKAGE / "grid.py") <= {"hbrl._core"}  # the compiled core only
-    below = {"hbrl.errors", "hbrl.grid", "hbrl.config_fields", "hbrl.env_config"}
+    assert _hbrl_imports(PACKAGE / "model" / "grid.py") <= {"hbrl._core"}  # the compiled core only
+    below = {"hbrl.errors", "hbrl.model.grid", "hbrl.config_fields", "hbrl.env_config"}
     assert _hbrl_imports(PACKAGE / "config_fields.py") == {"hbrl.errors"}
     assert _hbrl_imports(PACKAGE / "env_config.py") <= below
     assert _hbrl_imports(PACKAGE / "config.py") <= below | {"hbrl.resolve"}
@@ -98,10 +99,11 @@ def test_the_config_and_the_errors_import_nothing_above_them() -> None:
 
 @pytest.mark.slow
 def test_the_config_imports_nothing_above_it() -> None:
-    assert _loaded_after_import("hbrl.config") == {"hbrl", "hbrl.errors", "hbrl.grid",
-                                                   "hbrl.config_fields", "hbrl.env_config"}
+    assert _loaded_after_import("hbrl.config") == {"hbrl", "hbrl.errors", "hbrl.model",
+                                                   "hbrl.model.grid", "hbrl.config_fields",
+                                                   "hbrl.env_config"}
     assert _loaded_after_import("hbrl.errors") == {"hbrl"}
-    assert _loaded_after_import("hbrl.grid") == {"hbrl"}
+    assert _loaded_after_import("hbrl.model.grid") == {"hbrl", "hbrl.model"}
 
 
 @pytest.mark.slow
@@ -115,3 +117,65 @@ def test_every_module_imports_on_its_own() -> None:
     done = subprocess.run([sys.executable, "-c", code, *MODULES], capture_output=True, text=True,
                           timeout=600)
     assert done.returncode == 0, done.stderr[-2000:]
+
+
+def _load_time_imports(path: Path) -> set[str]:
+    """The hbrl modules a file imports when it loads: its top level, not functions or
+    ``if TYPE_CHECKING:`` blocks."""
+    found: set[str] = set()
+
+    def visit(body: list[ast.stmt]) -> None:
+        for node in body:
+            if isinstance(node, ast.ImportFrom) and node.module == "hbrl":
+                found.update(f"hbrl.{a.name}" for a in node.names)
+            elif isinstance(node, ast.ImportFrom) and node.module and node.module.startswith("hbrl"):
+                found.add(node.module)
+            elif isinstance(node, ast.Import):
+                found.update(a.name for a in node.names if a.name.startswith("hbrl"))
+            elif isinstance(node, ast.Try):
+                visit(node.body)
+            elif isinstance(node, ast.If) and "TYPE_CHECKING" not in ast.unparse(node.test):
+                visit(node.body)
+                visit(node.orelse)
+
+    visit(ast.parse(path.read_text(encoding="utf-8")).body)
+    return found
+
+
+# What each subpackage may import when it loads: the layers below it (docs/architecture.md).
+BELOW = {"hbrl.errors", "hbrl.config", "hbrl.config_fields", "hbrl.env_config", "hbrl._core",
+         "hbrl.reference", "hbrl.runtime"}
+ALLOWED = {
+    "model": BELOW | {"hbrl.model", "hbrl.storage.filecheck"},
+    "envs": BELOW | {"hbrl.model", "hbrl.envs"},
+    "planners": BELOW | {"hbrl.model", "hbrl.envs", "hbrl.planners"},
+    "storage": BELOW | {"hbrl.storage", "hbrl.envs.observation", "hbrl.resolve"},
+    "training": BELOW | {"hbrl.model", "hbrl.envs", "hbrl.planners", "hbrl.storage",
+                         "hbrl.training", "hbrl.methods", "hbrl.resolve"},
+}
+
+
+@pytest.mark.parametrize("layer", sorted(ALLOWED))
+def test_each_layer_imports_only_the_layers_below_it(layer: str) -> None:
+    allowed = ALLOWED[layer]
+    wrong = {}
+    for path in sorted((PACKAGE / layer).glob("*.py")):
+        above = {m for m in _load_time_imports(path)
+                 if not any(m == a or m.startswith(a + ".") for a in allowed)}
+        if above:
+            wrong[path.name] = sorted(above)
+    assert wrong == {}, wrong
+
+
+def test_the_spec_names_are_the_layers_objects() -> None:
+    """SPEC section 6 and 8 names keep working from the package's face."""
+    import hbrl.belief
+    import hbrl.envs.pettingzoo
+    import hbrl.model.belief
+    import hbrl.pettingzoo
+    import hbrl.planners
+    import hbrl.planners.pathmi
+
+    assert hbrl.belief.LGCPBelief is hbrl.model.belief.LGCPBelief
+    assert hbrl.planners.pathmi_scores is hbrl.planners.pathmi.pathmi_scores
+    assert hbrl.pettingzoo.parallel_env is hbrl.envs.pettingzoo.parallel_env

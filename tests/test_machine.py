@@ -14,12 +14,12 @@ from typing import Any
 
 import pytest
 
-import hbrl.training
+import hbrl.training.run
 from conftest import Stop, tuned
 from hbrl import _core
 from hbrl.config import Config
 from hbrl.runtime.machine import cpu_model, machine_info
-from hbrl.training import TrainInterrupted, train
+from hbrl.training.run import TrainInterrupted, train
 
 
 def test_cpu_model_reads_the_first_model_name(tmp_path: Path) -> None:
@@ -97,13 +97,13 @@ def test_run_json_lists_each_machine_a_run_ran_on(tmp_path: Path,
     here = machine_info()
     assert json.loads((out / "run.json").read_text())["machines"] == [here]
     other = {**here, "cpu": "AMD EPYC 7B13", "core_isa": "avx2", "torch_cpu": "AVX2"}
-    monkeypatch.setattr(hbrl.training, "machine_info", lambda: other)
+    monkeypatch.setattr(hbrl.training.run, "machine_info", lambda: other)
     train(tuned(cfg, method="lgcp"), out, resume=True)  # resumed elsewhere: the second machine is added
     info = json.loads((out / "run.json").read_text())
     assert info["status"] == "complete" and info["machines"] == [here, other]
     train(tuned(cfg, method="lgcp"), out, resume=True)  # nothing left to run: the record is unchanged
     assert json.loads((out / "run.json").read_text())["machines"] == [here, other]
-    monkeypatch.setattr(hbrl.training, "machine_info", lambda: here)
+    monkeypatch.setattr(hbrl.training.run, "machine_info", lambda: here)
     with pytest.raises(TrainInterrupted):
         train(tuned(cfg, method="lgcp"), tmp_path / "r2", seed=2, on_episode=Stop(2))
     train(tuned(cfg, method="lgcp"), tmp_path / "r2", resume=True)  # the same machine is listed once
@@ -120,7 +120,7 @@ def test_a_sac_run_resumed_on_another_machine_says_so(tmp_path: Path,
             train(tuned(cfg, method="sac"), out, seed=1, on_episode=Stop(2))
         here = machine_info()
         elsewhere = {**here, "cpu": "AMD EPYC 7B13", "torch_cpu": "AVX2"}
-        monkeypatch.setattr(hbrl.training, "machine_info", lambda e=elsewhere if other else here: e)
+        monkeypatch.setattr(hbrl.training.run, "machine_info", lambda e=elsewhere if other else here: e)
         with warnings.catch_warnings(record=True) as seen:
             warnings.simplefilter("always")
             train(tuned(cfg, method="sac"), out, resume=True)
@@ -159,7 +159,7 @@ def test_an_export_made_before_the_record_imports_and_exports_without_it(
 def _interrupt(exp: Any, out: Path, at: int) -> None:
     """Run every run of ``exp`` into ``out/runs`` as a sweep's worker would, and stop each after
     episode ``at`` (Ctrl-C, the deadline's SIGINT or SIGTERM: a checkpoint, ``interrupted``)."""
-    from hbrl.rundir import RunDir
+    from hbrl.storage.rundir import RunDir
     from hbrl.sweeps.run import _spec_record
 
     for s in exp.runs():
@@ -178,7 +178,7 @@ def test_an_interrupted_run_finishes_on_another_machine_from_an_export(tmp_path:
     the run ran on another CPU), resumed there by the sweep and finished: episodes 1 to 5 once
     each, the run's record lists both machines, and the sweep warns that the run continued on
     another machine. A later export carries the finished run, not its checkpoint."""
-    from hbrl.io import read_metrics
+    from hbrl.storage.io import read_metrics
     from hbrl.sweeps.sweep import export, load_experiment
 
     f = tmp_path / "e.toml"
@@ -237,7 +237,7 @@ def test_carried_checkpoints_only_move_forward(tmp_path: Path) -> None:
     """An export keeps the furthest checkpoint of a run it carries, and an import replaces a
     run here only with a checkpoint further along; a checkpoint of another config under the
     run's name is refused, naming the file, before anything is written."""
-    from hbrl.io import read_metrics
+    from hbrl.storage.io import read_metrics
     from hbrl.sweeps.sweep import export, import_checkpoints, load_experiment
 
     f = tmp_path / "e.toml"
@@ -262,7 +262,7 @@ def test_carried_checkpoints_only_move_forward(tmp_path: Path) -> None:
     # the config of another run under this run's name: refused, nothing written
     cfg = dest / "checkpoints" / "lgcp-seed0" / "config.toml"
     cfg.write_text(cfg.read_text().replace("T = 20", "T = 30"))
-    from hbrl.io import OutputError
+    from hbrl.storage.io import OutputError
 
     with pytest.raises(OutputError, match=r"lgcp-seed0/config\.toml: not the config of run "
                                           rf"{spec.name} \(differs in env\.T\)"):

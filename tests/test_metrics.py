@@ -18,7 +18,6 @@ import numpy as np
 import pytest
 from rich.console import Console
 
-from hbrl.io import read_metrics, write_eval, write_metrics
 from hbrl.results.metrics import (
     align_rows,
     fmt_num,
@@ -30,6 +29,7 @@ from hbrl.results.metrics import (
     sign_test_p,
 )
 from hbrl.results.tables import fit_table, fmt_compact, paired_table, summary_table
+from hbrl.storage.io import read_metrics, write_eval, write_metrics
 from hbrl.sweeps.sweep import aggregate, load_experiment, paired
 
 T975_2 = 4.302652729749464  # Student t, 97.5 % quantile, 2 degrees of freedom
@@ -318,11 +318,11 @@ def test_normalized_final_reward_with_reference_stand_in(sweep_dir: tuple[Any, P
         return {"random": 10.0 * seed, "oracle": 200.0}
 
     try:  # the reference planners are slow: a stand-in with known values takes their place
-        import hbrl.oracle as oracle
+        import hbrl.planners.oracle as oracle
     except ImportError:  # pragma: no cover - before the oracle planner existed
-        oracle = types.ModuleType("hbrl.oracle")
-        oracle.__spec__ = importlib.machinery.ModuleSpec("hbrl.oracle", None)
-        monkeypatch.setitem(sys.modules, "hbrl.oracle", oracle)
+        oracle = types.ModuleType("hbrl.planners.oracle")
+        oracle.__spec__ = importlib.machinery.ModuleSpec("hbrl.planners.oracle", None)
+        monkeypatch.setitem(sys.modules, "hbrl.planners.oracle", oracle)
     monkeypatch.setattr(oracle, "reference_rewards", reference_rewards, raising=False)
     rows = {r["method"]: r for r in aggregate(exp, out, reference_episodes=3)}
     scores = [(36.5 - 0) / 200, (77.5 - 10) / 190, (3.0 - 20) / 180]

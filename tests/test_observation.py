@@ -12,10 +12,10 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import hbrl
-from hbrl.buffer import BufferFileError, WarmStartBuffer, load, save
 from hbrl.config import Config, ConfigError, EnvConfig
-from hbrl.env import MultiUAVEnv
-from hbrl.observation import flat_width, flatten_observation, unflatten_observations
+from hbrl.envs.env import MultiUAVEnv
+from hbrl.envs.observation import flat_width, flatten_observation, unflatten_observations
+from hbrl.storage.buffer import BufferFileError, WarmStartBuffer, load, save
 
 # two agents on a 400 m map whose subregions leave a gap: cells outside G exist
 GAPPED = {"layout": "rects", "subregions": [[0.0, 150.0, 0.0, 400.0], [250.0, 400.0, 0.0, 300.0]]}
@@ -186,7 +186,7 @@ def test_buffer_records_its_observation_and_the_loader_names_a_mismatch(
 
 
 def test_phase1_records_the_patch_observation_training_uses(tmp_path: Path) -> None:
-    from hbrl.explore import explore
+    from hbrl.training.explore import explore
 
     cfg = Config.preset("small").override({"env": {"observation": "patch", "T": 8},
                                            "explore": {"K_w": 1}})

@@ -13,11 +13,11 @@ from hypothesis import strategies as st
 
 from conftest import BACKEND
 from hbrl.config import Config, EnvConfig
-from hbrl.env import MultiUAVEnv
-from hbrl.explore import explore, planner_policy, run_episode
-from hbrl.grid import footprint_cells_reference
-from hbrl.oracle import OraclePlanner, _DiscSum, disc_kernel, planner_returns, reference_rewards
+from hbrl.envs.env import MultiUAVEnv
+from hbrl.model.grid import footprint_cells_reference
 from hbrl.planners import RandomPlanner, make_planner
+from hbrl.planners.oracle import OraclePlanner, _DiscSum, disc_kernel, planner_returns, reference_rewards
+from hbrl.training.explore import explore, planner_policy, run_episode
 
 ROOT = Path(__file__).resolve().parents[1]
 OTHERS = ("pathmi", "ucb", "lawnmower", "random")
@@ -275,7 +275,7 @@ def test_hbrl_explore_planner_oracle_end_to_end(tmp_path: Path) -> None:
     import subprocess
     import sys
 
-    from hbrl.io import read_metrics
+    from hbrl.storage.io import read_metrics
 
     def hbrl(*args: str) -> subprocess.CompletedProcess[str]:
         return subprocess.run([sys.executable, "-m", "hbrl.cli", *args], capture_output=True,

@@ -15,7 +15,6 @@ from typing import Any
 import numpy as np
 import pytest
 
-from hbrl.io import write_metrics
 from hbrl.results.comparison import (
     check_against,
     compare,
@@ -25,6 +24,7 @@ from hbrl.results.comparison import (
 )
 from hbrl.results.runs import ReportError, Run, load_folder
 from hbrl.results.tables import per_seed_markdown
+from hbrl.storage.io import write_metrics
 from hbrl.sweeps.sweep import write_rows
 
 ROOT = Path(__file__).resolve().parents[1]

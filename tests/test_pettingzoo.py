@@ -10,8 +10,8 @@ pytest.importorskip("pettingzoo")
 from pettingzoo.test import parallel_api_test, parallel_seed_test, render_test
 
 from hbrl.config import EnvConfig
-from hbrl.env import MultiUAVEnv
-from hbrl.pettingzoo import ego_order, env, parallel_env
+from hbrl.envs.env import MultiUAVEnv
+from hbrl.envs.pettingzoo import ego_order, env, parallel_env
 
 
 @pytest.mark.parametrize("mode", ["state", "patch", "map"])

@@ -10,11 +10,11 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from hbrl.config import EnvConfig
-from hbrl.env import MultiUAVEnv
-from hbrl.explore import planner_policy, run_episode
-from hbrl.pathmi import PathMIParams
+from hbrl.envs.env import MultiUAVEnv
 from hbrl.planners import DIRECTIONS, make_planner, pathmi_scores
+from hbrl.planners.pathmi import PathMIParams
 from hbrl.reference.pathmi import pathmi_scores_reference
+from hbrl.training.explore import planner_policy, run_episode
 
 
 def brute_force_scores(var, visits, stale, mask, positions, bounds, delta, r_c, d_max, L,

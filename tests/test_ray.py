@@ -19,7 +19,7 @@ from pathlib import Path
 
 import pytest
 
-from hbrl.io import read_metrics
+from hbrl.storage.io import read_metrics
 from hbrl.sweeps.sweep import load_experiment, run_status
 
 pytest.importorskip("ray", reason="ray is installed by the dev extra")

@@ -29,7 +29,7 @@ def test_readme_python_block_runs(line: int, code: str, tmp_path: Path,
                                   monkeypatch: pytest.MonkeyPatch) -> None:
     """Each block in a fresh namespace (none may lean on another's names), in a temporary
     folder, its output not checked: that it runs at all is the point."""
-    if "hbrl.pettingzoo" in code:
+    if "hbrl.envs.pettingzoo" in code:
         pytest.importorskip("pettingzoo")
     monkeypatch.chdir(tmp_path)
     monkeypatch.setenv("MPLBACKEND", "Agg")

@@ -15,7 +15,7 @@ from hypothesis import strategies as st
 
 from conftest import BACKEND
 from hbrl.config import MAX_LENGTH, MAX_PARAM, Config, ConfigError, EnvConfig
-from hbrl.grid import OVERLAP_LEVELS, Grid, centre_counts, empty_subregion, strip_subregions
+from hbrl.model.grid import OVERLAP_LEVELS, Grid, centre_counts, empty_subregion, strip_subregions
 from hbrl.resolve import resolve
 from hbrl.runtime.resources import ENV_VAR, check_resources, estimate, format_bytes, memory_limit
 
@@ -89,7 +89,7 @@ def test_the_grid_estimate_bounds_the_measured_peak() -> None:
     builds and steps a 300 x 300 env: at least the measured growth, at most 3 times it."""
     code = (
         "import numpy as np\n"
-        "from hbrl.config import EnvConfig\nfrom hbrl.env import MultiUAVEnv\n"
+        "from hbrl.config import EnvConfig\nfrom hbrl.envs.env import MultiUAVEnv\n"
         "def hwm():\n"
         "    with open('/proc/self/status') as fh:\n"
         "        return next(int(l.split()[1]) for l in fh if l.startswith('VmHWM:')) * 1024\n"
@@ -177,7 +177,7 @@ def test_scaled_rewards_must_fit_the_float32_replay_buffer() -> None:
 
 
 def _run_episode(cfg: EnvConfig) -> tuple[list[float], object]:
-    from hbrl.env import MultiUAVEnv
+    from hbrl.envs.env import MultiUAVEnv
 
     env = MultiUAVEnv(cfg)
     env.reset(seed=0)

@@ -1,7 +1,7 @@
 """A trained policy reloaded from its run folder acts exactly as the trained one did.
 
 SB3's own save/load tests compare a reloaded model's actions with the original's; these do the
-same for hbrl's weights-only files: `hbrl.training.load_policy` rebuilds the deterministic actor
+same for hbrl's weights-only files: `hbrl.training.run.load_policy` rebuilds the deterministic actor
 from the run's ``config.toml`` and ``model.pt``, and on the same observations it must give the
 trained model's actions bit for bit. A loader that skipped the weights, loaded the wrong network
 or built another architecture would give other actions."""
@@ -15,8 +15,8 @@ import pytest
 
 from conftest import BACKEND, tuned
 from hbrl.config import Config
-from hbrl.env import MultiUAVEnv
-from hbrl.training import load_policy, train
+from hbrl.envs.env import MultiUAVEnv
+from hbrl.training.run import load_policy, train
 
 pytestmark = pytest.mark.slow
 

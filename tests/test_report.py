@@ -19,7 +19,6 @@ from PIL import Image
 
 from conftest import BACKEND
 from hbrl.config import Config
-from hbrl.io import write_metrics
 from hbrl.results.report import (
     DPI,
     ReportError,
@@ -33,6 +32,7 @@ from hbrl.results.report import (
     reach_threshold,
     run_metrics,
 )
+from hbrl.storage.io import write_metrics
 
 T975_3 = 3.182446305284263  # Student t, 97.5 % quantile, 3 degrees of freedom
 T975_1 = 12.706204736174698  # ... 1 degree of freedom
@@ -46,7 +46,7 @@ def small(method: str, K: int = 8, K_w: int = 3) -> Config:
 def make_run(folder: Path, method: str, seed: int, rewards: list[float] | None = None,
              phases: list[str] | None = None, K_w: int = 3, status: str = "complete",
              **columns: list[float]) -> Path:
-    """A run directory as `hbrl.training.train` writes it (without model and logs)."""
+    """A run directory as `hbrl.training.run.train` writes it (without model and logs)."""
     if rewards is None:
         rng = np.random.default_rng(seed)
         base = {"hbrl": 30_000.0, "sac": 26_000.0}.get(method, 31_000.0)
@@ -233,7 +233,7 @@ def test_variant_labels_are_printed_verbatim(tmp_path: Path) -> None:
 
 @pytest.mark.slow
 def test_interrupted_run_without_model_is_listed_not_evaluated(tmp_path: Path) -> None:
-    mod = types.ModuleType("hbrl.training")
+    mod = types.ModuleType("hbrl.training.run")
 
     def load_policy(run_dir: Path) -> Any:
         raise FileNotFoundError(f"{run_dir}/model.pt: no final model")
@@ -242,7 +242,7 @@ def test_interrupted_run_without_model_is_listed_not_evaluated(tmp_path: Path) -
     cut = make_run(tmp_path / "cut", "sac", 0, [1.0, 2.0], status="interrupted")
     done = make_run(tmp_path / "done", "sac", 1, [1.0, 3.0])
     with pytest.MonkeyPatch.context() as mp:
-        mp.setitem(sys.modules, "hbrl.training", mod)
+        mp.setitem(sys.modules, "hbrl.training.run", mod)
         with pytest.raises(ReportError, match="done: cannot load the trained policy"):
             evaluate([done], episodes=1, reference_episodes=0)
         s = evaluate([cut], episodes=1, reference_episodes=0)
@@ -254,8 +254,8 @@ def test_interrupted_run_without_model_is_listed_not_evaluated(tmp_path: Path) -
 # -- the report on small-preset runs -------------------------------------------------------------
 
 def _fake_training() -> types.ModuleType:
-    """Stands in for `hbrl.training.load_policy`: a deterministic circling policy."""
-    mod = types.ModuleType("hbrl.training")
+    """Stands in for `hbrl.training.run.load_policy`: a deterministic circling policy."""
+    mod = types.ModuleType("hbrl.training.run")
 
     def load_policy(run_dir: Path) -> tuple[Config, Any]:
         def policy(env: Any, _obs: Any) -> np.ndarray:
@@ -274,7 +274,7 @@ def report(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[str, An
     runs = [make_run(root / f"{m}_{s}", m, s) for m in ("lgcp", "hbrl", "sac") for s in (0, 1)]
     out = tmp_path_factory.mktemp("report")
     with pytest.MonkeyPatch.context() as mp:
-        mp.setitem(sys.modules, "hbrl.training", _fake_training())
+        mp.setitem(sys.modules, "hbrl.training.run", _fake_training())
         summary = evaluate(runs, out=out, episodes=2, seed=500, report=True, reference_episodes=2)
     return out, summary
 
@@ -369,7 +369,7 @@ def test_html_renders_in_headless_chromium(report: tuple[Path, dict[str, Any]],
 
 @pytest.mark.slow
 def test_real_small_sac_run(tmp_path: Path) -> None:
-    training = pytest.importorskip("hbrl.training")
+    training = pytest.importorskip("hbrl.training.run")
     cfg = Config.preset("small").override(
         {"env": {"backend": BACKEND}, "explore": {"K_w": 2}, "train": {"K": 3, "method": "hbrl"}})
     run = tmp_path / "hbrl_1"
@@ -534,7 +534,7 @@ def test_report_shows_the_evaluation_during_training(tmp_path: Path) -> None:
     """Runs with evaluation rows get ``final_eval_return`` and ``final_actor_return`` in the
     Training table, and ``eval_episodes_to_baseline_final`` against the baseline group's run of
     the same seed; the definitions say what they are."""
-    from hbrl.io import write_eval
+    from hbrl.storage.io import write_eval
 
     folder = tmp_path / "export"
     folder.mkdir()

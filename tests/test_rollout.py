@@ -16,9 +16,9 @@ from conftest import BACKEND
 from hbrl import rollout as ro
 from hbrl.cli import app
 from hbrl.config import Config
-from hbrl.io import read_eval
 from hbrl.results.metrics import fmt_num
-from hbrl.training import train
+from hbrl.storage.io import read_eval
+from hbrl.training.run import train
 
 runner = CliRunner()
 WIDE = {"COLUMNS": "250"}  # every column of the table

@@ -19,11 +19,11 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from hbrl.io import write_metrics
 from hbrl.results.comparison import Baseline, check_against, compare, paired_rows
 from hbrl.results.metrics import pairs_for_power, stopping_decision, t_quantile
 from hbrl.results.runs import ReportError, load_folder
 from hbrl.results.staged import BEGIN, END, machines_line, status, write_between
+from hbrl.storage.io import write_metrics
 
 ROOT = Path(__file__).resolve().parents[1]
 PAPER = ROOT / "docs" / "results" / "raw" / "methods-paper"

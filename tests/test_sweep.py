@@ -15,8 +15,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from hbrl.config import ConfigError
-from hbrl.io import OutputError, read_metrics
 from hbrl.runtime.machine import machine_info
+from hbrl.storage.io import OutputError, read_metrics
 from hbrl.sweeps.sweep import aggregate, load_experiment, paired, run_status, run_sweep
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -330,7 +330,7 @@ def test_export_then_import_continues_a_sweep_elsewhere(tmp_path: Path) -> None:
 def test_exported_names_read_back(method: str, fields: dict[str, Any], seed: int) -> None:
     """An exported CSV's name gives back its method, grid fields (without their section) and
     seed, negative values included; other names are not runs."""
-    from hbrl.io import exported_name, parse_exported_name
+    from hbrl.storage.io import exported_name, parse_exported_name
 
     bare = {k.split(".", 1)[1]: v for k, v in fields.items()}
     if len(bare) < len(fields):  # two sections with the same field: not a grid of one sweep
@@ -341,8 +341,8 @@ def test_exported_names_read_back(method: str, fields: dict[str, Any], seed: int
 
 
 def test_exported_run_with_a_negative_grid_value_loads(tmp_path: Path) -> None:
-    from hbrl.io import METRIC_COLUMNS, write_metrics
     from hbrl.results.evaluation import load_exported
+    from hbrl.storage.io import METRIC_COLUMNS, write_metrics
 
     path = tmp_path / "lgcp-w2=-0.5-planner=ucb-seed3.csv"
     row = {c: 0.0 for c in METRIC_COLUMNS} | {"episode": 0, "phase": "explore"}
@@ -377,8 +377,8 @@ def test_parse_deadline_forms_and_errors() -> None:
 def test_run_estimates_from_finished_runs(tmp_path: Path) -> None:
     """The median wall time of the finished runs of the method (grid point first), scaled by the
     episodes a started run still has to go; None for a method with no finished run."""
-    from hbrl.io import write_metrics
-    from hbrl.rundir import RunDir
+    from hbrl.storage.io import write_metrics
+    from hbrl.storage.rundir import RunDir
     from hbrl.sweeps.sweep import DEADLINE_QUANTILE, run_estimates
 
     f = tmp_path / "e.toml"

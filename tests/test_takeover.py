@@ -14,14 +14,14 @@ from stable_baselines3.common.vec_env import DummyVecEnv
 
 from conftest import BACKEND, tuned
 from hbrl.config import Config, ConfigError
-from hbrl.env import MultiUAVEnv
-from hbrl.io import METRIC_COLUMNS, read_eval, read_metrics
-from hbrl.planner_loop import choose
-from hbrl.sac import aggregate, make_model
+from hbrl.envs.env import MultiUAVEnv
+from hbrl.storage.io import METRIC_COLUMNS, read_eval, read_metrics
 from hbrl.sweeps.experiment import run_name
-from hbrl.train_eval import EVAL_STREAM, eval_points, eval_seed, final_eval_return
-from hbrl.training import train
-from hbrl.wrappers import TrainEnv
+from hbrl.training.planner_loop import choose
+from hbrl.training.run import train
+from hbrl.training.sac import aggregate, make_model
+from hbrl.training.train_eval import EVAL_STREAM, eval_points, eval_seed, final_eval_return
+from hbrl.training.wrappers import TrainEnv
 
 K_W, K = 2, 4
 
@@ -171,7 +171,7 @@ def test_ibrl_bootstrap_matches_a_hand_computation(tmp_path: Path,
     r + gamma (1 - d) max(min_j Q'_j(s', a') - alpha log pi(a'|s'), min_j Q'_j(s', mu(s'))),
     with mu(s') the planner's proposal stored with the same row: computed here by hand, row by
     row, from the networks before the update, and captured from the update itself."""
-    import hbrl.sac as sac
+    import hbrl.training.sac as sac
 
     res = train(small(method="hbrl_plus", n_critics=3), tmp_path / "r", seed=6)
     model = res.model
@@ -236,7 +236,7 @@ def test_aggregation_and_selection_rules() -> None:
 ])
 def test_each_remedy_level_trains_and_resumes_exactly(level: dict[str, Any], tmp_path: Path) -> None:
     from conftest import Stop
-    from hbrl.training import TrainInterrupted
+    from hbrl.training.run import TrainInterrupted
 
     cfg = small(method="hbrl_plus", K=K_W + 3, checkpoint_every=1, n_critics=3, **level)
     ref = train(cfg, tmp_path / "ref", seed=8)
@@ -379,7 +379,7 @@ def test_dropout_critics_train_with_dropout_and_act_without(tmp_path: Path) -> N
     """DroQ's critics: Dropout before each LayerNorm, active in the critics' updates (two passes
     on the same batch differ), off when they act and in the target critics (equal passes); a
     reloaded policy has the same modules."""
-    from hbrl.training import load_policy
+    from hbrl.training.run import load_policy
 
     res = train(small(method="sac_plus", n_critics=2, critic_dropout=0.3, eval_every=0),
                 tmp_path / "r", seed=2)

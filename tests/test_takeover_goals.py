@@ -12,9 +12,9 @@ from typing import Any
 
 import pytest
 
-from hbrl.io import METRIC_COLUMNS
 from hbrl.results.runs import Run
 from hbrl.results.takeover_goals import scorecard, summarise
+from hbrl.storage.io import METRIC_COLUMNS
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -1,4 +1,4 @@
-"""Phase 2 (`hbrl.training`): every method end to end on the small preset, the two transfer
+"""Phase 2 (`hbrl.training.run`): every method end to end on the small preset, the two transfer
 channels, experience loss, behaviour cloning, reproducibility, checkpoints and resume."""
 
 from __future__ import annotations
@@ -14,13 +14,13 @@ import torch as th
 from stable_baselines3.common.vec_env import DummyVecEnv
 
 from conftest import BACKEND, Stop, tuned
-from hbrl import buffer as buffer_io
 from hbrl.config import Config, ConfigError
-from hbrl.env import MultiUAVEnv
-from hbrl.explore import explore
-from hbrl.io import METRIC_COLUMNS, read_eval, read_metrics, write_metrics
+from hbrl.envs.env import MultiUAVEnv
 from hbrl.methods import method_names
-from hbrl.training import (
+from hbrl.storage import buffer as buffer_io
+from hbrl.storage.io import METRIC_COLUMNS, read_eval, read_metrics, write_metrics
+from hbrl.training.explore import explore
+from hbrl.training.run import (
     ThinnedReplayBuffer,
     TrainEnv,
     TrainInterrupted,
@@ -272,7 +272,7 @@ def test_same_seed_same_metrics(tmp_path: Path) -> None:
 def test_actor_loss_builds_no_critic_weight_gradient() -> None:
     """The critic's weights get no gradient from a pass on actions that require one (the actor's
     loss) and keep requiring gradients; a pass on replayed actions (the critic's loss) does."""
-    from hbrl.sac import make_model
+    from hbrl.training.sac import make_model
 
     cfg = small().override({"train": {"method": "hbrl_plus"}})
     model = make_model(cfg, DummyVecEnv([lambda: TrainEnv(MultiUAVEnv(cfg.env))]), seed=0)
@@ -291,7 +291,7 @@ def test_actor_loss_builds_no_critic_weight_gradient() -> None:
 def test_skipping_critic_weight_gradients_keeps_every_bit(method: str, tmp_path: Path,
                                                           monkeypatch: pytest.MonkeyPatch) -> None:
     """Training with and without the skip gives the same metrics and the same saved model."""
-    import hbrl.sac as learner
+    import hbrl.training.sac as learner
 
     cfg = small().override({"train": {"K": 5, "torch_threads": 1}, "explore": {"K_w": 2}})
     a = train(tuned(cfg, method=method), tmp_path / "a", seed=3)

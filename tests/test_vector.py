@@ -9,9 +9,9 @@ from gymnasium.vector import AutoresetMode
 
 import hbrl
 from hbrl.config import ConfigError, EnvConfig
-from hbrl.env import MultiUAVEnv
-from hbrl.observation import flatten_observation
-from hbrl.vector import MultiUAVVectorEnv
+from hbrl.envs.env import MultiUAVEnv
+from hbrl.envs.observation import flatten_observation
+from hbrl.envs.vector import MultiUAVVectorEnv
 
 T = 6  # short episodes, so that every run below crosses an autoreset
 

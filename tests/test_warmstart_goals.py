@@ -12,10 +12,10 @@ from pathlib import Path
 
 import pytest
 
-from hbrl.io import write_metrics
 from hbrl.results.metrics import warmstart_scorecard
 from hbrl.results.runs import load_folder
 from hbrl.results.warmstart_goals import demo_dips, runs_of, summarise
+from hbrl.storage.io import write_metrics
 
 SCRIPT = Path(__file__).resolve().parents[1] / "experiments" / "warmstart_goals.py"
 

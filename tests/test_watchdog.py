@@ -14,8 +14,8 @@ from typer.testing import CliRunner
 
 from conftest import BACKEND
 from hbrl.config import Config
-from hbrl.io import METRIC_COLUMNS, read_metrics
-from hbrl.training import TrainDiverged, TrainEnv, train
+from hbrl.storage.io import METRIC_COLUMNS, read_metrics
+from hbrl.training.run import TrainDiverged, TrainEnv, train
 
 T = 50  # the small preset's episode length
 

@@ -1,15 +1,16 @@
 """hbrl: Hybrid Belief-Reinforcement Learning for multi-agent spatial exploration.
 
-Modules, in the order data flows (docs/architecture.md has them all): `errors` (every
-exception), `config` (the paper's parameters; imports nothing above `errors` and `grid`), `grid`
-(cells, subregions, footprints), `demand` (ground truth), `belief` (LGCP belief; Rust core in
-`_core`), `reference` (the NumPy references of the belief, the env's step and PathMI), `env`
-(Gymnasium environment; `observation` its observation modes, `vector` its native vector env,
-`pettingzoo` its multi-agent API), `pathmi` and `planners` (PathMI and Appendix A baselines),
-`methods` and `resolve` (the method records; a config resolved against them), `buffer` (the
-warm-start file), `explore` (Phase 1), `training` (Phase 2, SAC: `sac`, `policies`, `wrappers`,
-`replay`, `runners`, ...), `runs`, `metrics`, `stats`, `comparison` and `report` (results),
-`sweep` (experiments), `cli` (the ``hbrl`` command).
+Layers, bottom up, one folder each (docs/architecture.md has every module): `errors` (every
+exception) and `config` (the paper's parameters; imports nothing above `errors` and
+`model.grid`); `model` (grid, ground-truth demand, the LGCP belief over the Rust core `_core`);
+`reference` (the NumPy references of the belief, the env's step and PathMI); `envs` (the
+Gymnasium env, its observations, native vector env, PettingZoo API, frames); `planners` (PathMI
+scoring and the planner classes); `storage` (every file written and read back); `methods` and
+`resolve` (the method records; a config resolved against them); `training` (Phase 1 and Phase 2,
+SAC along SB3's seams); `results` (run records, metrics, comparisons, the report); `sweeps`
+(experiments); `runtime` (processes, signals, threads, the machine); `cli` (the ``hbrl``
+command), `deploy` and `rollout`. `belief` and `pettingzoo` are the SPEC's stable names of
+`model.belief` and `envs.pettingzoo`.
 """
 
 from __future__ import annotations
@@ -26,8 +27,8 @@ except PackageNotFoundError:  # pragma: no cover - running from a source tree
 ENV_ID = "hbrl/MultiUAV-v0"
 
 if ENV_ID not in gymnasium.registry:
-    # make_vec(ENV_ID, num_envs=E, vectorization_mode="vector_entry_point") -> hbrl.vector
-    gymnasium.register(id=ENV_ID, entry_point="hbrl.env:MultiUAVEnv",
-                       vector_entry_point="hbrl.vector:MultiUAVVectorEnv")
+    # make_vec(ENV_ID, num_envs=E, vectorization_mode="vector_entry_point") -> hbrl.envs.vector
+    gymnasium.register(id=ENV_ID, entry_point="hbrl.envs.env:MultiUAVEnv",
+                       vector_entry_point="hbrl.envs.vector:MultiUAVVectorEnv")
 
 __all__ = ["ENV_ID", "__version__"]

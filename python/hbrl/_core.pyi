@@ -23,7 +23,7 @@ __version__: Final[str]
 U_BOUND: Final[float]
 
 class BeliefParamsLike(Protocol):
-    """What ``Belief`` reads from its ``params`` (see `hbrl.belief.BeliefParams`)."""
+    """What ``Belief`` reads from its ``params`` (see `hbrl.model.belief.BeliefParams`)."""
 
     tau: float
     beta: float
@@ -50,7 +50,7 @@ class Belief:
 
         Args:
             mask: ``(Gy, Gx)`` bool, the operational grid G (at least one true cell).
-            params: a `hbrl.belief.BeliefParams` (or any object with its attributes), read by
+            params: a `hbrl.model.belief.BeliefParams` (or any object with its attributes), read by
                 name and checked by the core (``BeliefParams::validate``):
 
                 - ``tau``: prior precision per cell, ``> 0``;
@@ -145,7 +145,7 @@ class Belief:
         """Number of cells of G."""
 
 class EnvStep:
-    """The whole env step around a `Belief` in one call (`hbrl.env.MultiUAVEnv`, backend "rust").
+    """The whole env step around a `Belief` in one call (`hbrl.envs.env.MultiUAVEnv`, backend "rust").
 
     ``mask``: ``(Gy, Gx)`` bool, G; ``delta``: cell size (m); ``lo``, ``hi``: ``(N, 2)`` float64,
     each agent's subregion ``A_i`` as ``(xmin, ymin)`` and ``(xmax, ymax)`` (m, ``lo <= hi``);
@@ -205,7 +205,7 @@ class EnvStep:
         """
 
 class _ServiceParams(Protocol):
-    """The service-aware part of `_PathMIParams` (``hbrl.pathmi.ServiceTerms``)."""
+    """The service-aware part of `_PathMIParams` (``hbrl.planners.pathmi.ServiceTerms``)."""
 
     @property
     def weight(self) -> float: ...  #: weight of the expected service along a path, ``>= 0``
@@ -219,7 +219,7 @@ class _ServiceParams(Protocol):
     def hover(self) -> bool: ...  #: add the ninth, hovering candidate
 
 class _PathMIParams(Protocol):
-    """What `pathmi` reads of its parameters (``hbrl.pathmi.PathMIParams``), by attribute."""
+    """What `pathmi` reads of its parameters (``hbrl.planners.pathmi.PathMIParams``), by attribute."""
 
     @property
     def delta(self) -> float: ...  #: cell size in metres, ``> 0``

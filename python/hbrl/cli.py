@@ -2,11 +2,12 @@
 ``sweep``, ``config show``.
 
 Each command resolves a `Config` (``--preset``, then ``--config FILE.toml`` field by field), calls
-one library function (`hbrl.explore.explore`, `hbrl.training.train`, `hbrl.results.report.evaluate`) and
-shows progress with rich. Exit codes: 0 success, 2 bad input (usage, config, file: one line on
-stderr naming the field or file), 1 internal error (``--debug`` shows the traceback), 130 after
-Ctrl-C, 143 after SIGTERM (both save what is finished first: `hbrl.runtime.interrupts`). Outputs are
-written atomically, so a failed command leaves no partial file.
+one library function (`hbrl.training.explore.explore`, `hbrl.training.run.train`,
+`hbrl.results.report.evaluate`) and shows progress with rich. Exit codes: 0 success, 2 bad input
+(usage, config, file: one line on stderr naming the field or file), 1 internal error (``--debug``
+shows the traceback), 130 after Ctrl-C, 143 after SIGTERM (both save what is finished first:
+`hbrl.runtime.interrupts`). Outputs are written atomically, so a failed command leaves no partial
+file.
 
 Typer declares every option in the command's signature; the commands themselves only resolve the
 config and call the library. What they share (the consoles, the error handling, the common
@@ -135,9 +136,9 @@ def explore(
         check_resources(cfg, "explore")  # before any large allocation
         if out_path.exists() and out_path.is_dir():
             raise IsADirectoryError(f"{out_path}: --out must be a file path, not a folder")
-        from hbrl.buffer import save
-        from hbrl.explore import explore as run_explore
-        from hbrl.io import write_metrics
+        from hbrl.storage.buffer import save
+        from hbrl.storage.io import write_metrics
+        from hbrl.training.explore import explore as run_explore
 
         K = cfg.explore.K_w
         rows: list[dict[str, Any]] = []
@@ -154,7 +155,7 @@ def explore(
             result = run_explore(run, seed=seed, on_episode=tick)
         save(out_path, result.buffer)
         write_metrics(_sidecar(out_path, ".metrics.csv"), result.metrics)
-        from hbrl.io import atomic_write
+        from hbrl.storage.io import atomic_write
 
         atomic_write(_sidecar(out_path, ".config.toml"), cfg.to_toml())
         _explore_summary(result.metrics, result.steps_per_s, out_path)
@@ -190,8 +191,8 @@ def train(
 ) -> None:
     """Phase 2: SAC warm-started through the belief and buffer channels, or a baseline."""
     with _errors():
-        from hbrl import training
-        from hbrl.rundir import RunDir
+        from hbrl.storage.rundir import RunDir
+        from hbrl.training import run as training
 
         if resume and sets:
             raise ConfigError("--set: a resumed run keeps its own config.toml (no overrides)")

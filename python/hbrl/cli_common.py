@@ -138,7 +138,7 @@ def _progress(description: str) -> Progress:
 
 
 def _sidecar(path: Path, suffix: str) -> Path:
-    from hbrl.rundir import sidecar
+    from hbrl.storage.rundir import sidecar
 
     return sidecar(path, suffix)
 

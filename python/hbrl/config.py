@@ -53,7 +53,7 @@ from hbrl.env_config import (
     Solver,
 )
 from hbrl.errors import ConfigError
-from hbrl.grid import CNN_MIN, pooled_shape
+from hbrl.model.grid import CNN_MIN, pooled_shape
 
 __all__ = ["BELIEF_FIELDS", "MAX_LENGTH", "MAX_PARAM", "MAX_SCALED_REWARD", "MIN_LENGTH",
            "MIN_PARAM", "PRESETS", "U_BOUND", "Backend", "BeliefParams", "Config", "ConfigError", "EnvConfig",
@@ -130,7 +130,7 @@ class TrainConfig(_Section):
     planner_in_loop: str = "q_select"  #: "off", "q_select" (IBRL) or "roll_in" (Jump-Start RL)
     roll_in_steps: int = 50  #: roll_in: steps the planner flies at the start of each episode
     roll_in_decay_episodes: int = 20  #: roll_in: SAC episodes over which h shrinks to 0; 0: fixed
-    # evaluation during training (hbrl.train_eval; SPEC section 9): the deterministic policy
+    # evaluation during training (hbrl.training.train_eval; SPEC section 9): the deterministic policy
     eval_every: int = 10  #: episodes (Phase 1 counted) between evaluations, and at the end; 0: none
     eval_episodes: int = 5  #: deterministic episodes per evaluation, on the evaluation scenarios
     #: SAC's target entropy is -target_entropy_scale * dim(A) (the paper: 1, SB3's "auto"; RLPD

@@ -2,7 +2,7 @@
 
 `export` (``hbrl export RUN --format onnx|torchscript --out FILE``) writes the run's actor as one
 self-contained file that maps an observation batch to an action batch, the action that
-`hbrl.training.load_policy` computes: ``tanh`` of the actor's mean, in ``[-1, 1]``. Running it
+`hbrl.training.run.load_policy` computes: ``tanh`` of the actor's mean, in ``[-1, 1]``. Running it
 needs onnxruntime (or libtorch), not hbrl, Stable-Baselines3 or Python. Each agent then moves
 ``action * d_max`` metres along x and y per step (clipped to its subregion), agent ``i`` taking
 ``action[2 i]`` and ``action[2 i + 1]``.
@@ -39,7 +39,7 @@ import torch as th
 from hbrl.config import Config, EnvConfig
 from hbrl.errors import ConfigError
 from hbrl.resolve import resolve
-from hbrl.rundir import RunDir
+from hbrl.storage.rundir import RunDir
 
 __all__ = ["FORMATS", "METADATA_FILE", "LoadedActor", "actions", "export", "load_actor",
            "load_torchscript", "metadata", "observation_layout", "read_metadata"]
@@ -92,12 +92,12 @@ class _DeterministicMapActor(_DeterministicActor):
 
 def load_actor(run_dir: str | Path) -> LoadedActor:
     """The deterministic actor of a finished training run, rebuilt from its config and final
-    model (weights only, as `hbrl.training.load_policy`). A missing folder, config or model is a
+    model (weights only, as `hbrl.training.run.load_policy`). A missing folder, config or model is a
     `FileNotFoundError`, a planner-only run or an unreadable model a `ConfigError`, each naming the
     file."""
-    from hbrl.checkpoint import load_model_blob
-    from hbrl.env import MultiUAVEnv
-    from hbrl.policies import policy_class, policy_spec
+    from hbrl.envs.env import MultiUAVEnv
+    from hbrl.storage.checkpoint import load_model_blob
+    from hbrl.training.policies import policy_class, policy_spec
 
     rd = RunDir(run_dir)
     if not rd.path.is_dir():
@@ -153,7 +153,7 @@ def observation_layout(cfg: EnvConfig) -> list[dict[str, Any]]:
                          "order channel, row (y up), column (x); 0 beyond the grid"})
             start += 3 * k * k
     elif cfg.observation == "map":
-        from hbrl.observation import map_shape
+        from hbrl.envs.observation import map_shape
 
         c, h, w = map_shape(cfg)
         rows.insert(0, {"name": "maps", "input": "maps", "start": 0, "size": c * h * w,
@@ -166,7 +166,7 @@ def observation_layout(cfg: EnvConfig) -> list[dict[str, Any]]:
 def metadata(actor: LoadedActor) -> dict[str, str]:
     """What the exported file carries (every value a string; lists and tables as JSON)."""
     from hbrl import __version__
-    from hbrl.env import MultiUAVEnv
+    from hbrl.envs.env import MultiUAVEnv
 
     cfg = actor.config.env
     env = MultiUAVEnv(cfg)
@@ -193,7 +193,7 @@ def metadata(actor: LoadedActor) -> dict[str, str]:
 
 
 def _examples(actor: LoadedActor, batch: int = 2) -> tuple[th.Tensor, ...]:
-    from hbrl.env import MultiUAVEnv
+    from hbrl.envs.env import MultiUAVEnv
 
     space = MultiUAVEnv(actor.config.env).observation_space
     if actor.config.env.observation == "map":
@@ -270,7 +270,7 @@ def _torchscript_bytes(actor: LoadedActor, meta: dict[str, str]) -> bytes:
 def export(run_dir: str | Path, out: str | Path, fmt: str = "onnx") -> dict[str, str]:
     """Write the deterministic actor of ``run_dir`` to ``out`` (atomically) in ``fmt``
     (``"onnx"`` or ``"torchscript"``); returns the metadata it carries."""
-    from hbrl.io import atomic_write
+    from hbrl.storage.io import atomic_write
 
     if fmt not in FORMATS:
         raise ConfigError(f"--format {fmt}: expected one of {', '.join(FORMATS)}")

@@ -29,7 +29,7 @@ from hbrl.config_fields import (
     _short,
 )
 from hbrl.errors import ConfigError
-from hbrl.grid import OVERLAP_LEVELS, empty_subregion, strip_subregions
+from hbrl.model.grid import OVERLAP_LEVELS, empty_subregion, strip_subregions
 
 __all__ = ["BELIEF_FIELDS", "U_BOUND", "Backend", "BeliefParams", "EnvConfig", "Likelihood",
            "Solver"]
@@ -52,7 +52,7 @@ class BeliefParams:
 
     Every invalid value raises ``ValueError`` whose message starts with the field's name.
     It is the ``belief`` field of `EnvConfig` (whose TOML keeps these fields flat in ``[env]``,
-    the paper's symbols); `hbrl.belief.LGCPBelief` and ``NumpyBelief`` take one (the core's
+    the paper's symbols); `hbrl.model.belief.LGCPBelief` and ``NumpyBelief`` take one (the core's
     ``Belief`` reads its attributes by name).
     """
 
@@ -149,7 +149,7 @@ class EnvConfig(_Section):
     w3: float = 1.0  #: coordination weight
     delta_t: float = 0.01  #: travel cost per metre, eq. (travel_cost)
     overlap_penalty: str = "variance"  #: "variance" (paper), "fixed" (1 per cell) or "none"
-    # what the policy observes (hbrl.observation; docs/model.md "Observations")
+    # what the policy observes (hbrl.envs.observation; docs/model.md "Observations")
     observation: str = "state"  #: "state" (paper, 3N+4), "patch" (+ k x k belief windows) or "map"
     patch_size: int = 5  #: k, the odd side of each agent's belief window for observation = "patch"
 

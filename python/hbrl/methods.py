@@ -2,7 +2,7 @@
 
 A method says which of Phase 1's outputs Phase 2 uses (the paper's two transfer channels), whether
 SAC learns at all, and how the report names and colours it. Adding a method is one `Method` record
-in `METHODS` and, if it trains differently, its branch in `hbrl.training` (``learns``, ``bc``,
+in `METHODS` and, if it trains differently, its branch in `hbrl.training.run` (``learns``, ``bc``,
 ``seeds_replay``, ``transfers_belief`` and ``plus`` are what the runner reads).
 
 | name | Phase 1 | channel 1: belief B* | channel 2: replay seeding | other |
@@ -17,7 +17,7 @@ in `METHODS` and, if it trains differently, its branch in `hbrl.training` (``lea
 | ``lgcp`` | planner only | - | - | pure LGCP: the Phase-1 planner for all K episodes |
 
 ``hbrl_plus`` and ``sac_plus`` share one learner (``plus_learner``): the same critics, ensemble,
-temperature and update rule (`hbrl.sac`), so that the comparison of the two isolates what the
+temperature and update rule (`hbrl.training.sac`), so that the comparison of the two isolates what the
 warm start adds.
 """
 
@@ -68,7 +68,7 @@ class Method:
     #: each minibatch, offline updates, the planner in the loop (the ``train.*`` options of
     #: docs/training.md "hbrl_plus"; its BC pre-training is ``train.bc_pretrain``)
     plus: bool = False
-    #: the plus learner (`hbrl.sac`'s own update with the ``train.*`` options of docs/training.md
+    #: the plus learner (`hbrl.training.sac`'s own update with the ``train.*`` options of docs/training.md
     #: "The plus learner"); False: SB3's SAC update as the paper describes it
     plus_learner: bool = False
     #: values of `AUTO_FIELDS` for this method (those left out keep the paper's); for hbrl_plus

@@ -2,16 +2,16 @@
 
 What flies (a `Pilot`):
 
-* a training run's deterministic actor, ``tanh`` of its mean (what `hbrl.training.load_policy`
+* a training run's deterministic actor, ``tanh`` of its mean (what `hbrl.training.run.load_policy`
   computes), for every method that learns;
 * for a run with its planner in the loop (``hbrl_plus`` with ``train.planner_in_loop =
   "q_select"``) the actor **with** its planner by default: at each step the actor's and the
-  planner's proposals are compared by the learner's own rule, `hbrl.sac.HbrlSAC.select` with
+  planner's proposals are compared by the learner's own rule, `hbrl.training.sac.HbrlSAC.select` with
   ``deterministic=True`` (what the run deploys; ``actor_only`` flies the actor alone);
 * a planner-only run's (``lgcp``) planner, or any planner of `hbrl.planners.planner_names` on a
   config of its own (`planner_pilot`).
 
-These are the pilots of the evaluation during training (`hbrl.train_eval`): on the run's
+These are the pilots of the evaluation during training (`hbrl.training.train_eval`): on the run's
 evaluation scenarios (`default_seeds`, the reset seeds ``eval_seed(scenario seed, j)``) a
 rollout gives the returns of the last rows of the run's ``eval.csv``. A planner is built afresh
 for each episode, seeded with the episode's seed, as there.
@@ -33,10 +33,10 @@ import numpy as np
 from numpy.typing import NDArray
 
 from hbrl.config import Config
-from hbrl.env import MultiUAVEnv
+from hbrl.envs.env import MultiUAVEnv
 from hbrl.errors import ConfigError
 from hbrl.resolve import Resolved, planner, resolve
-from hbrl.rundir import RunDir
+from hbrl.storage.rundir import RunDir
 
 __all__ = ["COLUMNS", "Pilot", "RolloutResult", "default_seeds", "parse_seeds", "planner_pilot",
            "rollout", "run_pilot", "table_cells", "write_csv", "write_gif"]
@@ -117,9 +117,9 @@ def _actor_planner_pilot(rd: RunDir, run: Resolved) -> Pilot:
     import torch as th
     from stable_baselines3.common.vec_env import DummyVecEnv
 
-    from hbrl.checkpoint import load_model_blob
     from hbrl.planners import make_planner
-    from hbrl.sac import make_model
+    from hbrl.storage.checkpoint import load_model_blob
+    from hbrl.training.sac import make_model
 
     if not rd.model_path.is_file():
         raise FileNotFoundError(f"{rd.model_path}: no final model, the run is unfinished (finish it "
@@ -179,8 +179,8 @@ def planner_pilot(config: Config, name: str) -> Pilot:
 
 def default_seeds(config: Config, episodes: int) -> list[int]:
     """The reset seeds of the first ``episodes`` evaluation scenarios of ``config``'s scenario
-    (`hbrl.train_eval.eval_seed`): the episodes of the run's ``eval.csv``."""
-    from hbrl.train_eval import eval_seed
+    (`hbrl.training.train_eval.eval_seed`): the episodes of the run's ``eval.csv``."""
+    from hbrl.training.train_eval import eval_seed
 
     return [eval_seed(config.env.scenario_seed, j) for j in range(episodes)]
 
@@ -209,8 +209,8 @@ def rollout(pilot: Pilot, seeds: Sequence[int], *, gif: bool = False,
     """One episode of ``pilot`` per seed (``render``: None, or ``"human"`` for the env's
     matplotlib window); with ``gif``, frames of every episode about every ``T / 25`` steps
     and at its end (their drawing time is not part of ``wall_s``)."""
-    from hbrl.explore import run_episode
-    from hbrl.render import render_frame
+    from hbrl.envs.render import render_frame
+    from hbrl.training.explore import run_episode
 
     env = MultiUAVEnv(pilot.config.env, render_mode=render)
     out = RolloutResult(pilot.label, [])
@@ -240,7 +240,7 @@ def _filming(act: Act, every: int, frames: list[NDArray[np.uint8]], drawing: lis
     far)."""
     import time
 
-    from hbrl.render import render_frame
+    from hbrl.envs.render import render_frame
 
     trail: list[NDArray[np.float64]] = []
 
@@ -294,7 +294,7 @@ def write_gif(path: str | Path, frames: Sequence[NDArray[np.uint8]], frame_ms: i
     stays 1.5 s."""
     from PIL import Image
 
-    from hbrl.io import atomic_write
+    from hbrl.storage.io import atomic_write
 
     if not frames:
         raise ValueError("write_gif: no frames")
@@ -309,7 +309,7 @@ def write_gif(path: str | Path, frames: Sequence[NDArray[np.uint8]], frame_ms: i
 def write_csv(path: str | Path, result: RolloutResult) -> Path:
     """The rollout's rows as CSV (``episode``, ``seed``, ``policy``, `COLUMNS`, ``reward_mean``,
     ``planner_share`` where flown, ``wall_s``), written atomically."""
-    from hbrl.io import atomic_write
+    from hbrl.storage.io import atomic_write
 
     cols = ["episode", "seed", "policy", *COLUMNS, "reward_mean"]
     if any("planner_share" in r for r in result.rows):

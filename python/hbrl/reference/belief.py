@@ -1,5 +1,5 @@
 """The NumPy reference of the LGCP belief: `NumpyBelief`, a direct, vectorised transcription of the
-paper's equations (SPEC section 2; `hbrl.belief.LGCPBelief` with ``backend="numpy"``), and the
+paper's equations (SPEC section 2; `hbrl.model.belief.LGCPBelief` with ``backend="numpy"``), and the
 GMRF precision matrix it builds; the Rust core is tested against them (to 1e-10).
 """
 

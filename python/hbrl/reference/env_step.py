@@ -11,17 +11,17 @@ from typing import TYPE_CHECKING
 import numpy as np
 from numpy.typing import NDArray
 
-from hbrl.grid import footprint_cells
+from hbrl.model.grid import footprint_cells
 
 if TYPE_CHECKING:
-    from hbrl.env import MultiUAVEnv
+    from hbrl.envs.env import MultiUAVEnv
 
 __all__ = ["step_python"]
 
 
 def step_python(env: MultiUAVEnv, a: NDArray[np.float64]) -> tuple[float, float, float, float, int]:
     """Steps 1 to 5 of ``env``'s step and its coverage bookkeeping in NumPy (the reference path,
-    `hbrl.env.MultiUAVEnv._step_python`; ``backend = "numpy"``), with the same equations and
+    `hbrl.envs.env.MultiUAVEnv._step_python`; ``backend = "numpy"``), with the same equations and
     summation order as the core's step. Returns the reward terms and the overlap cell count."""
     cfg, grid = env.cfg, env.grid
     a = np.clip(a, -1.0, 1.0)

@@ -1,5 +1,5 @@
 """NumPy transcriptions of PathMI (eqs. candidate_path to xi_definition, and the service-aware
-variant): the readable references the Rust core (`hbrl.pathmi`) is tested against, and the
+variant): the readable references the Rust core (`hbrl.planners.pathmi`) is tested against, and the
 ``backend="numpy"`` path. Slow; not used in production runs."""
 
 from __future__ import annotations
@@ -7,8 +7,8 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
-from hbrl.grid import cell_centres
-from hbrl.pathmi import DIRECTIONS, HOVER
+from hbrl.model.grid import cell_centres
+from hbrl.planners.pathmi import DIRECTIONS, HOVER
 
 __all__ = ["pathmi_scores_reference", "pathmi_service_scores_reference"]
 
@@ -60,7 +60,7 @@ def pathmi_service_scores_reference(
     hover: bool = True,
 ) -> NDArray[np.float64]:
     """NumPy transcription of `pathmi_service_scores`; same result as the core (to 1e-10)."""
-    from hbrl.belief import U_BOUND
+    from hbrl.model.belief import U_BOUND
 
     kw = dict(delta=delta, r_c=r_c, d_max=d_max, L=L, omega_s=omega_s, s_max=s_max)
     dirs = np.vstack([DIRECTIONS, HOVER]) if hover else DIRECTIONS

@@ -22,12 +22,12 @@ import numpy as np
 from numpy.typing import NDArray
 
 from hbrl import resolve
+from hbrl.envs.render import Snapshot
 from hbrl.errors import ConfigError, ReportError
-from hbrl.io import atomic_write
 from hbrl.methods import METHODS
-from hbrl.render import Snapshot
 from hbrl.results.metrics import FINAL_WINDOW
 from hbrl.results.runs import Run, assign_labels, load_exported, load_run, load_runs, method_rank
+from hbrl.storage.io import atomic_write
 
 __all__ = ["EvalResult", "ReportError", "Run", "assign_labels", "evaluate_policies",
            "load_exported", "load_run", "load_runs", "method_rank", "reference_rewards",
@@ -80,9 +80,9 @@ def rollouts(env_cfg: Any, policy: Callable[..., Any], on_reset: Callable[..., A
     """One episode per seed of ``policy(env, obs)`` (``on_reset`` after each reset); snapshots at
     the episode indices ``snap_at``; with ``gif``, frames of the first episode about every
     ``T / GIF_FRAMES`` steps (their drawing time is not part of the episode's ``wall_s``)."""
-    from hbrl.env import MultiUAVEnv
-    from hbrl.explore import run_episode
-    from hbrl.render import render_frame
+    from hbrl.envs.env import MultiUAVEnv
+    from hbrl.envs.render import render_frame
+    from hbrl.training.explore import run_episode
 
     env = MultiUAVEnv(env_cfg)
     out = EvalResult([])
@@ -133,10 +133,10 @@ def _load_policy(run: Run) -> Callable[..., Any] | None:
     if not METHODS[run.method].learns:
         return None
     try:
-        from hbrl.training import load_policy
+        from hbrl.training.run import load_policy
     except ImportError as exc:
         raise ReportError(f"{run.name or run.path}: cannot load the trained policy "
-                          f"(hbrl.training is not available: {exc})") from exc
+                          f"(hbrl.training.run is not available: {exc})") from exc
     try:
         _cfg, policy = load_policy(run.path)
     except (OSError, ValueError, KeyError, RuntimeError) as exc:
@@ -150,7 +150,7 @@ def with_overrides(runs: Sequence[Run], overrides: Mapping[str, Mapping[str, Any
     config, in place, for its evaluation only (the run's files are not touched). A change of what
     a policy observes or does (the agents, the observation mode or its width) is a `ReportError`
     naming the field."""
-    from hbrl.observation import flat_width, map_shape
+    from hbrl.envs.observation import flat_width, map_shape
 
     if not overrides:
         return
@@ -241,11 +241,11 @@ def reference_rewards(runs: Sequence[Run], cache: Path | None = None,
                       episodes: int = FINAL_WINDOW) -> dict[Path, dict[str, float]]:
     """``{"random": R_random, "oracle": R_oracle}`` per run path: the mean episode return of the
     random and the oracle planner over ``episodes`` episodes on the run's seed and scenario
-    (`hbrl.oracle.reference_rewards`), run once per (env config, seed) and kept in the JSON file
+    (`hbrl.planners.oracle.reference_rewards`), run once per (env config, seed) and kept in the JSON file
     ``cache`` (read first, written atomically when it gained entries). Runs without a config get
-    none; so does every run when `hbrl.oracle` is not importable (an empty dict)."""
+    none; so does every run when `hbrl.planners.oracle` is not importable (an empty dict)."""
     try:
-        from hbrl.oracle import reference_rewards as planner_references
+        from hbrl.planners.oracle import reference_rewards as planner_references
     except ImportError:
         return {}
     known: dict[str, dict[str, float]] = {}

@@ -19,7 +19,7 @@ from hbrl.methods import METHODS, PLANNER_LABEL
 from hbrl.results.metrics import FINAL_WINDOW, curve_stats
 
 if TYPE_CHECKING:
-    from hbrl.render import Snapshot
+    from hbrl.envs.render import Snapshot
     from hbrl.results.evaluation import Evaluations, Run
 
 __all__ = ["DPI", "display_name", "figures", "profile_figure"]
@@ -203,7 +203,7 @@ def _map_figure(rows: list[tuple[str, Snapshot]], seed: int) -> bytes:
 
 
 def _trajectory_figure(rows: list[tuple[str, Snapshot]], seed: int) -> bytes:
-    from hbrl.render import draw_state
+    from hbrl.envs.render import draw_state
 
     n = len(rows)
     ncol = min(3, n)

@@ -9,7 +9,7 @@ from one of three places (`Metric.source`):
 
 - ``metrics``: the run's metrics rows (`hbrl.results.metrics`);
 - ``eval``: its evaluation rows, the evaluation during training (``eval.csv``,
-  `hbrl.train_eval`); a run without them has none of these;
+  `hbrl.training.train_eval`); a run without them has none of these;
 - ``rollout``: the deterministic evaluation episodes `hbrl evaluate` flies (`Run.rollout`).
 
 Adding a metric is adding its record here (and, for a new kind of input, its function in

@@ -8,7 +8,7 @@ comparisons are `hbrl.results.stats` (its names are importable from here too):
   one function per metric over a run's metrics rows (`run_final_reward`, `final_service`, ...);
   `hbrl.results.metric_registry` names them.
 - `final_eval_return`, `final_actor_return`, `eval_returns`, `eval_episodes_to_reach`: over a
-  run's evaluation rows (the evaluation during training, `hbrl.train_eval`).
+  run's evaluation rows (the evaluation during training, `hbrl.training.train_eval`).
 - `align_rows`: cut two runs' episodes to equal total or equal SAC (Phase-2) episodes
   (`eval_rows_within`: their evaluation rows to the episodes kept).
 - `switch_dip`: the worst of the first SAC episodes after the switch, over the Phase-1 mean.
@@ -205,7 +205,7 @@ def wall_s_per_episode(rows: Sequence[dict[str, Any]]) -> float | None:
 
 def run_metrics(rows: Sequence[dict[str, Any]], sac_target: float | None = None,
                 window: int = FINAL_WINDOW) -> dict[str, float | int | None]:
-    """The per-run training metrics of one metrics CSV (rows of `hbrl.io.read_metrics`):
+    """The per-run training metrics of one metrics CSV (rows of `hbrl.storage.io.read_metrics`):
     ``final_reward`` (`run_final_reward`), `final_service` and `final_overlap` (the episode
     sums of the reward's service and overlap terms, same window), ``convergence_episode``,
     ``episodes_to_sac_final`` (when ``sac_target`` is given), ``mean_var``, `belief_corr_final`,
@@ -227,15 +227,15 @@ def run_metrics(rows: Sequence[dict[str, Any]], sac_target: float | None = None,
     return out
 
 
-# -- per run, from its evaluation rows (the evaluation during training, `hbrl.train_eval`) ----------
+# -- per run, from its evaluation rows (the evaluation during training, `hbrl.training.train_eval`) ----------
 
 def final_eval_return(eval_rows: Sequence[dict[str, Any]]) -> float | None:
-    """A run's final evaluation return: `hbrl.train_eval.final_eval_return` (the mean ``reward``
+    """A run's final evaluation return: `hbrl.training.train_eval.final_eval_return` (the mean ``reward``
     of the rows with the largest ``episode``, policy ``actor+planner`` where present, else
     ``actor``, else ``planner``); None without rows."""
     if not eval_rows:
         return None
-    from hbrl.train_eval import final_eval_return as final
+    from hbrl.training.train_eval import final_eval_return as final
 
     return final(eval_rows)
 

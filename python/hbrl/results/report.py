@@ -24,7 +24,6 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from hbrl.errors import ReportError
-from hbrl.io import atomic_write
 from hbrl.results.comparison import RunIndex, group_rows, run_values
 from hbrl.results.evaluation import Evaluations, evaluate_policies, reference_rewards, with_overrides
 from hbrl.results.figures import DPI, display_name, figures
@@ -49,6 +48,7 @@ from hbrl.results.metrics import (
 )
 from hbrl.results.runs import Run, assign_labels, load_run, load_runs, method_rank
 from hbrl.results.tables import fit_table, lead_tables, print_tables, seed_range, tables
+from hbrl.storage.io import atomic_write
 
 if TYPE_CHECKING:
     from rich.console import Console
@@ -235,7 +235,7 @@ def _add_references(loaded: list[Run], refs: dict[Path, dict[str, float]],
     missing = [r for r in loaded if r.path not in refs]
     if missing:
         why = ("an exported metrics file has no config" if all(r.config is None for r in missing)
-               else "the oracle planner hbrl.oracle is not available")
+               else "the oracle planner hbrl.planners.oracle is not available")
         notes.append(f"no normalised score for {len(missing)} of {len(loaded)} runs ({why})")
 
 

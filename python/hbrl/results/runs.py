@@ -3,8 +3,8 @@ the one loader of run folders.
 
 A run comes from one of three places, and `load_runs` reads all of them:
 
-- a **run directory** written by `hbrl.training.train` (``hbrl train --out``; read through
-  `hbrl.rundir.RunDir`): config, metrics rows, ``run.json`` and, where training evaluated, the
+- a **run directory** written by `hbrl.training.run.train` (``hbrl train --out``; read through
+  `hbrl.storage.rundir.RunDir`): config, metrics rows, ``run.json`` and, where training evaluated, the
   evaluation rows of ``eval.csv``;
 - a **sweep's run directory** (``OUT/runs/<name>`` of ``hbrl sweep``): the same, plus
   ``spec.json``, which says which grid point of the experiment the run is (`Run.point`);
@@ -29,7 +29,9 @@ from typing import Any, Literal
 
 from hbrl.config import Config
 from hbrl.errors import ConfigError, ReportError
-from hbrl.io import (
+from hbrl.methods import METHOD_ORDER, METHODS
+from hbrl.resolve import check
+from hbrl.storage.io import (
     exported_config_name,
     exported_eval_name,
     is_exported_run,
@@ -37,9 +39,7 @@ from hbrl.io import (
     read_eval,
     read_metrics,
 )
-from hbrl.methods import METHOD_ORDER, METHODS
-from hbrl.resolve import check
-from hbrl.rundir import RunDir
+from hbrl.storage.rundir import RunDir
 
 __all__ = ["ReportError", "Run", "RunSource", "assign_labels", "load_exported", "load_folder",
            "load_run", "load_runs", "method_rank"]

@@ -31,11 +31,11 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from hbrl.errors import ReportError
-from hbrl.io import atomic_write
 from hbrl.results.comparison import Baseline, compare, comparison_rows
 from hbrl.results.runs import Run, load_folder
 from hbrl.results.stats import stopping_decision
 from hbrl.results.tables import paired_markdown, pct_text, per_seed_markdown
+from hbrl.storage.io import atomic_write
 from hbrl.sweeps.sweep import run_wall_s
 
 __all__ = ["BEGIN", "END", "PRIMARY", "extend_line", "machines_line", "run_minutes", "seed_text", "status",

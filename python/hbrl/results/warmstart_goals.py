@@ -26,9 +26,9 @@ import math
 from pathlib import Path
 from typing import Any
 
-from hbrl.io import atomic_write
 from hbrl.results.metrics import SWITCH_EPISODES, mean_ci, ratio_stats, switch_dip
 from hbrl.results.runs import Run
+from hbrl.storage.io import atomic_write
 
 __all__ = ["demo_dips", "runs_of", "summarise", "write_card"]
 

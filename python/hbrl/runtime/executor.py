@@ -43,8 +43,8 @@ from multiprocessing.connection import Connection, wait
 from pathlib import Path
 from typing import Any
 
-from hbrl.rundir import RunDir
 from hbrl.runtime import interrupts
+from hbrl.storage.rundir import RunDir
 
 __all__ = ["Claim", "claim_run", "relay_warnings", "run_local"]
 

@@ -38,7 +38,7 @@ from pathlib import Path
 from hbrl.config import Config
 from hbrl.errors import ConfigError
 from hbrl.methods import method_default
-from hbrl.rundir import RunDir
+from hbrl.storage.rundir import RunDir
 
 __all__ = ["COMMANDS", "ENV_VAR", "Estimate", "check_resources", "check_run_dirs", "check_sweep",
            "estimate", "format_bytes", "memory_limit"]

@@ -16,15 +16,15 @@ from pathlib import Path
 from typing import Any
 
 from hbrl.config import ConfigError
-from hbrl.io import (
+from hbrl.runtime.machine import machine_list
+from hbrl.storage.io import (
     OutputError,
     atomic_write,
     exported_config_name,
     exported_eval_name,
     exported_name,
 )
-from hbrl.rundir import RunDir
-from hbrl.runtime.machine import machine_list
+from hbrl.storage.rundir import RunDir
 from hbrl.sweeps.experiment import Experiment, RunSpec
 
 __all__ = ["EXPORTED_CHECKPOINTS", "MANIFEST", "export"]
@@ -100,8 +100,8 @@ def _resume_files(rd: RunDir, spec: RunSpec
     """What a resume of the unfinished run ``rd`` needs, as ``(files, episodes kept, machines)``
     (files as ``(source, name in the run folder)``); ``None`` when it has no complete checkpoint
     (a run stopped in Phase 1 or before its first checkpoint: nothing worth carrying)."""
-    from hbrl.checkpoint import REPLAY_SUFFIX, episodes_covered, newest_complete
     from hbrl.methods import get_method
+    from hbrl.storage.checkpoint import REPLAY_SUFFIX, episodes_covered, newest_complete
 
     if not (rd.config_path.is_file() and rd.metrics_path.is_file()):
         return None

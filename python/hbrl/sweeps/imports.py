@@ -17,7 +17,8 @@ from typing import Any
 import numpy as np
 
 from hbrl.config import Config, ConfigError
-from hbrl.io import (
+from hbrl.runtime.machine import machine_list
+from hbrl.storage.io import (
     OutputError,
     atomic_write,
     exported_config_name,
@@ -25,8 +26,7 @@ from hbrl.io import (
     read_eval,
     read_metrics,
 )
-from hbrl.rundir import RunDir
-from hbrl.runtime.machine import machine_list
+from hbrl.storage.rundir import RunDir
 from hbrl.sweeps.experiment import Experiment, RunSpec
 from hbrl.sweeps.export import MANIFEST, _check_carried, _check_runs, _read_body
 from hbrl.sweeps.run import _spec_record
@@ -35,7 +35,7 @@ __all__ = ["check_resume", "import_checkpoints", "import_exported", "imported_co
 
 
 def imported_config(spec: RunSpec) -> Config:
-    """The config an imported run is given: the one its training wrote (`hbrl.training` without
+    """The config an imported run is given: the one its training wrote (`hbrl.training.run` without
     a warm-start file): the method's values of the ``"auto"`` fields and, for scenario seed -1,
     the run's seed. So the report groups imported and trained runs of one method together."""
     cfg = spec.config.resolved()
@@ -169,8 +169,8 @@ def import_checkpoints(exp: Experiment, out: Path, src: Path) -> int:
 
 def _kept_here(rd: RunDir, spec: RunSpec) -> int | None:
     """The episodes the newest complete checkpoint of an unfinished run here keeps."""
-    from hbrl.checkpoint import episodes_covered
     from hbrl.methods import get_method
+    from hbrl.storage.checkpoint import episodes_covered
 
     done = episodes_covered(rd.checkpoints_dir)
     if done is None:
@@ -184,11 +184,11 @@ def _checked_resume_files(folder: Path, spec: RunSpec, entry: dict[str, Any]
     """The files of an exported unfinished run (`_resume_files`), read and checked: its config
     is the run's, its metrics cover the checkpoint, its buffer fits, its checkpoint is complete
     and resumes into the run's model. ``{name in the run folder: bytes}``; `OutputError` or a
-    `hbrl.filecheck.FileCheckError` naming the file otherwise."""
-    from hbrl import buffer as buffer_io
-    from hbrl.checkpoint import REPLAY_SUFFIX, checkpoint_files
-    from hbrl.filecheck import FileCheckError
+    `hbrl.storage.filecheck.FileCheckError` naming the file otherwise."""
     from hbrl.methods import get_method
+    from hbrl.storage import buffer as buffer_io
+    from hbrl.storage.checkpoint import REPLAY_SUFFIX, checkpoint_files
+    from hbrl.storage.filecheck import FileCheckError
 
     def read(rel: str) -> bytes:
         try:
@@ -273,11 +273,11 @@ def _generator_state_ok(state: Any) -> None:
 def check_resume(config: Config, pt: Path, buf: Any, seed: int) -> int:
     """Resume the checkpoint ``pt`` into a model and env built from the run's ``config`` (and its
     Phase-1 buffer ``buf``), as training would, without training: every check of
-    `hbrl.checkpoint.restore_checkpoint` runs. Returns the SAC episodes it holds;
-    `hbrl.filecheck.FileCheckError` naming the file otherwise."""
-    from hbrl import training
-    from hbrl.checkpoint import load_checkpoint, restore_checkpoint
+    `hbrl.storage.checkpoint.restore_checkpoint` runs. Returns the SAC episodes it holds;
+    `hbrl.storage.filecheck.FileCheckError` naming the file otherwise."""
     from hbrl.methods import get_method
+    from hbrl.storage.checkpoint import load_checkpoint, restore_checkpoint
+    from hbrl.training import run as training
 
     checkpoint = load_checkpoint(pt)
     m = get_method(config.train.method)

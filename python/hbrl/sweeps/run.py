@@ -30,8 +30,8 @@ from typing import Any
 import numpy as np
 
 from hbrl.config import ConfigError
-from hbrl.io import atomic_write
-from hbrl.rundir import RunDir
+from hbrl.storage.io import atomic_write
+from hbrl.storage.rundir import RunDir
 from hbrl.sweeps.experiment import Experiment, RunSpec
 
 __all__ = ["DEADLINE_QUANTILE", "execute_run", "pack_run", "parse_deadline", "run_estimates",
@@ -56,9 +56,9 @@ def execute_run(spec: RunSpec, run_dir: str, rust_threads: int = 1, pack: bool =
     "status", "error", "files", "warnings"}``."""
     import warnings
 
-    from hbrl import training
     from hbrl.runtime import interrupts
     from hbrl.runtime.threads import set_rust_threads, set_torch_threads
+    from hbrl.training import run as training
 
     set_rust_threads(rust_threads)
     set_torch_threads(rust_threads)

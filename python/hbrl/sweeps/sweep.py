@@ -45,13 +45,13 @@ from pathlib import Path
 from typing import Any
 
 from hbrl.config import ConfigError
-from hbrl.io import atomic_write
 from hbrl.results.comparison import Baseline, aggregate_rows, paired_rows
 from hbrl.results.metric_registry import check_metric
 from hbrl.results.metrics import ALIGNMENTS, fmt_stat
 from hbrl.results.runs import Run, load_run
 from hbrl.results.tables import paired_table, summary_table
-from hbrl.rundir import RunDir
+from hbrl.storage.io import atomic_write
+from hbrl.storage.rundir import RunDir
 from hbrl.sweeps.experiment import Experiment, RunSpec, check_baseline, load_experiment, parse_override
 from hbrl.sweeps.export import EXPORTED_CHECKPOINTS, MANIFEST, export
 from hbrl.sweeps.imports import check_resume, import_checkpoints, import_exported, imported_config

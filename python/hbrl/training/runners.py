@@ -1,8 +1,8 @@
-"""The SAC runner of Phase 2's methods, once `hbrl.training.train` has resolved the run:
+"""The SAC runner of Phase 2's methods, once `hbrl.training.run.train` has resolved the run:
 Algorithm 2 (`_run_sac`: the model and its training env built once, the warm-up, SB3's learning
 loop, a metrics row, the schedules, the evaluation and the checkpoints after each episode),
 handed the resolved config and the method's record; the run's evaluation during training
-(`_Evaluations`), which the planner-only runner in `hbrl.training` shares. `hbrl.training`
+(`_Evaluations`), which the planner-only runner in `hbrl.training.run` shares. `hbrl.training.run`
 starts, resumes and finishes a run around it and re-exports `TrainResult` and `planner_loop`.
 """
 
@@ -19,31 +19,31 @@ from typing import Any
 import numpy as np
 from stable_baselines3.common.vec_env import DummyVecEnv
 
-from hbrl.bc import bc_pretrain
-from hbrl.buffer import WarmStartBuffer
-from hbrl.callbacks import EpisodeMetrics, Watchdog
-from hbrl.checkpoint import (
+from hbrl.config import Config
+from hbrl.envs.env import MultiUAVEnv
+from hbrl.errors import TrainInterrupted
+from hbrl.methods import Method
+from hbrl.planners import make_planner
+from hbrl.resolve import Resolved
+from hbrl.resolve import planner as resolved_planner
+from hbrl.storage.buffer import WarmStartBuffer
+from hbrl.storage.checkpoint import (
     check_progress,
     latest_checkpoint,
     restore_checkpoint,
     save_checkpoint,
     save_model,
 )
-from hbrl.config import Config
-from hbrl.env import MultiUAVEnv
-from hbrl.errors import TrainInterrupted
-from hbrl.io import METRIC_COLUMNS
-from hbrl.methods import Method
-from hbrl.planner_loop import PlannerInLoop
-from hbrl.planners import make_planner
-from hbrl.replay import seed_replay_buffer
-from hbrl.resolve import Resolved
-from hbrl.resolve import planner as resolved_planner
-from hbrl.rundir import RunDir
-from hbrl.sac import HbrlSAC, make_model, stage
-from hbrl.schedules import demo_ratio_schedule, roll_in_schedule
-from hbrl.train_eval import Evaluator, eval_points
-from hbrl.wrappers import TrainEnv
+from hbrl.storage.io import METRIC_COLUMNS
+from hbrl.storage.rundir import RunDir
+from hbrl.training.bc import bc_pretrain
+from hbrl.training.callbacks import EpisodeMetrics, Watchdog
+from hbrl.training.planner_loop import PlannerInLoop
+from hbrl.training.replay import seed_replay_buffer
+from hbrl.training.sac import HbrlSAC, make_model, stage
+from hbrl.training.schedules import demo_ratio_schedule, roll_in_schedule
+from hbrl.training.train_eval import Evaluator, eval_points
+from hbrl.training.wrappers import TrainEnv
 
 OnEpisode = Callable[[dict[str, Any]], None] | None
 
@@ -77,7 +77,7 @@ def _complete(row: dict[str, Any]) -> dict[str, Any]:
 
 
 def planner_loop(config: Config, m: Method, seed: int) -> PlannerInLoop:
-    """The run's planner in the loop, built once (`hbrl.planner_loop`): hbrl_plus's
+    """The run's planner in the loop, built once (`hbrl.training.planner_loop`): hbrl_plus's
     ``train.planner_in_loop`` with its planner (`hbrl.resolve.planner`), roll-in schedule,
     critic-first warm-up and Q-filtered BC's proposals; off for every other method."""
     t = config.train
@@ -131,7 +131,7 @@ def _warm_up(model: HbrlSAC, buf: WarmStartBuffer | None, config: Config, m: Met
 
 def _schedules(model: HbrlSAC, config: Config, m: Method, done: int) -> None:
     """What the SAC episodes done set for the next one: hbrl_plus's demo share (RLPD,
-    `hbrl.schedules.demo_ratio_schedule`) and whether its actor is still frozen (the
+    `hbrl.training.schedules.demo_ratio_schedule`) and whether its actor is still frozen (the
     critic-first warm-up)."""
     if m.plus:
         model.replay_buffer.demo_ratio = demo_ratio_schedule(config.train)(done)  # type: ignore[union-attr]  # the model's replay buffer is the ThinnedReplayBuffer class it was built with
@@ -195,7 +195,7 @@ def _run_sac(rd: RunDir, config: Config, m: Method, info: dict[str, Any],
 
 
 class _Evaluations:
-    """The run's evaluation during training (`hbrl.train_eval`): which episodes evaluate, what
+    """The run's evaluation during training (`hbrl.training.train_eval`): which episodes evaluate, what
     flies at each (the planner through Phase 1, the actor and with a planner in the loop the actor
     with its planner after), the rows so far in ``eval.csv``. Its time is not the episodes'."""
 

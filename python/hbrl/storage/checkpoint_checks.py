@@ -4,7 +4,7 @@ state and replay array fits the run being resumed (shapes, dtypes, finite values
 [-1, 1], rewards within the config's bound, observations within the observation space). Each
 failure is a `hbrl.errors.FileCheckError` naming the file and what is wrong.
 
-`hbrl.checkpoint` reads, writes and restores checkpoints through these.
+`hbrl.storage.checkpoint` reads, writes and restores checkpoints through these.
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ from numpy.typing import NDArray
 from stable_baselines3 import SAC
 
 from hbrl.errors import FileCheckError
-from hbrl.filecheck import check_zip
+from hbrl.storage.filecheck import check_zip
 
 __all__ = ["MAX_PARAMETER", "REPLAY_SUFFIX"]
 

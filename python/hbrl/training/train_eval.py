@@ -12,7 +12,7 @@ What is flown (the ``policy`` column, SPEC section 9):
 
 * ``actor``: the actor's deterministic action ``tanh(mean)``;
 * ``actor+planner``: the same action and the planner's proposal, the one the learner's own
-  selection rule prefers (`hbrl.sac.HbrlSAC.select`) executed: what a run with the planner in
+  selection rule prefers (`hbrl.training.sac.HbrlSAC.select`) executed: what a run with the planner in
   the loop deploys;
 * ``planner``: the planner alone, for planner-only runs and for the Phase-1 episodes of a warm
   start (the planner is what flies then). A planner is a fixed function of the belief, so its
@@ -39,17 +39,17 @@ import torch as th
 from numpy.typing import NDArray
 
 from hbrl.config import Config
-from hbrl.env import MultiUAVEnv
-from hbrl.explore import run_episode
-from hbrl.io import EVAL_COLUMNS, EVAL_POLICIES
+from hbrl.envs.env import MultiUAVEnv
 from hbrl.planners import Planner, make_planner
+from hbrl.storage.io import EVAL_COLUMNS, EVAL_POLICIES
+from hbrl.training.explore import run_episode
 
 __all__ = ["EVAL_COLUMNS", "EVAL_POLICIES", "EVAL_STREAM", "Evaluator", "eval_points", "eval_seed",
            "final_eval_return"]
 
 #: The stream tag of evaluation episodes (`eval_seed`): distinct from every training stream.
 EVAL_STREAM = 0xE7A1
-SATURATED, TANH_EPS = 0.99, 1e-6  #: as `hbrl.sac`'s diagnostics
+SATURATED, TANH_EPS = 0.99, 1e-6  #: as `hbrl.training.sac`'s diagnostics
 
 
 def eval_seed(scenario_seed: int, scenario: int) -> int:

@@ -1,4 +1,4 @@
-"""Gymnasium wrappers of `hbrl.env.MultiUAVEnv`, each doing one job, and `TrainEnv`, their stack
+"""Gymnasium wrappers of `hbrl.envs.env.MultiUAVEnv`, each doing one job, and `TrainEnv`, their stack
 as Phase 2's SAC sees it.
 
 * `EpisodeStatistics`: sums the unscaled reward terms of an episode into its metrics row
@@ -27,8 +27,8 @@ import gymnasium as gym
 import numpy as np
 from numpy.typing import NDArray
 
-from hbrl.env import INFO_TERMS, MultiUAVEnv
-from hbrl.planner_loop import PlannerInLoop
+from hbrl.envs.env import INFO_TERMS, MultiUAVEnv
+from hbrl.training.planner_loop import PlannerInLoop
 
 __all__ = ["BeliefTransfer", "EpisodeStatistics", "PlannerProposals", "ResumableReset",
            "RewardScale", "TrainEnv"]
@@ -126,7 +126,7 @@ class BeliefTransfer(gym.Wrapper):
 
 
 class PlannerProposals(gym.Wrapper):
-    """The planner in the loop (`hbrl.planner_loop.PlannerInLoop`): ``proposal`` is the planner's
+    """The planner in the loop (`hbrl.training.planner_loop.PlannerInLoop`): ``proposal`` is the planner's
     action (2N,) for the current state, at every step (``"q_select"``, and then also
     ``info["planner_action"]``, its proposal at the next state, zeros after a terminal step) or
     for the first h steps of an episode (``"roll_in"``, h = the loop's horizon after the SAC

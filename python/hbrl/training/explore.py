@@ -15,13 +15,13 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from hbrl.buffer import WarmStartBuffer
 from hbrl.config import Config
-from hbrl.env import MultiUAVEnv
-from hbrl.observation import flat_width, flatten_observation
+from hbrl.envs.env import MultiUAVEnv
+from hbrl.envs.observation import flat_width, flatten_observation
 from hbrl.planners import Planner, make_planner
 from hbrl.resolve import Resolved, resolve
-from hbrl.wrappers import EpisodeStatistics
+from hbrl.storage.buffer import WarmStartBuffer
+from hbrl.training.wrappers import EpisodeStatistics
 
 __all__ = ["EpisodeResult", "ExploreResult", "explore", "run_episode"]
 
@@ -57,7 +57,7 @@ def run_episode(
 ) -> EpisodeResult:
     """Reset ``env`` and run one episode with ``policy(env, obs) -> action``.
 
-    Returns the metrics row of `hbrl.wrappers.EpisodeStatistics` (``reward``, the return;
+    Returns the metrics row of `hbrl.training.wrappers.EpisodeStatistics` (``reward``, the return;
     ``reward_mean``, per step; the summed reward terms; ``mean_var``, the mean over steps of the
     mean variance over G; ``belief_corr`` and ``coverage`` at the episode's end) with ``episode``,
     ``phase`` and ``wall_s``. ``on_step(reward)`` is called after each step.
@@ -68,7 +68,7 @@ def run_episode(
     if on_reset is not None:
         on_reset(env)
     T, N = env.cfg.T, env.cfg.N
-    width = flat_width(env.cfg)  # a "map" Dict is recorded flat (hbrl.observation)
+    width = flat_width(env.cfg)  # a "map" Dict is recorded flat (hbrl.envs.observation)
     n = T if record else 0  # nothing is recorded without ``record``: zero-row arrays
     rec_obs = np.zeros((n, width), np.float32)
     rec_act = np.zeros((n, 2 * N), np.float32)

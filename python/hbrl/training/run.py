@@ -1,16 +1,16 @@
 """Phase 2 (paper Algorithm 2): warm-started SAC training, its ablations and baselines.
 
 This module starts, resumes and finishes a run (`train`, with Phase 1 inline) and holds
-`load_policy`; the planner-only ``lgcp`` runner is here, the SAC runner of the other methods
-in `hbrl.runners`. Its neighbours, as SB3 keeps ``sac.py`` apart from
-``buffers.py``, ``policies.py``, ``callbacks.py`` and ``save_util.py``: `hbrl.sac` (the SAC
-subclass `HbrlSAC` and its update rules), `hbrl.policies` (critics, feature extractors),
-`hbrl.wrappers` (the training env `TrainEnv`, wrappers of one job each), `hbrl.replay` (replay
-seeding, p_loss, the demo buffer), `hbrl.bc` (behaviour cloning), `hbrl.planner_loop` (the planner
-in the loop, built once per run), `hbrl.schedules`, `hbrl.train_eval` (evaluation during training),
-`hbrl.checkpoint`, `hbrl.callbacks` (metrics, watchdog); the methods are the records of
-`hbrl.methods`, and every run file is named by `hbrl.rundir.RunDir`. Stable-Baselines3's SAC does
-the learning; this code only feeds it. See docs/training.md for the choices made here.
+`load_policy`; the planner-only ``lgcp`` runner is here, the SAC runner of the other methods in
+`hbrl.training.runners`. Its neighbours in `hbrl.training`, as SB3 keeps ``sac.py`` apart from
+``buffers.py``, ``policies.py``, ``callbacks.py`` and ``save_util.py``: `sac` (the SAC subclass
+`HbrlSAC` and its update rules), `policies` (critics, feature extractors), `wrappers` (the
+training env `TrainEnv`, wrappers of one job each), `replay` (replay seeding, p_loss, the demo
+buffer), `bc` (behaviour cloning), `planner_loop` (the planner in the loop, built once per run),
+`schedules`, `train_eval` (evaluation during training) and `callbacks` (metrics, watchdog);
+checkpoints are `hbrl.storage.checkpoint`, the methods the records of `hbrl.methods`, and every
+run file is named by `hbrl.storage.rundir.RunDir`. Stable-Baselines3's SAC does the learning;
+this code only feeds it. See docs/training.md for the choices made here.
 """
 
 from __future__ import annotations
@@ -24,27 +24,29 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from hbrl import buffer as buffer_io
-from hbrl.bc import actor_nll, bc_pretrain
-from hbrl.buffer import WarmStartBuffer
-from hbrl.checkpoint import (
+from hbrl.config import Config
+from hbrl.envs.env import MultiUAVEnv
+from hbrl.errors import ConfigError, OutputError, TrainDiverged, TrainInterrupted
+from hbrl.methods import Method, resolve_method
+from hbrl.planners import make_planner
+from hbrl.resolve import Resolved, resolve
+from hbrl.runtime.machine import machine_info, machine_list
+from hbrl.runtime.threads import set_torch_threads, torch_threads_for
+from hbrl.storage import buffer as buffer_io
+from hbrl.storage.buffer import WarmStartBuffer
+from hbrl.storage.checkpoint import (
     check_progress,
     kept_message,
     load_model_blob,
     load_planner_checkpoint,
 )
-from hbrl.config import Config
-from hbrl.env import MultiUAVEnv
-from hbrl.errors import ConfigError, OutputError, TrainDiverged, TrainInterrupted
-from hbrl.explore import explore, planner_policy, run_episode
-from hbrl.io import atomic_write, read_metrics, write_metrics
-from hbrl.methods import Method, resolve_method
-from hbrl.planners import make_planner
-from hbrl.policies import policy_class, policy_spec
-from hbrl.replay import ThinnedReplayBuffer, seed_replay_buffer
-from hbrl.resolve import Resolved, resolve
-from hbrl.rundir import RunDir, sidecar
-from hbrl.runners import (
+from hbrl.storage.io import atomic_write, read_metrics, write_metrics
+from hbrl.storage.rundir import RunDir, sidecar
+from hbrl.training.bc import actor_nll, bc_pretrain
+from hbrl.training.explore import explore, planner_policy, run_episode
+from hbrl.training.policies import policy_class, policy_spec
+from hbrl.training.replay import ThinnedReplayBuffer, seed_replay_buffer
+from hbrl.training.runners import (
     OnEpisode,
     TrainResult,
     _build,  # noqa: F401 - for callers that build a run's model and env as a run does
@@ -54,10 +56,8 @@ from hbrl.runners import (
     _warm_up,  # noqa: F401 - as _build
     planner_loop,
 )
-from hbrl.runtime.machine import machine_info, machine_list
-from hbrl.runtime.threads import set_torch_threads, torch_threads_for
-from hbrl.sac import HbrlSAC, make_model
-from hbrl.wrappers import TrainEnv
+from hbrl.training.sac import HbrlSAC, make_model
+from hbrl.training.wrappers import TrainEnv
 
 __all__ = [
     "HbrlSAC", "ThinnedReplayBuffer", "TrainDiverged", "TrainEnv", "TrainInterrupted",
@@ -131,7 +131,7 @@ def train(
     config is the one route. ``resume=True`` continues ``out`` from its newest complete checkpoint
     with the run's own ``config.toml`` (``config`` is then ignored). ``on_episode(row)`` is called
     after each episode that runs. With ``train.eval_every`` the deterministic policy is evaluated
-    as training goes (`hbrl.train_eval`, ``eval.csv``). Ctrl-C writes a checkpoint and raises
+    as training goes (`hbrl.training.train_eval`, ``eval.csv``). Ctrl-C writes a checkpoint and raises
     `TrainInterrupted`; a non-finite loss, parameter or belief raises `TrainDiverged` and keeps
     the last good checkpoint.
     """

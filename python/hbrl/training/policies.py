@@ -21,8 +21,8 @@ from stable_baselines3.common.torch_layers import CombinedExtractor, create_mlp
 from stable_baselines3.sac.policies import SACPolicy
 
 from hbrl.config import TrainConfig
+from hbrl.envs.observation import CNN_MIN
 from hbrl.methods import method_default
-from hbrl.observation import CNN_MIN
 
 __all__ = ["LayerNormCritic", "LayerNormMultiInputPolicy", "LayerNormSACPolicy", "ent_coef",
            "map_extractor", "policy_class", "policy_spec", "target_entropy"]
@@ -105,7 +105,7 @@ def policy_spec(train: TrainConfig, observation_space: spaces.Space) -> tuple[An
 
 def map_extractor(train: TrainConfig, observation_space: spaces.Space) -> str:
     """``"cnn"`` or ``"flatten"``: how the policy reads the ``"maps"`` of a Dict observation,
-    ``train.map_extractor`` with ``"auto"`` resolved by the maps' size (`hbrl.observation.CNN_MIN`).
+    ``train.map_extractor`` with ``"auto"`` resolved by the maps' size (`hbrl.envs.observation.CNN_MIN`).
 
     With ``"cnn"`` one NatureCNN per network (actor, critic, target) feeds all ``n_critics`` Q heads;
     ``"flatten"`` gives each Q head a first layer as wide as the map (3 H W inputs)."""

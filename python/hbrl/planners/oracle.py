@@ -26,13 +26,12 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy import fft
 
-from hbrl.explore import planner_policy, run_episode
-from hbrl.grid import footprint_cells
-from hbrl.planners import Planner, RandomPlanner
+from hbrl.model.grid import footprint_cells
+from hbrl.planners.catalog import Planner, RandomPlanner
 
 if TYPE_CHECKING:
     from hbrl.config import Config, EnvConfig
-    from hbrl.env import MultiUAVEnv
+    from hbrl.envs.env import MultiUAVEnv
 
 __all__ = ["OraclePlanner", "planner_returns", "reference_rewards"]
 
@@ -96,7 +95,7 @@ class OraclePlanner(Planner):
     to the target at full speed (the larger axis moves ``d_max``, or exactly reaches the target).
 
     Reads of the env: ``cfg``, ``grid`` (mask, subregions, region masks), ``positions``, ``t`` and
-    ``rho_bar`` (the `hbrl.demand.Demand` field at the current step); never ``belief``.
+    ``rho_bar`` (the `hbrl.model.demand.Demand` field at the current step); never ``belief``.
     Deterministic: no random numbers, ties to the first cell in C order.
     """
 
@@ -294,10 +293,11 @@ def planner_returns(config: Config | EnvConfig, seed: int, planner: Planner,
     The scenario is ``env.scenario_seed``, or ``seed`` when that is -1 (as training resolves it);
     the env is seeded once, its first reset with ``seed`` and the later ones continuing its RNG,
     and the planner's ``reset`` runs after every env reset: the episode loop of Phase 1
-    (`hbrl.explore.explore`) and of the planner-only baseline, so a planner-only run with this
-    planner and seed has these returns as its first ``episodes`` episodes.
+    (`hbrl.training.explore.explore`) and of the planner-only baseline, so a planner-only run with
+    this planner and seed has these returns as its first ``episodes`` episodes.
     """
-    from hbrl.env import MultiUAVEnv
+    from hbrl.envs.env import MultiUAVEnv
+    from hbrl.training.explore import planner_policy, run_episode  # Phase 1's loop, above this layer
 
     if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
         raise ValueError(f"episodes: must be an integer >= 1, got {episodes!r}")

@@ -36,13 +36,13 @@ METRIC_COLUMNS = (
     "planner_share", "entropy", "entropy_tanh", "saturation", "q_gap",
 )
 #: Columns that older metrics files lack: read as NaN when absent or empty. The last four are
-#: the plus learner's diagnostics per episode (`hbrl.sac.HbrlSAC.episode_losses`; NaN for the
+#: the plus learner's diagnostics per episode (`hbrl.training.sac.HbrlSAC.episode_losses`; NaN for the
 #: paper's methods): SAC's entropy estimate at the sampled states and its tanh-Jacobian part, the
 #: share of saturated action components, and the planner's minus the actor's value at the
 #: Q-selection steps.
 OPTIONAL_COLUMNS = frozenset({"ent_coef", "actor_loss", "critic_loss", "planner_share",
                               "entropy", "entropy_tanh", "saturation", "q_gap"})
-#: Columns of ``eval.csv``, the evaluation during training (`hbrl.train_eval`; SPEC section 9:
+#: Columns of ``eval.csv``, the evaluation during training (`hbrl.training.train_eval`; SPEC section 9:
 #: ``episode`` the episodes completed, Phase 1 counted, when the evaluation ran; ``policy``
 #: ``actor``, ``actor+planner`` or ``planner``; ``scenario`` 0 to eval_episodes - 1; ``reward``
 #: the episode's return), then the episode's terms and the learner's diagnostics.

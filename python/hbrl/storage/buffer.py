@@ -21,12 +21,12 @@ hbrl_version   ()           str
 ============== ============ ==========================================================
 
 The observation the transitions hold is ``env.observation`` of ``config_json`` (``"state"`` for
-files written before the field existed): its width ``S`` is `hbrl.observation.flat_width`
+files written before the field existed): its width ``S`` is `hbrl.envs.observation.flat_width`
 (``"patch"``: the state and the agents' belief windows; ``"map"``: the pooled maps flattened in C
 order, then the state). Phase 1 records the observation of the config it runs with, which is the
 one training will use.
 
-`load` reads the archive through `hbrl.filecheck.read_npz` (the zip directory and every array's
+`load` reads the archive through `hbrl.storage.filecheck.read_npz` (the zip directory and every array's
 header checked against the stored sizes before anything is allocated), then checks keys, shapes,
 dtypes, finiteness and compatibility with a config (the observation mode and its width
 included), and raises `BufferFileError` naming the file and what is wrong.
@@ -44,11 +44,11 @@ import numpy as np
 from numpy.typing import NDArray
 
 from hbrl.config import Config
+from hbrl.envs.observation import flat_width
 from hbrl.errors import BufferFileError, ConfigError, FileCheckError
-from hbrl.filecheck import read_npz
-from hbrl.io import atomic_write
-from hbrl.observation import flat_width
 from hbrl.resolve import check
+from hbrl.storage.filecheck import read_npz
+from hbrl.storage.io import atomic_write
 
 __all__ = ["KEYS", "SCHEMA_VERSION", "BufferFileError", "WarmStartBuffer", "load", "save"]
 

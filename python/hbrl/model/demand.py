@@ -23,8 +23,8 @@ from numpy.typing import NDArray
 
 from hbrl.config import EnvConfig
 from hbrl.errors import ConfigError
-from hbrl.filecheck import read_npy
-from hbrl.grid import Grid
+from hbrl.model.grid import Grid
+from hbrl.storage.filecheck import read_npy
 
 __all__ = ["Demand", "GaussianHotspots", "RasterDemand", "load_raster", "make_demand",
            "points_demand"]

@@ -1,7 +1,7 @@
 """Frames of one environment state: ground truth, belief mean, variance, agents and subregions.
 
 Used by ``MultiUAVEnv.render`` (``render_mode="rgb_array"``), the report's figures and animations.
-Anything with the attributes of `Drawable` can be drawn: a live `hbrl.env.MultiUAVEnv`, or a
+Anything with the attributes of `Drawable` can be drawn: a live `hbrl.envs.env.MultiUAVEnv`, or a
 `Snapshot` of one taken at the end of an episode.
 """
 

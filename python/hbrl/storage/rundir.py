@@ -6,8 +6,8 @@ A run folder is the contract between training, the report, the sweep and the CLI
 | --- | --- | --- |
 | ``config.toml`` | training | the resolved config of the run |
 | ``run.json`` | training | method, seed, K, K_w, warm-start path, ``status``, hbrl version |
-| ``metrics.csv`` | training | one row per episode (`hbrl.io.METRIC_COLUMNS`) |
-| ``eval.csv`` | training | the evaluation during training (`hbrl.io.EVAL_COLUMNS`) |
+| ``metrics.csv`` | training | one row per episode (`hbrl.storage.io.METRIC_COLUMNS`) |
+| ``eval.csv`` | training | the evaluation during training (`hbrl.storage.io.EVAL_COLUMNS`) |
 | ``model.pt`` | training | the trained SAC weights (plain tensors) |
 | ``buffer.npz`` / ``buffer.metrics.csv`` | training | Phase 1 run inline (no ``--warm-start``) |
 | ``checkpoints/`` | training | ``step*.pt`` and their replay ``.npz`` files |
@@ -27,7 +27,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 from hbrl.errors import FileCheckError
-from hbrl.io import atomic_write, read_eval, read_metrics, write_eval, write_metrics
+from hbrl.storage.io import atomic_write, read_eval, read_metrics, write_eval, write_metrics
 
 __all__ = ["RunDir", "RunStatus", "sidecar"]
 
@@ -45,7 +45,7 @@ def sidecar(buffer_path: Path, suffix: str) -> Path:
 
 class RunDir:
     """A run folder on disk. Paths are properties; reading and writing go through methods, every
-    write atomic (`hbrl.io.atomic_write`)."""
+    write atomic (`hbrl.storage.io.atomic_write`)."""
 
     CONFIG = "config.toml"
     INFO = "run.json"

@@ -1,12 +1,12 @@
 """Phase-1 planners: PathMI (the paper's), its service-aware variant and the Appendix A baselines
-UCB, lawnmower and random (the oracle lives in `hbrl.oracle` and registers lazily).
+UCB, lawnmower and random (the oracle lives in `hbrl.planners.oracle` and registers lazily).
 
 Every planner has one interface, ``reset(env)`` at the start of an episode and ``act(env)`` ->
-joint action ``(2N,)`` float32 in ``[-1, 1]``, reading the unwrapped `hbrl.env.MultiUAVEnv`
+joint action ``(2N,)`` float32 in ``[-1, 1]``, reading the unwrapped `hbrl.envs.env.MultiUAVEnv`
 (positions, subregions, belief). A new planner is one class plus an entry in `PLANNERS` (or
 `LAZY_PLANNERS` for a class of another module); `make_planner` builds every one through it.
 
-PathMI's scoring is `hbrl.pathmi` (`pathmi_scores` is the SPEC section 6 function, importable from
+PathMI's scoring is `hbrl.planners.pathmi` (`pathmi_scores` is the SPEC section 6 function, importable from
 here too); its NumPy references are in `hbrl.reference.pathmi`.
 """
 
@@ -21,8 +21,8 @@ from typing import TYPE_CHECKING, Any, ClassVar
 import numpy as np
 from numpy.typing import NDArray
 
-from hbrl.grid import footprint_cells
-from hbrl.pathmi import (
+from hbrl.model.grid import footprint_cells
+from hbrl.planners.pathmi import (
     DIRECTIONS,
     HOVER,
     PathMIParams,
@@ -36,7 +36,7 @@ from hbrl.pathmi import (
 
 if TYPE_CHECKING:
     from hbrl.config import ExploreConfig
-    from hbrl.env import MultiUAVEnv
+    from hbrl.envs.env import MultiUAVEnv
 
 __all__ = [
     "DIRECTIONS",
@@ -298,7 +298,7 @@ PLANNERS: dict[str, type[Planner]] = {
 #: Planners of other modules, registered on first use (``name: "module:Class"``), so that
 #: importing this module does not import theirs (and a module that is absent is simply not
 #: offered).
-LAZY_PLANNERS: dict[str, str] = {"oracle": "hbrl.oracle:OraclePlanner"}
+LAZY_PLANNERS: dict[str, str] = {"oracle": "hbrl.planners.oracle:OraclePlanner"}
 
 
 def planner_names() -> tuple[str, ...]:

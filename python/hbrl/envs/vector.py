@@ -31,7 +31,7 @@ from gymnasium.vector.utils import batch_space, concatenate, create_empty_array
 from numpy.typing import NDArray
 
 from hbrl.config import EnvConfig
-from hbrl.env import MultiUAVEnv
+from hbrl.envs.env import MultiUAVEnv
 
 __all__ = ["MultiUAVVectorEnv"]
 

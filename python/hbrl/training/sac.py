@@ -27,15 +27,15 @@ from stable_baselines3 import SAC
 from stable_baselines3.common.utils import polyak_update
 from stable_baselines3.common.vec_env import DummyVecEnv
 
-from hbrl.callbacks import Watchdog
 from hbrl.config import Config, TrainConfig
 from hbrl.methods import Method, get_method
-from hbrl.planner_loop import PlannerInLoop, choose
-from hbrl.policies import ent_coef, policy_spec, target_entropy
-from hbrl.replay import replay_buffer_class
 from hbrl.resolve import Resolved, resolve
-from hbrl.schedules import Schedule, actor_lr_schedule
-from hbrl.wrappers import TrainEnv
+from hbrl.training.callbacks import Watchdog
+from hbrl.training.planner_loop import PlannerInLoop, choose
+from hbrl.training.policies import ent_coef, policy_spec, target_entropy
+from hbrl.training.replay import replay_buffer_class
+from hbrl.training.schedules import Schedule, actor_lr_schedule
+from hbrl.training.wrappers import TrainEnv
 
 __all__ = ["HbrlSAC", "PlusOptions", "Selection", "aggregate", "learning_start", "make_model",
            "skip_critic_weight_grads", "stage"]
@@ -157,7 +157,7 @@ class HbrlSAC(SAC):
                deterministic: bool) -> Selection:
         """IBRL's acting rule: of the actor's proposal (1, 2N) and the planner's (2N,), both in
         [-1, 1], the one the critics prefer (``train.select_critics`` and ``select_rule``:
-        `hbrl.planner_loop.aggregate` and `choose`). ``deterministic`` (evaluation) is greedy."""
+        `hbrl.training.planner_loop.aggregate` and `choose`). ``deterministic`` (evaluation) is greedy."""
         o = self.opts
         critic = self.critic_target if o.select_critics == "target" else self.critic
         with th.no_grad():

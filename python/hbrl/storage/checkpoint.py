@@ -1,7 +1,7 @@
 """Checkpoints and the final model: torch weights-only files and ``.npz`` arrays, never pickles.
 
 A checkpoint ``stepNNNNNNNNN`` (N = env steps of the run) is two files in the run's checkpoint
-folder (`hbrl.rundir.RunDir.checkpoints_dir`): ``.replay.npz`` (the replay arrays, the demo buffer
+folder (`hbrl.storage.rundir.RunDir.checkpoints_dir`): ``.replay.npz`` (the replay arrays, the demo buffer
 of ``hbrl_plus`` included, and counters) written first, then ``.pt``, a ``torch.save`` dict of
 tensors and state_dicts (policy, optimizers, ``log_ent_coef``, torch's RNG) with a JSON string of
 counters and RNG states (NumPy's global generator, which SB3 samples with, the action space, the
@@ -9,9 +9,9 @@ env, the thinning generator, the planner's) and the npz's SHA-256. A checkpoint 
 ``.pt`` loads and the npz matches; the newest `KEEP_CHECKPOINTS` are kept. Loading uses
 ``torch.load(weights_only=True)`` and ``np.load(allow_pickle=False)`` only.
 
-Nothing read back is believed before it is checked (`hbrl.filecheck`): the ``.pt`` file's zip
+Nothing read back is believed before it is checked (`hbrl.storage.filecheck`): the ``.pt`` file's zip
 records pass their CRCs before ``torch.load`` reads them, the npz its hash and every array header
-before an array is allocated; `restore_checkpoint` then checks (`hbrl.checkpoint_checks`) that
+before an array is allocated; `restore_checkpoint` then checks (`hbrl.storage.checkpoint_checks`) that
 every tensor, optimizer state, RNG state and replay array fits the run being resumed (shapes,
 dtypes, finite values, actions in [-1, 1], rewards within the config's bound, observations within
 the observation space) before training touches it. A checkpoint that fails is a
@@ -38,7 +38,8 @@ import torch as th
 from numpy.typing import NDArray
 from stable_baselines3 import SAC
 
-from hbrl.checkpoint_checks import (
+from hbrl.errors import FileCheckError, OutputError
+from hbrl.storage.checkpoint_checks import (
     MAX_PARAMETER,
     REPLAY_SUFFIX,
     _bad,
@@ -49,9 +50,8 @@ from hbrl.checkpoint_checks import (
     _load_optimizer,
     _torch_file,
 )
-from hbrl.errors import FileCheckError, OutputError
-from hbrl.filecheck import inspect_npz, read_npz, sha256_file
-from hbrl.io import atomic_write
+from hbrl.storage.filecheck import inspect_npz, read_npz, sha256_file
+from hbrl.storage.io import atomic_write
 
 __all__ = [
     "CHECKPOINT_FORMAT", "KEEP_CHECKPOINTS", "MAX_PARAMETER", "MODEL_FORMAT", "REPLAY_SUFFIX",
@@ -87,7 +87,7 @@ def _planner_rng(env: Any) -> Any:
 def save_checkpoint(folder: Path, model: SAC, env: Any, counters: dict[str, Any],
                     *, boundary: bool) -> Path:
     """Write ``stepNNNNNNNNN.replay.npz`` then ``stepNNNNNNNNN.pt`` into ``folder``, each
-    atomically, and prune older checkpoints. ``env`` is the run's `hbrl.training.TrainEnv`;
+    atomically, and prune older checkpoints. ``env`` is the run's `hbrl.training.run.TrainEnv`;
     ``boundary`` says the next step starts a new episode (its env RNG state is then the one the
     next reset starts from, so a resume is bit-identical). A write that fails (`OutputError`, a
     full disk) removes this checkpoint's replay file again (unless a complete checkpoint of the
@@ -249,7 +249,7 @@ def episodes_covered(folder: Path) -> int | None:
 
 
 def restore_checkpoint(model: SAC, env: Any, checkpoint: Checkpoint, where: str) -> None:
-    """Put a checkpoint back into a freshly built model and `hbrl.training.TrainEnv`, after
+    """Put a checkpoint back into a freshly built model and `hbrl.training.run.TrainEnv`, after
     checking that every part of it fits them (`FileCheckError` naming the file otherwise)."""
     blob, state, arrays = checkpoint
     path = Path(where) / f"{state['replay_file'][:-len(REPLAY_SUFFIX)]}.pt"

@@ -1,6 +1,6 @@
 """The planner in the loop of Phase 2 (``hbrl_plus``), built once per run and handed to the env
-wrapper that asks it (`hbrl.wrappers.PlannerProposals`) and to the learner that uses its
-proposals (`hbrl.sac.HbrlSAC`), and the rules that choose between the actor's and the planner's
+wrapper that asks it (`hbrl.training.wrappers.PlannerProposals`) and to the learner that uses its
+proposals (`hbrl.training.sac.HbrlSAC`), and the rules that choose between the actor's and the planner's
 proposals (IBRL, Hu et al. 2023).
 
 ``train.planner_in_loop`` is one of:
@@ -10,7 +10,7 @@ proposals (IBRL, Hu et al. 2023).
   the critics rate higher (`choose`) is executed, and the critic's target bootstraps from the
   better of the actor's next action and the planner's next proposal;
 * ``"roll_in"`` (Jump-Start RL, Uchendu et al. 2023): the planner flies the first h steps of each
-  SAC episode, h shrinking over the episodes (`hbrl.schedules.roll_in_schedule`).
+  SAC episode, h shrinking over the episodes (`hbrl.training.schedules.roll_in_schedule`).
 
 With ``train.actor_freeze_episodes`` (the critic-first warm-up) the planner flies every step of
 the first SAC episodes, whatever the mode.

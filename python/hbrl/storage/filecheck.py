@@ -22,7 +22,7 @@ archives too, which ``torch.load`` reads without checking their CRCs: `check_zip
 directory and every record's CRC first, so a flipped byte in a weight is refused, not trained on.
 
 Every failure is a `FileCheckError` (a ``ValueError``): one line naming the file and the member
-(or, for the CSV files of `hbrl.io`, the line and column), which the command line reports with
+(or, for the CSV files of `hbrl.storage.io`, the line and column), which the command line reports with
 exit code 2.
 """
 

@@ -26,7 +26,7 @@ These are floats already on a unit scale, not uint8 images: SB3's ``MultiInputPo
 them into its MLP by default (any map size), and runs its ``NatureCNN`` on ``"maps"`` with
 ``normalize_images=False``, which needs ``H, W >= 36`` (the paper grid's 100 x 100 pools to
 50 x 50; the small preset's 20 x 20 is too small for it). ``train.map_extractor`` chooses
-(`hbrl.policies.map_extractor`): the CNN where it fits, by default.
+(`hbrl.training.policies.map_extractor`): the CNN where it fits, by default.
 """
 
 from __future__ import annotations
@@ -38,12 +38,12 @@ import numpy as np
 from gymnasium import spaces
 from numpy.typing import NDArray
 
-from hbrl.belief import U_BOUND
-from hbrl.grid import CNN_MIN, MAP_MAX, pool_factor, pooled_shape
+from hbrl.model.belief import U_BOUND
+from hbrl.model.grid import CNN_MIN, MAP_MAX, pool_factor, pooled_shape
 
 if TYPE_CHECKING:
     from hbrl.config import EnvConfig
-    from hbrl.env import MultiUAVEnv
+    from hbrl.envs.env import MultiUAVEnv
 
 __all__ = ["CNN_MIN", "MAP_MAX", "MODES", "PAD", "ObservationBuilder", "belief_channels", "flat_width",
            "flatten_observation", "map_shape", "pool_factor", "unflatten_observations"]

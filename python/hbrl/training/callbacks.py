@@ -1,6 +1,6 @@
 """SB3 callbacks of Phase 2: per-episode metrics and the divergence watchdog.
 
-`EpisodeMetrics` hands each finished episode's row (summed by `hbrl.wrappers.EpisodeStatistics`)
+`EpisodeMetrics` hands each finished episode's row (summed by `hbrl.training.wrappers.EpisodeStatistics`)
 over at a clean episode boundary. It also knows where the run is (episode, step), which the
 `Watchdog` reports when a loss, a parameter, an observation, a reward or the belief becomes
 non-finite: the run stops with `TrainDiverged` ("diverged at episode k, step t: ...") before any
@@ -61,7 +61,7 @@ class Watchdog:
 
 class EpisodeMetrics(BaseCallback):
     """Hands each episode's metrics row (``info["episode_stats"]`` of its last step, from
-    `hbrl.wrappers.EpisodeStatistics`, the unscaled reward terms summed as Phase 1 sums them) to
+    `hbrl.training.wrappers.EpisodeStatistics`, the unscaled reward terms summed as Phase 1 sums them) to
     ``on_done`` at the next rollout start (or at training end), that is after SB3 stored its last
     transition and made its last update: a clean episode boundary. Every step is checked by
     ``watchdog``, whose position it keeps up to date."""

@@ -27,7 +27,7 @@ from numpy.typing import NDArray
 from stable_baselines3.common.buffers import DictReplayBuffer, ReplayBuffer
 from stable_baselines3.common.type_aliases import DictReplayBufferSamples, ReplayBufferSamples
 
-from hbrl.buffer import WarmStartBuffer
+from hbrl.storage.buffer import WarmStartBuffer
 
 __all__ = [
     "DemoStore", "PlannerReplaySamples", "ThinnedDictReplayBuffer", "ThinnedReplayBuffer",
@@ -332,7 +332,7 @@ def seed_replay_buffer(rb: ThinnedReplayBuffer, buf: WarmStartBuffer, reward_sca
     """Channel 2, eq. (buffer_seeding): D_SAC <- D_LGCP, rewards scaled as the learner's. With
     ``demo_buffer`` (hbrl_plus, RLPD) the demonstrations go into the never-evicted `DemoStore`
     instead of the ring. Returns the number of demonstrations."""
-    from hbrl.observation import unflatten_observations
+    from hbrl.envs.observation import unflatten_observations
 
     rewards = (buf.rewards * reward_scale).astype(np.float32)
     dones = buf.dones.astype(np.float32)

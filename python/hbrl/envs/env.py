@@ -6,7 +6,7 @@ One step (paper Algorithm 1, inner loop; SPEC sections 2 to 4):
    with the agent's own subregion A_i;
 2. footprints C_i(t) (eq. coverage_footprint) and overlap counts m_c;
 3. counts ``y_c ~ Binomial(n_s, pi_req rho_bar(c))`` on the covered cells (eq. observation_model);
-4. belief step (`hbrl.belief.LGCPBelief`): variance predict, Newton/PCG, variance update;
+4. belief step (`hbrl.model.belief.LGCPBelief`): variance predict, Newton/PCG, variance update;
 5. reward ``r = w1 N_req + w2 R_explore - w3 (P_overlap + d_travel)``, eqs. (reward)-(overlap_penalty);
 6. hotspots drift (eq. hotspot_drift); state of eq. (state_space).
 
@@ -14,7 +14,7 @@ Observation (float32, ``3N + 4`` values): normalised positions ``2 p / [Lx, Ly] 
 belief summary ``phi = [mean exp(u), mean var, mean n]`` over G (3), the coverage progress of each
 agent over its own cells G_i (N, eq. coverage_progress) and ``t / T`` (1). Action: ``[-1, 1]^{2N}``.
 That is the default ``env.observation = "state"``; ``"patch"`` appends each agent's window of the
-belief maps and ``"map"`` gives a Dict of the maps and the state (`hbrl.observation`).
+belief maps and ``"map"`` gives a Dict of the maps and the state (`hbrl.envs.observation`).
 The episode terminates after T steps (``terminated=True`` at ``t = T - 1``; time is in the state).
 """
 
@@ -27,11 +27,11 @@ import numpy as np
 from gymnasium import spaces
 from numpy.typing import NDArray
 
-from hbrl.belief import STATE_KEYS, U_BOUND, LGCPBelief
 from hbrl.config import EnvConfig
-from hbrl.demand import Demand, make_demand
-from hbrl.grid import Grid
-from hbrl.observation import ObservationBuilder
+from hbrl.envs.observation import ObservationBuilder
+from hbrl.model.belief import STATE_KEYS, U_BOUND, LGCPBelief
+from hbrl.model.demand import Demand, make_demand
+from hbrl.model.grid import Grid
 from hbrl.reference.env_step import step_python
 
 __all__ = ["INFO_TERMS", "MultiUAVEnv"]
@@ -212,7 +212,7 @@ class MultiUAVEnv(gym.Env[Any, NDArray[np.float32]]):
         return step_python(self, a)
 
     def _obs(self, phi: tuple[float, float, float] | None = None) -> Any:
-        """The observation in the configured mode (`hbrl.observation`), built on `state`."""
+        """The observation in the configured mode (`hbrl.envs.observation`), built on `state`."""
         return self._observe(self, self._state(phi))
 
     def _state(self, phi: tuple[float, float, float] | None = None) -> NDArray[np.float32]:
@@ -282,7 +282,7 @@ class MultiUAVEnv(gym.Env[Any, NDArray[np.float32]]):
     def render(self) -> NDArray[np.uint8] | None:
         """The current frame (``"rgb_array"``), or None (``"human"`` redraws its window)."""
         if self.render_mode == "rgb_array":
-            from hbrl.render import render_frame
+            from hbrl.envs.render import render_frame
 
             return render_frame(self)
         if self.render_mode == "human":
@@ -293,7 +293,7 @@ class MultiUAVEnv(gym.Env[Any, NDArray[np.float32]]):
         """Draw the state into the env's matplotlib window (opened on first use)."""
         import matplotlib.pyplot as plt
 
-        from hbrl.render import draw_state
+        from hbrl.envs.render import draw_state
 
         if self._fig is None or not plt.fignum_exists(self._fig.number):
             self._fig, self._axes = plt.subplots(1, 3, figsize=(10.5, 3.6))

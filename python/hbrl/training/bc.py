@@ -14,8 +14,8 @@ import numpy as np
 import torch as th
 from stable_baselines3 import SAC
 
-from hbrl.buffer import WarmStartBuffer
 from hbrl.config import Config
+from hbrl.storage.buffer import WarmStartBuffer
 
 __all__ = ["BC_CLIP", "actor_nll", "bc_pretrain"]
 
@@ -46,7 +46,7 @@ def bc_pretrain(model: SAC, buf: WarmStartBuffer, config: Config, seed: int) -> 
     """Pre-train the actor on the buffer's state-action pairs by NLL (actions clipped to
     ``±(1 - 1e-6)``), Adam at ``train.bc_learning_rate``, ``train.bc_epochs`` epochs of
     ``train.bc_batch_size``; returns the mean NLL of each epoch. The critics are untouched."""
-    from hbrl.observation import unflatten_observations
+    from hbrl.envs.observation import unflatten_observations
 
     t = config.train
     obs = _obs_tensor(unflatten_observations(buf.config.env, buf.obs))  # "map": a Dict batch
