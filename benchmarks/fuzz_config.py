@@ -346,14 +346,21 @@ def run_case(case: Case, files: dict[str, str], budget: float = BUDGET_S) -> Out
         shutil.rmtree(tmp, ignore_errors=True)
 
 
-def _run(main: Any, argv: list[str], budget: float) -> Outcome:
-    def alarm(signum: int, frame: Any) -> None:
+def run_main(main: Any, argv: list[str], budget: float, cpu_budget: float | None = None
+             ) -> tuple[int | str, float, float, str, str]:
+    """``main(argv)`` in this process, its output captured, stopped after ``budget`` wall seconds
+    (and ``cpu_budget`` CPU seconds of this process, if given): ``(exit code, or "timeout", or
+    "escaped ..." for an exception that left main; wall s; CPU s; stderr; stdout)``. Both fuzz
+    benchmarks run their cases through it."""
+    def over(signum: int, frame: Any) -> None:
         raise Budget
 
     out, err = io.StringIO(), io.StringIO()
-    old = signal.signal(signal.SIGALRM, alarm)
+    old = signal.signal(signal.SIGALRM, over), signal.signal(signal.SIGPROF, over)
     signal.setitimer(signal.ITIMER_REAL, budget)
-    t0 = time.perf_counter()
+    if cpu_budget is not None:
+        signal.setitimer(signal.ITIMER_PROF, cpu_budget)
+    t0, c0 = time.perf_counter(), time.process_time()
     code: int | str
     try:
         with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
@@ -368,27 +375,39 @@ def _run(main: Any, argv: list[str], budget: float) -> Outcome:
         code = f"escaped {type(exc).__name__}: {exc}"
     finally:
         signal.setitimer(signal.ITIMER_REAL, 0)
-        signal.signal(signal.SIGALRM, old)
-    seconds = time.perf_counter() - t0
-    stderr, stdout = err.getvalue(), out.getvalue()
+        signal.setitimer(signal.ITIMER_PROF, 0)
+        signal.signal(signal.SIGALRM, old[0])
+        signal.signal(signal.SIGPROF, old[1])
+    return code, time.perf_counter() - t0, time.process_time() - c0, err.getvalue(), \
+        out.getvalue()
+
+
+def _run(main: Any, argv: list[str], budget: float) -> Outcome:
+    code, seconds, _, stderr, stdout = run_main(main, argv, budget)
     return Outcome(code, seconds, stderr, stdout, _problem(code, stderr, stdout))
 
 
-def _problem(code: int | str, stderr: str, stdout: str) -> str | None:
+def problem(code: int | str, stderr: str, stdout: str, deliberate: tuple[str, ...]) -> str | None:
+    """Why a case failed, or None: an exit code other than 0 or 2, a traceback, a warning other
+    than the ``deliberate`` ones, or an exit 2 without exactly one error line."""
     if code not in (0, 2):
         return f"exit {code}"
     if "Traceback" in stderr or "Traceback" in stdout:
         return "traceback"
     lines = [line for line in stderr.splitlines() if line.strip()]
     for line in lines:
-        if line.startswith("warning:") and not any(d in line for d in DELIBERATE):
+        if line.startswith("warning:") and not any(d in line for d in deliberate):
             return "warning"
-        if "Warning:" in line:
+        if "Warning:" in line or "Warning)" in line:
             return "python warning"
     errors = [line for line in lines if line.startswith("error:")]
     if code == 2 and (len(errors) != 1 or len(lines) - len(errors) > 1):
         return "not one error line"
     return None
+
+
+def _problem(code: int | str, stderr: str, stdout: str) -> str | None:
+    return problem(code, stderr, stdout, DELIBERATE)
 
 
 # -- the benchmark ---------------------------------------------------------------------------------

@@ -508,7 +508,11 @@ def _pt(rng: random.Random, data: bytes, others: list[bytes]) -> tuple[str, byte
     if rng.random() < 0.35:
         kind, out = _binary(rng, data, others)
         return f"bytes {kind}", out
-    blob = th.load(io.BytesIO(data), map_location="cpu", weights_only=True)
+    try:
+        blob = th.load(io.BytesIO(data), map_location="cpu", weights_only=True)
+    except Exception:  # another mutation of this case broke it already
+        kind, out = _binary(rng, data, others)
+        return f"bytes {kind} (already mutated)", out
     what = _blob_change(rng, blob)
     out = io.BytesIO()
     th.save(blob, out)
@@ -584,8 +588,11 @@ def _consistent_replay(rng: random.Random, pt: Path, bomb: bytes) -> str:
 
     import torch as th
 
-    blob = th.load(pt, map_location="cpu", weights_only=True)
-    state = json.loads(blob["state_json"])
+    try:  # another mutation of this case may have broken the checkpoint already
+        blob = th.load(pt, map_location="cpu", weights_only=True)
+        state = json.loads(blob["state_json"])
+    except Exception as exc:  # the harness reads a file the case broke
+        return f"replay+hash: not applied, {pt.name} already mutated ({type(exc).__name__})"
     npz = pt.parent / state["replay_file"]
     what, data = _npz(rng, npz.read_bytes(), [], bomb)
     npz.write_bytes(data)
@@ -768,60 +775,18 @@ class Outcome:
     stderr: str
 
 
-class Budget(BaseException):
-    """A case ran out of its budget (a BaseException: the CLI's handlers let it through)."""
+Budget = fuzz_config.Budget
 
 
 def _run(main: Callable[[list[str]], None], argv: list[str], budget: float
          ) -> tuple[int | str, float, float, str, str]:
     """``main(argv)`` in this process with ``budget`` CPU seconds (and `WALL_FACTOR` times as
     many wall seconds): ``(exit code or "timeout", wall s, CPU s, stderr, stdout)``."""
-    import signal
-
-    def over(signum: int, frame: Any) -> None:
-        raise Budget
-
-    out, err = io.StringIO(), io.StringIO()
-    old = signal.signal(signal.SIGPROF, over), signal.signal(signal.SIGALRM, over)
-    signal.setitimer(signal.ITIMER_PROF, budget)
-    signal.setitimer(signal.ITIMER_REAL, budget * WALL_FACTOR)
-    t0, c0 = time.perf_counter(), time.process_time()
-    code: int | str
-    try:
-        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-            try:
-                main(argv)
-                code = 0
-            except SystemExit as exc:
-                code = exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 1)
-    except Budget:
-        code = "timeout"
-    except BaseException as exc:  # an escape from main is a failure to report
-        code = f"escaped {type(exc).__name__}: {exc}"
-    finally:
-        signal.setitimer(signal.ITIMER_PROF, 0)
-        signal.setitimer(signal.ITIMER_REAL, 0)
-        signal.signal(signal.SIGPROF, old[0])
-        signal.signal(signal.SIGALRM, old[1])
-    return code, time.perf_counter() - t0, time.process_time() - c0, err.getvalue(), \
-        out.getvalue()
+    return fuzz_config.run_main(main, argv, budget * WALL_FACTOR, cpu_budget=budget)
 
 
 def _problem(code: int | str, stderr: str, stdout: str) -> str | None:
-    if code not in (0, 2):
-        return f"exit {code}"
-    if "Traceback" in stderr or "Traceback" in stdout:
-        return "traceback"
-    lines = [line for line in stderr.splitlines() if line.strip()]
-    for line in lines:
-        if line.startswith("warning:") and not any(d in line for d in DELIBERATE):
-            return "warning"
-        if "Warning:" in line or "Warning)" in line:
-            return "python warning"
-    errors = [line for line in lines if line.startswith("error:")]
-    if code == 2 and (len(errors) != 1 or len(lines) - len(errors) > 1):
-        return "not one error line"
-    return None
+    return fuzz_config.problem(code, stderr, stdout, DELIBERATE)
 
 
 def run_case(i: int, fx: dict[str, Path], budget: float = BUDGET_S) -> tuple[Case, Outcome]:
@@ -829,7 +794,11 @@ def run_case(i: int, fx: dict[str, Path], budget: float = BUDGET_S) -> tuple[Cas
 
     tmp = Path(tempfile.mkdtemp(prefix="hbrl-fuzzf-"))
     try:
-        case = build_case(i, fx, tmp)
+        try:
+            case = build_case(i, fx, tmp)
+        except Exception as exc:  # a harness bug: reported, not a crash
+            case = Case(i, target_of(i), [], [])
+            return case, Outcome(-1, 0.0, 0.0, f"harness: {type(exc).__name__}: {exc}"[:300], "")
         code, wall, cpu, stderr, stdout = _run(main, case.argv, budget)
         return case, Outcome(code, wall, cpu, _problem(code, stderr, stdout), stderr[-3000:])
     finally:

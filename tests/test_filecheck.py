@@ -200,6 +200,18 @@ def test_npy_files_are_checked_too(tmp_path: Path) -> None:
         read_npy(bad)
 
 
+def test_a_header_the_tokenizer_cannot_read_is_refused(tmp_path: Path) -> None:
+    """numpy parses the header's dict with Python's tokenizer: an unclosed bracket raises its
+    TokenError, which is neither a ValueError nor a SyntaxError."""
+    header = b"{'descr': '<f8', 'fortran_order': False, 'shape': (3, "
+    header += b" " * (118 - len(header)) + b"\n"
+    bad = tmp_path / "tok.npy"
+    bad.write_bytes(b"\x93NUMPY\x01\x00" + len(header).to_bytes(2, "little") + header
+                    + bytes(24))
+    with pytest.raises(FileCheckError, match=r"tok\.npy: not an \.npy array \(.*EOF"):
+        read_npy(bad)
+
+
 @pytest.mark.slow
 def test_a_lying_buffer_or_raster_is_one_line_and_exit_2(tmp_path: Path) -> None:
     """Through the command line: the one error line names the file and the member."""

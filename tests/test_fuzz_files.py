@@ -15,9 +15,19 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 import fuzz_files
 from hbrl.runtime.resources import ENV_VAR
 
-pytestmark = pytest.mark.slow
+# the commands' deliberate warnings ("skipping checkpoint: ...") are one "warning:" line each, as
+# a user sees them, not the errors pyproject's filter makes of hbrl's warnings in other tests
+pytestmark = [pytest.mark.slow, pytest.mark.filterwarnings("default::UserWarning")]
 
 PER_TARGET = 5  #: cases of each target: 30 in all
+#: cases the 2,000-case benchmark caught, kept: run.json fields of the wrong type read by
+#: ``hbrl evaluate`` (654: ``K_w = ""``, 943: ``method = {}``, 1307: ``K = {...}``), JSON nested
+#: 100,000 deep in a sweep's run files read by ``--export`` (1065) and in a resumed run.json
+#: (886), a buffer's variances beyond sigma2_max (597) and rewards beyond a step's bound (1479),
+#: a raster header numpy's tokenizer cannot read (978), an Adam first moment its second moment
+#: does not allow (1076), optimizer states of another dtype (1675, 1794), and two mutations of one
+#: checkpoint that broke the harness itself (1351)
+REGRESSIONS = (597, 654, 886, 943, 978, 1065, 1076, 1307, 1351, 1479, 1675, 1794)
 
 
 def subset() -> list[int]:
@@ -29,7 +39,7 @@ def subset() -> list[int]:
         if len(picked[t]) < PER_TARGET:
             picked[t].append(i)
         i += 1
-    return sorted(i for v in picked.values() for i in v)
+    return sorted({i for v in picked.values() for i in v} | set(REGRESSIONS))
 
 
 def test_every_mutated_file_exits_0_or_2_quietly(tmp_path_factory: pytest.TempPathFactory,
@@ -39,7 +49,7 @@ def test_every_mutated_file_exits_0_or_2_quietly(tmp_path_factory: pytest.TempPa
     cases = subset()
     results = fuzz_files.fuzz(cases, fx, budget=1800.0)  # a safety net, not asserted
     s = fuzz_files.summary(results)
-    assert s["cases"] == len(cases) == PER_TARGET * len(fuzz_files.TARGETS)
+    assert s["cases"] == len(cases) == PER_TARGET * len(fuzz_files.TARGETS) + len(REGRESSIONS)
     assert not s["failures"], json.dumps(s["failures"][:3], indent=1, default=str)
     assert set(s["by_target"]) == set(fuzz_files.TARGETS)
     assert s["exit_codes"].get("2", 0) >= 10 and s["exit_codes"].get("0", 0) >= 3, s["exit_codes"]

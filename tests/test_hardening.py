@@ -94,6 +94,8 @@ def _bad_inputs(tmp: Path, buf: Path) -> list[tuple[str, list[str], str]]:
     dtype = rewrite_npz(buf, tmp / "dtype.npz", obs=obs.astype(np.int64))
     nan = rewrite_npz(buf, tmp / "nan.npz", rewards=np.full_like(rewards, np.nan))
     inf = rewrite_npz(buf, tmp / "inf.npz", belief_u=np.full_like(u, np.inf))
+    huge_var = rewrite_npz(buf, tmp / "hugevar.npz", belief_var=np.full_like(u, 1e30))
+    huge_reward = rewrite_npz(buf, tmp / "hugerew.npz", rewards=np.full_like(rewards, 1e30))
     raster = tmp / "raster.npy"
     np.save(raster, np.ones((3, 4)))
     negative = tmp / "negative.npy"
@@ -130,6 +132,10 @@ def _bad_inputs(tmp: Path, buf: Path) -> list[tuple[str, list[str], str]]:
         ("wrong dtype", ["train", "--warm-start", str(dtype)], "obs"),
         ("NaN values", ["train", "--warm-start", str(nan)], "rewards"),
         ("inf values", ["train", "--warm-start", str(inf)], "belief_u"),
+        ("variance above sigma2_max", ["train", "--warm-start", str(huge_var), "--preset",
+                                       "small"], "belief_var"),
+        ("reward beyond a step's bound", ["train", "--warm-start", str(huge_reward), "--preset",
+                                          "small"], "rewards"),
         ("other fleet", ["train", "--warm-start", str(buf), "--preset", "small",
                          "--config", cfg("n3.toml", "[env]\nN = 3\n")], "N"),
         ("other grid", ["train", "--warm-start", str(buf), "--preset", "small",

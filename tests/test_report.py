@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import shutil
 import subprocess
 import sys
@@ -161,6 +162,29 @@ def test_run_metrics_on_a_hand_made_csv(tmp_path: Path) -> None:
 def test_missing_directory(tmp_path: Path) -> None:
     with pytest.raises(ReportError, match="nope: run directory not found"):
         evaluate([tmp_path / "nope"], episodes=0, reference_episodes=0)
+
+
+@pytest.mark.parametrize(("field", "value", "message"), [
+    ("method", {}, "unknown method {}"),
+    ("K", {"a": {"b": []}}, "K must be an integer >= 0"),
+    ("K_w", "", "K_w must be an integer >= 0"),
+    ("K", True, "K must be an integer >= 0"),
+    ("K_w", -1, "K_w must be an integer >= 0"),
+])
+def test_run_json_fields_of_the_wrong_type_name_the_file(tmp_path: Path, field: str, value: Any,
+                                                         message: str) -> None:
+    run = make_run(tmp_path / "run", "lgcp", 0)
+    info = json.loads((run / "run.json").read_text(encoding="utf-8"))
+    (run / "run.json").write_text(json.dumps({**info, field: value}), encoding="utf-8")
+    with pytest.raises(ReportError, match=r"run\.json: " + re.escape(message)):
+        load_run(run)
+
+
+def test_spec_json_nested_too_deeply_names_the_file(tmp_path: Path) -> None:
+    run = make_run(tmp_path / "run", "lgcp", 0)
+    (run / "spec.json").write_text("[" * 100_000 + "]" * 100_000, encoding="utf-8")
+    with pytest.raises(ReportError, match=r"spec\.json: not valid JSON \(nested too deeply\)"):
+        load_run(run)
 
 
 @pytest.mark.slow

@@ -27,7 +27,7 @@ from hbrl.errors import ConfigError, ReportError
 from hbrl.methods import METHODS
 from hbrl.results.metrics import FINAL_WINDOW
 from hbrl.results.runs import Run, assign_labels, load_exported, load_run, load_runs, method_rank
-from hbrl.storage.io import atomic_write
+from hbrl.storage.io import atomic_write, json_loads
 
 __all__ = ["EvalResult", "ReportError", "Run", "assign_labels", "evaluate_policies",
            "load_exported", "load_run", "load_runs", "method_rank", "reference_rewards",
@@ -251,8 +251,8 @@ def reference_rewards(runs: Sequence[Run], cache: Path | None = None,
     known: dict[str, dict[str, float]] = {}
     if cache is not None and cache.is_file():
         try:
-            known = json.loads(cache.read_text(encoding="utf-8"))
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+            known = json_loads(cache.read_text(encoding="utf-8"))
+        except (OSError, ValueError):  # broken JSON, bytes that are not UTF-8, nested too deep
             known = {}  # a damaged cache is rebuilt
     n_known = len(known)
     out: dict[Path, dict[str, float]] = {}

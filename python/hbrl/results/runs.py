@@ -35,6 +35,7 @@ from hbrl.storage.io import (
     exported_config_name,
     exported_eval_name,
     is_exported_run,
+    json_loads,
     parse_exported_name,
     read_eval,
     read_metrics,
@@ -125,24 +126,27 @@ def load_run(path: str | Path, point: Mapping[str, Any] | None = None) -> Run:
             raise ReportError(str(exc) if str(rd.info_path) in str(exc)
                               else f"{rd.info_path}: not valid JSON ({exc})") from None
     method = info.get("method", cfg.train.method)
-    if method not in METHODS:
+    if not isinstance(method, str) or method not in METHODS:
         raise ReportError(f"{rd.info_path}: unknown method {method!r}")
     seed = info.get("seed", cfg.env.scenario_seed if cfg.env.scenario_seed >= 0 else 0)
     if isinstance(seed, bool) or not isinstance(seed, int):
         raise ReportError(f"{rd.info_path}: seed must be an integer, got {seed!r}")
+    counts = {"K": info.get("K", cfg.train.K), "K_w": info.get("K_w", cfg.explore.K_w)}
+    for key, v in counts.items():
+        if isinstance(v, bool) or not isinstance(v, int) or v < 0:
+            raise ReportError(f"{rd.info_path}: {key} must be an integer >= 0, got {v!r}")
     if point is None:
         point = _spec_point(rd) if rd.spec_path.is_file() else {}
     status = str(info.get("status", "unknown"))
-    return Run(p, method, seed, status, int(info.get("K", cfg.train.K)),
-               int(info.get("K_w", cfg.explore.K_w)), cfg, rows, info=info,
+    return Run(p, method, seed, status, counts["K"], counts["K_w"], cfg, rows, info=info,
                fields=_flat_config(cfg), eval_rows=_read_eval(rd.eval_path), point=dict(point))
 
 
 def _spec_point(rd: RunDir) -> dict[str, Any]:
     """The grid point a sweep's ``spec.json`` records (``overrides``)."""
     try:
-        spec = json.loads(rd.spec_path.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, ValueError) as exc:
+        spec = json_loads(rd.spec_path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, ValueError, RecursionError) as exc:
         raise ReportError(f"{rd.spec_path}: not valid JSON ({exc})") from None
     overrides = spec.get("overrides", {}) if isinstance(spec, dict) else None
     if not isinstance(overrides, dict):

@@ -25,7 +25,6 @@ author's. ``experiments/staged_status.py`` is the command line.
 
 from __future__ import annotations
 
-import json
 import statistics
 from collections.abc import Sequence
 from pathlib import Path
@@ -35,7 +34,7 @@ from hbrl.results.comparison import Baseline, compare, comparison_rows
 from hbrl.results.runs import Run, load_folder
 from hbrl.results.stats import stopping_decision
 from hbrl.results.tables import paired_markdown, pct_text, per_seed_markdown
-from hbrl.storage.io import atomic_write
+from hbrl.storage.io import atomic_write, json_loads
 from hbrl.sweeps.sweep import run_wall_s
 
 __all__ = ["BEGIN", "END", "PRIMARY", "extend_line", "machines_line", "run_minutes", "seed_text", "status",
@@ -76,7 +75,7 @@ def machines_line(folder: Path, methods: Sequence[str]) -> str:
     if not path.is_file():
         return ""
     try:
-        runs = json.loads(path.read_text(encoding="utf-8"))["runs"]
+        runs = json_loads(path.read_text(encoding="utf-8"))["runs"]
         entries = [(str(e["method"]), int(e["seed"]), e.get("machines") or [])
                    for e in runs.values()]
     except (OSError, ValueError, KeyError, TypeError, AttributeError) as exc:

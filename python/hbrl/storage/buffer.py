@@ -28,8 +28,11 @@ one training will use.
 
 `load` reads the archive through `hbrl.storage.filecheck.read_npz` (the zip directory and every array's
 header checked against the stored sizes before anything is allocated), then checks keys, shapes,
-dtypes, finiteness and compatibility with a config (the observation mode and its width
-included), and raises `BufferFileError` naming the file and what is wrong.
+dtypes, finiteness, ranges (actions in [-1, 1]; rewards within the step bound of eqs.
+(reward)-(overlap_penalty), episode returns within T of them; B*'s variances within
+[sigma2_min, sigma2_max] of the belief that takes them) and compatibility with a config (the
+observation mode and its width included), and raises `BufferFileError` naming the file and what
+is wrong.
 """
 
 from __future__ import annotations
@@ -48,7 +51,7 @@ from hbrl.envs.observation import flat_width
 from hbrl.errors import BufferFileError, ConfigError, FileCheckError
 from hbrl.resolve import check
 from hbrl.storage.filecheck import read_npz
-from hbrl.storage.io import atomic_write
+from hbrl.storage.io import atomic_write, json_loads
 
 __all__ = ["KEYS", "SCHEMA_VERSION", "BufferFileError", "WarmStartBuffer", "load", "save"]
 
@@ -131,7 +134,7 @@ def load(path: str | Path, config: Config | None = None) -> WarmStartBuffer:
     if version != SCHEMA_VERSION:
         raise _fail(p, f"schema_version {version} is not supported (expected {SCHEMA_VERSION})")
     try:
-        cfg_values = json.loads(scalar("config_json", "U"))
+        cfg_values = json_loads(scalar("config_json", "U"))
         file_cfg = Config.preset(cfg_values.get("preset", "paper")).override(
             cfg_values, f" in {p} (config_json)")
         check(file_cfg)
@@ -162,11 +165,25 @@ def load(path: str | Path, config: Config | None = None) -> WarmStartBuffer:
         raise _fail(p, "holds no transitions")
     if (np.abs(raw["actions"]) > 1.0 + 1e-6).any():
         raise _fail(p, "actions: values outside [-1, 1]")
+    # no step can earn more than the bound of eqs. (reward)-(overlap_penalty), no episode more
+    # than T of them: beyond it the file was not written by an episode of this config
+    bound = env.step_reward_bound() * (1 + 1e-6)
+    for key, most in (("rewards", bound), ("episode_rewards", bound * env.T)):
+        if (np.abs(raw[key]) > most).any():
+            raise _fail(p, f"{key}: values beyond {most:.6g} in magnitude, the most "
+                           f"{'a step' if key == 'rewards' else 'an episode'} of this config can earn")
     var = raw["belief_var"]
     if (var < 0).any() or (raw["belief_counts"] < 0).any() or (raw["belief_exposure"] < 0).any():
         raise _fail(p, "belief: variances and counts must be >= 0")
     if config is not None:
         check_compatible(p, file_cfg, config)
+    # B* becomes the first episode's belief (`LGCPBelief.set_state`): its variances must lie in
+    # the bounds of the belief that takes it, the run's (the file's when no run is given)
+    bounds = (config if config is not None else file_cfg).env.belief
+    lo, hi = bounds.sigma2_min, bounds.sigma2_max
+    if (var < lo).any() or (var > hi).any():
+        raise _fail(p, f"belief_var: values must lie in [{lo}, {hi}] (sigma2_min, sigma2_max), "
+                       f"got [{float(var.min()):.6g}, {float(var.max()):.6g}]")
     return WarmStartBuffer(
         obs=raw["obs"].astype(np.float32), actions=raw["actions"].astype(np.float32),
         rewards=raw["rewards"].astype(np.float64), next_obs=raw["next_obs"].astype(np.float32),

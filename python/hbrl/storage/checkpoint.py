@@ -51,7 +51,7 @@ from hbrl.storage.checkpoint_checks import (
     _torch_file,
 )
 from hbrl.storage.filecheck import inspect_npz, read_npz, sha256_file
-from hbrl.storage.io import atomic_write
+from hbrl.storage.io import atomic_write, json_loads
 
 __all__ = [
     "CHECKPOINT_FORMAT", "KEEP_CHECKPOINTS", "MAX_PARAMETER", "MODEL_FORMAT", "REPLAY_SUFFIX",
@@ -162,9 +162,10 @@ def _blob_and_state(path: Path) -> tuple[dict[str, Any], dict[str, Any]]:
     if not isinstance(blob.get("state_json"), str):
         raise _bad(path, "state_json missing")
     try:
-        state = _check_state(path, json.loads(blob["state_json"]))
-    except (json.JSONDecodeError, RecursionError) as exc:
+        raw = json_loads(blob["state_json"])
+    except ValueError as exc:
         raise _bad(path, f"state_json: not valid JSON ({exc})") from None
+    state = _check_state(path, raw)
     for key in ("policy", "actor_optimizer", "critic_optimizer"):
         if not isinstance(blob.get(key), dict):
             raise _bad(path, f"{key} missing")
@@ -239,7 +240,7 @@ def episodes_covered(folder: Path) -> int | None:
     lgcp = Path(folder) / "lgcp.json"
     if lgcp.is_file():
         try:
-            done = json.loads(lgcp.read_text(encoding="utf-8")).get("episodes_done")
+            done = json_loads(lgcp.read_text(encoding="utf-8")).get("episodes_done")
         except (OSError, ValueError, AttributeError):
             return None
         return done if isinstance(done, int) and not isinstance(done, bool) and done >= 0 \
@@ -336,7 +337,7 @@ def load_planner_checkpoint(path: Path) -> dict[str, Any]:
     """``lgcp.json`` (the planner-only run's checkpoint), every field checked: the episodes done
     and the env's and planner's generator states. `FileCheckError` naming the file otherwise."""
     try:
-        state = json.loads(Path(path).read_text(encoding="utf-8"))
+        state = json_loads(Path(path).read_text(encoding="utf-8"))
     except (OSError, UnicodeDecodeError, ValueError, RecursionError) as exc:
         raise _bad(path, f"not a readable checkpoint ({exc})") from None
     if not isinstance(state, dict):

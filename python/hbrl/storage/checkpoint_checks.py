@@ -120,6 +120,13 @@ def _load_optimizer(path: Path, name: str, optimizer: th.optim.Optimizer, sd: An
                 and all(isinstance(b, (int, float)) and 0.0 <= b < 1.0 for b in betas)):
             raise _bad(path, f"{name}: betas = {betas!r} must be two numbers in [0, 1)")
     _finite_tensors(path, name, sd["state"])
+    dtypes = {p.dtype for g in optimizer.param_groups for p in g["params"]}
+    for key, state in sd["state"].items():
+        for k, v in (state.items() if isinstance(state, dict) else ()):
+            # torch casts a moment of another dtype to the parameter's (with a warning)
+            if isinstance(v, th.Tensor) and k != "step" and v.dtype not in dtypes:
+                raise _bad(path, f"{name}.state.{key}.{k}: dtype {v.dtype}, the run's parameters "
+                                 f"are {', '.join(sorted(map(str, dtypes)))}")
     try:
         optimizer.load_state_dict(sd)
     except (ValueError, KeyError, TypeError, RuntimeError, IndexError) as exc:
@@ -134,6 +141,26 @@ def _load_optimizer(path: Path, name: str, optimizer: th.optim.Optimizer, sd: An
                                      f"has shape {tuple(v.shape)}")
                 if key in ("exp_avg_sq", "step") and bool((v < 0).any()):
                     raise _bad(path, f"{name}: {key} holds negative values")
+            _adam_moments(path, name, group, optimizer.state.get(p, {}))
+
+
+def _adam_moments(path: Path, name: str, group: dict[str, Any], state: dict[str, Any]) -> None:
+    """Adam's first moment is bounded by its second: with ``m = (1 - b1) sum b1^k g_k`` and
+    ``v = (1 - b2) sum b2^k g_k^2``, Cauchy-Schwarz gives
+    ``|m| <= (1 - b1) / sqrt((1 - b2) (1 - b1^2 / b2)) sqrt(v)`` (7.27 sqrt(v) for SB3's betas).
+    A state beyond it was not made by Adam, and its first step can move a weight by far more
+    than the learning rate."""
+    m, v = state.get("exp_avg"), state.get("exp_avg_sq")
+    if not (isinstance(m, th.Tensor) and isinstance(v, th.Tensor)) or m.shape != v.shape:
+        return
+    b1, b2 = (float(b) for b in group.get("betas", (0.9, 0.999)))
+    if not 0.0 < b1 * b1 < b2 < 1.0:
+        return
+    ratio = (1.0 - b1) / math.sqrt((1.0 - b2) * (1.0 - b1 * b1 / b2))
+    limit = ratio * v.double().clamp(min=0.0).sqrt() * (1.0 + 1e-3) + 1e-12
+    if bool((m.double().abs() > limit).any()):
+        raise _bad(path, f"{name}: exp_avg beyond what Adam's exp_avg_sq allows "
+                         f"(|m| <= {ratio:.3g} sqrt(v)): not an Adam state of this run")
 
 
 def _generator_state(path: Path, name: str, state: Any, template: Any) -> None:

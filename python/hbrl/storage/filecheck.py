@@ -34,6 +34,7 @@ import itertools
 import math
 import os
 import struct
+import tokenize
 import zipfile
 import zlib
 from collections import Counter
@@ -119,7 +120,8 @@ def _header(fh: IO[bytes], where: str, member: str | None
     except zipfile.BadZipFile as exc:
         raise _fail(where, f"damaged ({exc})", member) from None
     except (ValueError, TypeError, SyntaxError, OverflowError, MemoryError, EOFError,
-            UnicodeError, OSError, struct.error, zlib.error) as exc:
+            UnicodeError, OSError, struct.error, zlib.error, tokenize.TokenError) as exc:
+        # tokenize.TokenError: numpy parses the header's dict with Python's tokenizer
         why = (str(exc).splitlines() or [type(exc).__name__])[0][:200]
         raise _fail(where, f"not an .npy array ({why})", member) from None
     length = fh.tell() - start

@@ -10,6 +10,7 @@ from __future__ import annotations
 import contextlib
 import csv
 import io
+import json
 import math
 import os
 import re
@@ -20,10 +21,25 @@ from typing import IO, Any
 
 from hbrl.errors import FileCheckError, OutputError
 
-__all__ = ["EVAL_COLUMNS", "EVAL_POLICIES", "EVAL_SUFFIX", "METRIC_COLUMNS", "OPTIONAL_COLUMNS",
-           "OutputError", "atomic_write", "exported_config_name", "exported_eval_name", "exported_name",
-           "is_exported_run",
-           "parse_exported_name", "read_eval", "read_metrics", "write_eval", "write_metrics"]
+__all__ = [
+    "EVAL_COLUMNS",
+    "EVAL_POLICIES",
+    "EVAL_SUFFIX",
+    "METRIC_COLUMNS",
+    "OPTIONAL_COLUMNS",
+    "OutputError",
+    "atomic_write",
+    "exported_config_name",
+    "exported_eval_name",
+    "exported_name",
+    "is_exported_run",
+    "json_loads",
+    "parse_exported_name",
+    "read_eval",
+    "read_metrics",
+    "write_eval",
+    "write_metrics",
+]
 
 #: Columns of every metrics CSV, in this order. The last four are SAC's per episode: its entropy
 #: coefficient (temperature) at the episode's end, the mean actor and critic losses of the
@@ -60,6 +76,16 @@ EVAL_POLICIES = ("actor+planner", "actor", "planner")
 _EXPORTED = re.compile(r"^(?P<method>[^-=]+)(?P<fields>(?:-[A-Za-z_]\w*=.*?)*)-seed(?P<seed>\d+)"
                        r"\.csv$")
 _FIELD_SPLIT = re.compile(r"-(?=[A-Za-z_]\w*=)")
+
+
+def json_loads(text: str | bytes) -> Any:
+    """``json.loads`` for files read back: a document nested too deeply for Python's decoder
+    (``RecursionError``) is a ``ValueError`` like any other broken JSON, so the callers' one
+    ``except ValueError`` turns it into a one-line error naming the file."""
+    try:
+        return json.loads(text)
+    except RecursionError:
+        raise ValueError("nested too deeply") from None
 
 
 def exported_name(method: str, fields: dict[str, Any], seed: int) -> str:

@@ -27,7 +27,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 from hbrl.errors import FileCheckError
-from hbrl.storage.io import atomic_write, read_eval, read_metrics, write_eval, write_metrics
+from hbrl.storage.io import atomic_write, json_loads, read_eval, read_metrics, write_eval, write_metrics
 
 __all__ = ["RunDir", "RunStatus", "sidecar"]
 
@@ -139,10 +139,10 @@ class RunDir:
         """The parsed ``run.json`` (``FileNotFoundError`` if absent, `FileCheckError`, a
         ``ValueError``, if damaged)."""
         try:
-            info = json.loads(self.info_path.read_text(encoding="utf-8"))
+            info = json_loads(self.info_path.read_text(encoding="utf-8"))
         except json.JSONDecodeError as exc:
             raise FileCheckError(f"{self.info_path}: not valid JSON ({exc.msg})") from None
-        except (UnicodeDecodeError, RecursionError) as exc:
+        except (UnicodeDecodeError, ValueError) as exc:
             raise FileCheckError(f"{self.info_path}: not valid JSON ({exc})") from None
         if not isinstance(info, dict):
             raise FileCheckError(f"{self.info_path}: not a JSON object")

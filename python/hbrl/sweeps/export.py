@@ -23,6 +23,7 @@ from hbrl.storage.io import (
     exported_config_name,
     exported_eval_name,
     exported_name,
+    json_loads,
 )
 from hbrl.storage.rundir import RunDir
 from hbrl.sweeps.experiment import Experiment, RunSpec
@@ -153,7 +154,7 @@ def _read_body(folder: Path) -> dict[str, Any]:
     """An export's manifest as JSON: an object with ``runs`` (errors name the file)."""
     path = folder / MANIFEST
     try:
-        body = json.loads(path.read_text(encoding="utf-8"))
+        body = json_loads(path.read_text(encoding="utf-8"))
         if not isinstance(body, dict) or "runs" not in body:
             raise ValueError("expected an object with runs")
     except FileNotFoundError:

@@ -23,6 +23,7 @@ from hbrl.storage.io import (
     atomic_write,
     exported_config_name,
     exported_eval_name,
+    json_loads,
     read_eval,
     read_metrics,
 )
@@ -201,7 +202,7 @@ def _checked_resume_files(folder: Path, spec: RunSpec, entry: dict[str, Any]
     files[RunDir.CONFIG] = read(RunDir.CONFIG)
     info_path = folder / RunDir.INFO
     try:
-        info = json.loads(read(RunDir.INFO).decode("utf-8"))
+        info = json_loads(read(RunDir.INFO).decode("utf-8"))
         if not isinstance(info, dict) or info.get("method") != spec.method \
                 or info.get("seed") != spec.seed:
             raise ValueError(f"not the record of run {spec.name} ({spec.method}, seed "
@@ -226,7 +227,7 @@ def _checked_resume_files(folder: Path, spec: RunSpec, entry: dict[str, Any]
     if not m.learns:
         lgcp = ck / "lgcp.json"
         try:
-            state = json.loads(read(f"{RunDir.CHECKPOINTS}/lgcp.json").decode("utf-8"))
+            state = json_loads(read(f"{RunDir.CHECKPOINTS}/lgcp.json").decode("utf-8"))
             if not isinstance(state, dict) or state.get("episodes_done") != entry["episodes"] \
                     or not isinstance(state.get("env_rng"), dict):
                 raise ValueError(f"not a checkpoint of {entry['episodes']} planner episodes")
