@@ -13,7 +13,7 @@ from typing import Any
 import pytest
 
 from hbrl.results.runs import Run
-from hbrl.results.takeover_goals import scorecard, summarise
+from hbrl.results.takeover_goals import late_check, scorecard, summarise
 from hbrl.storage.io import METRIC_COLUMNS
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -131,3 +131,41 @@ def test_command_line(tmp_path: Path) -> None:
     empty.mkdir()
     bad = subprocess.run([sys.executable, script, str(empty)], capture_output=True, text=True)
     assert bad.returncode == 2 and bad.stderr.count("\n") == 1 and "Traceback" not in bad.stderr
+
+
+def _late_run(seed: int, shares: list[float], ent: list[float], final: float) -> Run:
+    """K_w = 1 Phase-1 episode, then one training row per share."""
+    rows = [{"episode": 1, "phase": "explore", "reward": 1.0, "planner_share": "",
+             "ent_coef": ""}]
+    rows += [{"episode": i + 2, "phase": "train", "reward": 1.0, "planner_share": s,
+              "ent_coef": e} for i, (s, e) in enumerate(zip(shares, ent, strict=True))]
+    return Run(path=Path(f"hbrl_plus-seed{seed}.csv"), method="hbrl_plus", seed=seed,
+               status="complete", K=len(rows), K_w=1, config=None, rows=rows,
+               eval_rows=_evals({len(rows): {"actor+planner": final}}), source="exported")
+
+
+def test_late_check_by_hand() -> None:
+    # last 3 training episodes (last=3): seed 1 shares 0.9, 0.2, 0.2, 0.2 -> mean of the last 3
+    # = 0.2; seed 2 0.4, 0.6, 0.5 -> 0.5; seed 3 0.1, 0.1, 0.4 -> 0.2. Median share 0.2 < 0.5.
+    # Final temperatures 0.3, 2.0, 0.9: median 0.9 <= 1.0. Passes.
+    runs = [_late_run(1, [0.9, 0.2, 0.2, 0.2], [1.0, 0.5, 0.4, 0.3], 120.0),
+            _late_run(2, [0.4, 0.6, 0.5], [0.5, 1.0, 2.0], 80.0),
+            _late_run(3, [0.1, 0.1, 0.4], [0.7, 0.8, 0.9], 100.0)]
+    r = late_check(runs, [1, 2, 3], last=3)
+    assert r["per_seed"][1]["planner_share"] == pytest.approx(0.2)
+    assert r["per_seed"][2]["planner_share"] == pytest.approx(0.5)
+    assert r["per_seed"][1]["final_eval"] == pytest.approx(120.0)
+    assert r["median_planner_share"] == pytest.approx(0.2)
+    assert r["median_final_ent_coef"] == pytest.approx(0.9)
+    assert r["passes"] is True
+    # the temperature runs away on a second seed: median final 2.0 fails the check
+    runs[2] = _late_run(3, [0.1, 0.1, 0.4], [0.7, 0.8, 2.5], 100.0)
+    r = late_check(runs, [1, 2, 3], last=3)
+    assert r["median_final_ent_coef"] == pytest.approx(2.0) and r["passes"] is False
+    # a seed not finished: reported, never a pass
+    r = late_check(runs[:2], [1, 2, 3], last=3)
+    assert r["seeds"] == [1, 2] and r["passes"] is False
+    # the planner keeps the fleet: shares 0.6 on two of three seeds
+    runs = [_late_run(s, [0.6, 0.6, 0.6], [0.3, 0.3, 0.3], 1.0) for s in (1, 2)]
+    runs.append(_late_run(3, [0.1, 0.1, 0.1], [0.3, 0.3, 0.3], 1.0))
+    assert late_check(runs, [1, 2, 3], last=3)["passes"] is False

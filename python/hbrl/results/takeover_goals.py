@@ -22,6 +22,10 @@ the design") fixed before the runs:
 5. **the learner flies, to the end**: the actor alone's final evaluation return over the actor's
    with its planner: median at least 0.90.
 
+`late_check` scores the late check of the same design (paper scale, tuning seeds): the planner's
+share of each run's last ``last`` (50) training episodes, median over the seeds below 0.5, and its
+final temperature, median at most 1.0 (its initial value).
+
 The compute goal (a paper-scale run's wall time against ``sac``'s, at most 1.5x) is measured by
 ``benchmarks/bench_train.py --budget`` on an idle machine, not from runs that shared a machine.
 ``experiments/takeover_goals.py`` is the command line.
@@ -43,10 +47,13 @@ from hbrl.results.metrics import (
 )
 from hbrl.results.runs import Run
 
-__all__ = ["GOALS", "Goal", "scorecard", "summarise"]
+__all__ = ["GOALS", "LATE_LAST", "Goal", "late_check", "scorecard", "summarise"]
 
 DIP_EPISODES = 10  #: the SAC episodes right after the switch that the dip goal averages
 REACH = 0.95  #: goal 4: the fraction of ``sac_plus``'s final evaluation return to reach
+LATE_LAST = 50  #: the late check: the last training episodes whose planner's share counts
+LATE_SHARE_MAX = 0.5  #: the late check: the median planner's share must stay below it
+LATE_ENT_MAX = 1.0  #: the late check: the median final temperature must not exceed it
 
 
 @dataclass(frozen=True)
@@ -189,3 +196,30 @@ def summarise(card: Sequence[dict[str, Any]]) -> list[str]:
                      f"{len(shares)} seeds | {GOALS[5].target} | {_verdict(med >= 0.90)} |")
     return lines
 
+
+
+def late_check(runs: Sequence[Run], seeds: Sequence[int], method: str = "hbrl_plus",
+               last: int = LATE_LAST) -> dict[str, Any]:
+    """The late check on ``method``'s runs of ``seeds``: per seed the final evaluation return,
+    the mean planner's share of the last ``last`` training episodes and the final ``ent_coef``;
+    the medians over the seeds; ``passes`` when every seed has finished, the median share is
+    below `LATE_SHARE_MAX` and the median final temperature at most `LATE_ENT_MAX`."""
+    per_seed: dict[int, dict[str, float | None]] = {}
+    for seed, run in sorted(_by_seed(runs, method).items()):
+        train = [r for r in run.rows if r.get("phase") == "train"]
+        if seed not in seeds or not train:
+            continue
+        share = [float(r["planner_share"]) for r in train[-last:]
+                 if r.get("planner_share") not in (None, "")]
+        ent = train[-1].get("ent_coef")
+        per_seed[seed] = {"final_eval": final_eval_return(run.eval_rows),
+                          "planner_share": sum(share) / len(share) if share else None,
+                          "ent_coef": None if ent in (None, "") else float(ent)}
+    shares = [v["planner_share"] for v in per_seed.values() if v["planner_share"] is not None]
+    ents = [v["ent_coef"] for v in per_seed.values() if v["ent_coef"] is not None]
+    share_med, ent_med = _median(shares), _median(ents)
+    complete = sorted(per_seed) == sorted(seeds) and len(shares) == len(ents) == len(seeds)
+    return {"seeds": sorted(per_seed), "per_seed": per_seed,
+            "median_planner_share": share_med, "median_final_ent_coef": ent_med,
+            "passes": bool(complete and share_med is not None and ent_med is not None
+                           and share_med < LATE_SHARE_MAX and ent_med <= LATE_ENT_MAX)}
