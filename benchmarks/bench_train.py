@@ -86,6 +86,10 @@ def bench(args: argparse.Namespace) -> None:
     print(f"  other (SB3 acting, buffer, metrics, checkpoints) {other:6.1f} s")
 
 
+#: The plus learner's levels that the takeover tuning adopted, in its order (stages 1, 3 and 5).
+TUNED: dict[str, Any] = {"n_critics": 2, "critic_layer_norm": True, "ent_reset": True,
+                         "actor_q": "mean"}
+
 #: The learners of the compute budget (``--budget``): a name and its method and train fields.
 BUDGET_LEARNERS: dict[str, tuple[str, dict[str, Any]]] = {
     "sac": ("sac", {}),
@@ -95,6 +99,9 @@ BUDGET_LEARNERS: dict[str, tuple[str, dict[str, Any]]] = {
     "hbrl_plus, 2 LayerNorm critics, dropout 0.01": (
         "hbrl_plus", {"n_critics": 2, "critic_layer_norm": True, "critic_dropout": 0.01}),
     "sac_plus, 2 LayerNorm critics": ("sac_plus", {"n_critics": 2, "critic_layer_norm": True}),
+    # the levels the takeover tuning adopted (docs/results/raw/takeover-tuning/decisions.json)
+    "hbrl_plus, the tuning's choice": ("hbrl_plus", TUNED),
+    "sac_plus, the tuning's choice": ("sac_plus", TUNED),
 }
 
 
