@@ -179,3 +179,13 @@ def test_the_spec_names_are_the_layers_objects() -> None:
     assert hbrl.belief.LGCPBelief is hbrl.model.belief.LGCPBelief
     assert hbrl.planners.pathmi_scores is hbrl.planners.pathmi.pathmi_scores
     assert hbrl.pettingzoo.parallel_env is hbrl.envs.pettingzoo.parallel_env
+
+
+def test_no_module_of_the_package_imports_the_spec_faces() -> None:
+    """`hbrl.belief` and `hbrl.pettingzoo` are re-exports for users; the package imports the
+    modules they re-export (docs/architecture.md)."""
+    faces = {"hbrl.belief", "hbrl.pettingzoo"}
+    users = {p.relative_to(PACKAGE).as_posix(): sorted(_hbrl_imports(p) & faces)
+             for p in PACKAGE.rglob("*.py") if p.name not in ("belief.py", "pettingzoo.py")
+             or p.parent != PACKAGE}
+    assert {k: v for k, v in users.items() if v} == {}
