@@ -6,8 +6,7 @@ one library function (`hbrl.training.explore.explore`, `hbrl.training.run.train`
 `hbrl.results.report.evaluate`) and shows progress with rich. Exit codes: 0 success, 2 bad input
 (usage, config, file: one line on stderr naming the field or file), 1 internal error (``--debug``
 shows the traceback), 130 after Ctrl-C, 143 after SIGTERM (both save what is finished first:
-`hbrl.runtime.interrupts`). Outputs are written atomically, so a failed command leaves no partial
-file.
+`hbrl.runtime.interrupts`). Outputs are written atomically: a failed command leaves no partial file.
 
 Typer declares every option in the command's signature; the commands themselves only resolve the
 config and call the library. What they share (the consoles, the error handling, the common

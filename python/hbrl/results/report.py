@@ -48,7 +48,7 @@ from hbrl.results.metrics import (
 )
 from hbrl.results.runs import Run, assign_labels, load_run, load_runs, method_rank
 from hbrl.results.tables import fit_table, lead_tables, print_tables, seed_range, tables
-from hbrl.storage.io import atomic_write, json_loads
+from hbrl.storage.io import atomic_write
 
 if TYPE_CHECKING:
     from rich.console import Console
@@ -155,7 +155,7 @@ def evaluate(runs: Sequence[str | Path], *, out: Path | None = None, episodes: i
         for name, data in files.items():  # everything is built: now write
             atomic_write(Path(out) / name, data)
     print_tables(summary, console)
-    return json_loads(text)
+    return json.loads(text)  # the summary this function just wrote
 
 
 def _check_options(runs: Sequence[str | Path], out: Path | None, episodes: int, seed: int,
